@@ -1,0 +1,86 @@
+//! Protobuf messages generated from `proto/rdt.proto`, and their schemas for recorders.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+include!(concat!(env!("OUT_DIR"), "/rdt.rs"));
+
+/// The compiled FileDescriptorSet of `proto/rdt.proto`.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/rdt_descriptor.bin"));
+
+/// A message type's schema as an MCAP writer or Foxglove wants it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MessageSchema {
+    /// Fully qualified protobuf name, e.g. `rdt.ActionChunk` or `foxglove.CompressedImage`.
+    pub name: String,
+    /// Schema encoding (`protobuf`).
+    pub encoding: &'static str,
+    /// A serialized FileDescriptorSet that contains the message type.
+    pub data: Vec<u8>,
+}
+
+/// Every message type defined in `rdt.proto` that travels on its own key.
+pub const RDT_MESSAGE_TYPES: &[&str] = &[
+    "rdt.InferenceRequest",
+    "rdt.ActionChunk",
+    "rdt.ErrorReply",
+    "rdt.JointState",
+    "rdt.JointCommand",
+    "rdt.AgentStatus",
+    "rdt.PolicyStatus",
+    "rdt.Instruction",
+    "rdt.Control",
+    "rdt.Event",
+];
+
+/// The schema for a fully qualified message type name, or `None` if the type is unknown.
+///
+/// Covers the `rdt.*` messages and the Foxglove types the system publishes
+/// (`foxglove.CompressedImage`, `foxglove.JointStates`).
+pub fn schema_for(type_name: &str) -> Option<MessageSchema> {
+    use foxglove::Encode;
+    let foxglove_schema = match type_name {
+        "foxglove.CompressedImage" => foxglove::messages::CompressedImage::get_schema(),
+        "foxglove.JointStates" => foxglove::messages::JointStates::get_schema(),
+        name if RDT_MESSAGE_TYPES.contains(&name) => {
+            return Some(MessageSchema {
+                name: name.to_string(),
+                encoding: "protobuf",
+                data: FILE_DESCRIPTOR_SET.to_vec(),
+            })
+        }
+        _ => return None,
+    }?;
+    Some(MessageSchema {
+        name: foxglove_schema.name,
+        encoding: "protobuf",
+        data: foxglove_schema.data.into_owned(),
+    })
+}
+
+/// Hands out headers with increasing sequence numbers for one sender and topic.
+#[derive(Debug)]
+pub struct HeaderSource {
+    robot_id: String,
+    seq: AtomicU64,
+}
+
+impl HeaderSource {
+    /// A source whose first header has sequence number 1.
+    pub fn new(robot_id: impl Into<String>) -> Self {
+        HeaderSource {
+            robot_id: robot_id.into(),
+            seq: AtomicU64::new(0),
+        }
+    }
+
+    /// The next header, stamped now.
+    pub fn next(&self) -> Header {
+        Header {
+            protocol_version: crate::PROTOCOL_VERSION,
+            robot_id: self.robot_id.clone(),
+            seq: self.seq.fetch_add(1, Ordering::Relaxed) + 1,
+            stamp_ns: crate::time::now_ns(),
+        }
+    }
+}
