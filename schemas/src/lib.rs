@@ -7,6 +7,7 @@
 //!   errors for anything malformed.
 //! - [`action_space`]: RDT's 128-slot unified action space.
 //! - [`embodiment`]: robots as data files mapping native joints onto unified slots.
+//! - [`transport`]: Zenoh session settings (config file, endpoints) shared by every program.
 
 pub mod action_space;
 pub mod codec;
@@ -14,6 +15,7 @@ pub mod embodiment;
 pub mod keys;
 pub mod messages;
 pub mod time;
+pub mod transport;
 
 pub use codec::{DecodeError, WireMessage, PROTOCOL_VERSION};
 pub use messages::{schema_for, MessageSchema};

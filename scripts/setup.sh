@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Installs what building and testing the project needs beyond the Rust toolchain.
+# Idempotent; safe to run on a fresh Debian machine as root (CI) or with sudo.
+set -euo pipefail
+
+SUDO=""
+if [ "$(id -u)" != 0 ] && command -v sudo >/dev/null; then SUDO=sudo; fi
+
+# Debian packages: iproute2 for the network-namespace deployment test.
+need_apt=()
+command -v ip >/dev/null || need_apt+=(iproute2)
+command -v openssl >/dev/null || need_apt+=(openssl)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  $SUDO apt-get update -qq
+  $SUDO apt-get install -y -qq "${need_apt[@]}"
+fi
+
+# Python packages for the independent MCAP reader test (the official mcap reader).
+if ! python3 -c "import mcap, mcap_protobuf" 2>/dev/null; then
+  python3 -m pip install --quiet --disable-pip-version-check mcap mcap-protobuf-support
+fi
+echo "setup: dependencies present"
