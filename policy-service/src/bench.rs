@@ -1,0 +1,325 @@
+//! `policy-service bench`: speed and memory of RDT on this machine, next to the official
+//! PyTorch figures measured on the same kind of machine (2 threads, f32, MKL).
+//!
+//! Rows per model and GEMM backend: one `forward` (condition K/V included, as the official
+//! forward computes them), one full `predict` (adaptors + sampling), and `predict_steady`, a
+//! request whose t-1 frames were the previous request's t frames (per-frame cache). Random
+//! weights, batch 1, the real token counts (4374 image tokens of 1152, 32 language tokens of 4096).
+
+use std::io::Write;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::rdt::linear::Linear;
+use crate::rdt::{Conditions, Frame, FrameId, Gemm, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig, RunnerOptions};
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Model names or config paths (`rdt-170m`, `rdt-1b`, ...).
+    pub models: Vec<String>,
+    /// GEMM backends to compare.
+    pub gemms: Vec<Gemm>,
+    /// Also run `predict` in bf16 and report its error against f32.
+    pub bf16: bool,
+    /// Denoising steps.
+    pub steps: usize,
+    /// Language tokens per request.
+    pub lang_tokens: usize,
+    /// Include the single-linear-layer rows comparing the GEMM backends.
+    pub linear_rows: bool,
+    /// Seed of the random weights and inputs.
+    pub seed: u64,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            models: vec!["rdt-170m".into(), "rdt-1b".into()],
+            gemms: Gemm::built(),
+            bf16: false,
+            steps: 5,
+            lang_tokens: 32,
+            linear_rows: true,
+            seed: 0,
+        }
+    }
+}
+
+/// One measurement.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BenchRow {
+    pub model: String,
+    pub op: String,
+    pub gemm: String,
+    pub dtype: String,
+    pub seconds: f64,
+    /// Peak resident memory of the process (VmHWM) since this model's rows began, MiB.
+    pub peak_rss_mib: f64,
+    /// The official code's time range for the same op, where known.
+    pub official_seconds: Option<(f64, f64)>,
+    /// Official time (range midpoint) / ours.
+    pub speedup_vs_official: Option<f64>,
+    /// For bf16 rows: max |bf16 - f32| of the predicted actions.
+    pub max_abs_vs_f32: Option<f64>,
+}
+
+/// Official PyTorch timings on this kind of machine (issue 3): (model, op) -> seconds range.
+fn official(model: &str, op: &str) -> Option<(f64, f64)> {
+    match (model, op) {
+        ("rdt-170m", "forward") => Some((1.2, 1.3)),
+        ("rdt-170m", "predict" | "predict_steady") => Some((6.0, 6.8)),
+        ("rdt-1b", "forward") => Some((6.2, 6.9)),
+        ("rdt-1b", "predict" | "predict_steady") => Some((32.0, 32.0)),
+        _ => None,
+    }
+}
+
+/// VmHWM of this process in MiB (0 where /proc is unavailable).
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Resets VmHWM to the current RSS (Linux `clear_refs` 5), so peaks are per model.
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn dtype_name(d: DType) -> &'static str {
+    match d {
+        DType::F32 => "f32",
+        DType::BF16 => "bf16",
+        DType::F16 => "f16",
+        _ => "other",
+    }
+}
+
+struct Emitter<'a> {
+    out: &'a mut dyn Write,
+    json: bool,
+    rows: Vec<BenchRow>,
+}
+
+impl Emitter<'_> {
+    fn header(&mut self) -> std::io::Result<()> {
+        if !self.json {
+            writeln!(
+                self.out,
+                "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>13} {:>8} {:>12}",
+                "model", "op", "gemm", "dtype", "seconds", "peak_rss_mib", "official_s", "speedup", "max_abs_f32"
+            )?;
+        }
+        Ok(())
+    }
+
+    fn emit(&mut self, row: BenchRow) -> std::io::Result<()> {
+        if self.json {
+            writeln!(self.out, "{}", serde_json::to_string(&row).map_err(std::io::Error::other)?)?;
+        } else {
+            let off = row
+                .official_seconds
+                .map_or("-".into(), |(a, b)| if a == b { format!("{a:.1}") } else { format!("{a:.1}-{b:.1}") });
+            writeln!(
+                self.out,
+                "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>13} {:>8} {:>12}",
+                row.model,
+                row.op,
+                row.gemm,
+                row.dtype,
+                row.seconds,
+                row.peak_rss_mib,
+                off,
+                row.speedup_vs_official.map_or("-".into(), |s| format!("{s:.2}x")),
+                row.max_abs_vs_f32.map_or("-".into(), |e| format!("{e:.2e}")),
+            )?;
+        }
+        self.out.flush()?;
+        self.rows.push(row);
+        Ok(())
+    }
+}
+
+/// Benchmark failures.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Rdt(#[from] RdtError),
+    #[error("tensor op: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("writing the table: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), BenchError> {
+    let t0 = Instant::now();
+    let v = f()?;
+    Ok((v, t0.elapsed().as_secs_f64()))
+}
+
+/// Random request inputs of batch 1 at the config's real token counts.
+struct Inputs {
+    lang: Tensor,
+    img: Tensor,
+    state: Tensor,
+    mask: Tensor,
+    freqs: Tensor,
+}
+
+impl Inputs {
+    fn new(cfg: &RunnerConfig, lang_tokens: usize) -> Result<Inputs, BenchError> {
+        let dev = Device::Cpu;
+        let s = cfg.state_token_dim;
+        let mask: Vec<f32> = (0..s).map(|i| if i < 14 { 1.0 } else { 0.0 }).collect();
+        Ok(Inputs {
+            lang: Tensor::randn(0f32, 1., (1, lang_tokens.min(cfg.model.max_lang_cond_len), cfg.lang_token_dim), &dev)?,
+            img: Tensor::randn(0f32, 1., (1, cfg.model.img_cond_len, cfg.img_token_dim), &dev)?,
+            state: Tensor::randn(0f32, 1., (1, 1, s), &dev)?,
+            mask: Tensor::from_vec(mask, (1, 1, s), &dev)?,
+            freqs: Tensor::new(&[25f32], &dev)?,
+        })
+    }
+
+    fn conditions(&self, images: ImageInput) -> Conditions {
+        Conditions {
+            lang_tokens: self.lang.clone(),
+            lang_mask: None,
+            images,
+            state: self.state.clone(),
+            action_mask: self.mask.clone(),
+            ctrl_freqs: self.freqs.clone(),
+            noise: InitialNoise::Seed(7),
+        }
+    }
+}
+
+/// Runs the benchmark, writing a table (or JSON lines) to `out` as rows complete.
+pub fn run(opts: &BenchOptions, json: bool, out: &mut dyn Write) -> Result<Vec<BenchRow>, BenchError> {
+    let mut em = Emitter { out, json, rows: Vec::new() };
+    em.header()?;
+    if opts.linear_rows {
+        linear_rows(opts, &mut em)?;
+    }
+    for name in &opts.models {
+        let mut cfg = RunnerConfig::from_name_or_path(name).map_err(RdtError::from)?;
+        cfg.scheduler.num_inference_timesteps = opts.steps;
+        let inputs = Inputs::new(&cfg, opts.lang_tokens)?;
+        let mut f32_action: Option<Tensor> = None;
+        for &gemm in &opts.gemms {
+            reset_peak_rss();
+            let runner = RdtRunner::random_with(cfg.clone(), opts.seed, &Device::Cpu, DType::F32, RunnerOptions { gemm, ..Default::default() })?;
+            let action = model_rows(name, &runner, &inputs, gemm, &mut em)?;
+            f32_action.get_or_insert(action);
+        }
+        if opts.bf16 {
+            reset_peak_rss();
+            let gemm = Gemm::Candle;
+            let runner = RdtRunner::random_with(cfg.clone(), opts.seed, &Device::Cpu, DType::BF16, RunnerOptions { gemm, ..Default::default() })?;
+            let (action, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?))?;
+            let err = match &f32_action {
+                Some(a) => Some(
+                    (action.to_dtype(DType::F32)? - a)?
+                        .abs()?
+                        .flatten_all()?
+                        .max(0)?
+                        .to_scalar::<f32>()? as f64,
+                ),
+                None => None,
+            };
+            em.emit(row(name, "predict", gemm, DType::BF16, secs, err))?;
+        }
+    }
+    Ok(em.rows)
+}
+
+fn row(model: &str, op: &str, gemm: Gemm, dtype: DType, seconds: f64, err: Option<f64>) -> BenchRow {
+    let official_seconds = official(model, op);
+    BenchRow {
+        model: model.into(),
+        op: op.into(),
+        gemm: gemm.name().into(),
+        dtype: dtype_name(dtype).into(),
+        seconds,
+        peak_rss_mib: peak_rss_mib(),
+        official_seconds,
+        speedup_vs_official: official_seconds.map(|(a, b)| (a + b) / 2.0 / seconds),
+        max_abs_vs_f32: err,
+    }
+}
+
+/// forward, predict and predict_steady for one runner; returns the predicted actions.
+fn model_rows(name: &str, runner: &RdtRunner, inputs: &Inputs, gemm: Gemm, em: &mut Emitter) -> Result<Tensor, BenchError> {
+    let cfg = runner.config().clone();
+    let m = runner.model();
+    let h = cfg.model.hidden_size;
+    let dev = Device::Cpu;
+    // One RDT forward on adapted inputs, condition K/V included.
+    let x = Tensor::randn(0f32, 1., (1, cfg.model.horizon + 1, h), &dev)?;
+    let lang_c = Tensor::randn(0f32, 1., (1, inputs.lang.dims()[1], h), &dev)?;
+    let img_c = Tensor::randn(0f32, 1., (1, cfg.model.img_cond_len, h), &dev)?;
+    let t = Tensor::new(&[999f32], &dev)?;
+    let (_, secs) = timed(|| Ok(m.forward(&x, &inputs.freqs, &t, &lang_c, &img_c, None, None)?))?;
+    em.emit(row(name, "forward", gemm, DType::F32, secs, None))?;
+
+    let (action, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?))?;
+    em.emit(row(name, "predict", gemm, DType::F32, secs, None))?;
+
+    // Steady state: frames 0..S fill the cache (plus the one-time positional K/V), then a request
+    // whose t-1 slots are the previous request's t frames.
+    let (per, slots) = cfg.model.frame_layout();
+    let cams = slots / 2;
+    let frame = |i: u128| -> Result<Frame, BenchError> {
+        Ok(Frame {
+            id: Some(FrameId(i)),
+            tokens: Tensor::randn(0f32, 1., (per, cfg.img_token_dim), &dev)?,
+        })
+    };
+    let (_, secs) = timed(|| {
+        runner.warm_frame_cache()?;
+        Ok(())
+    })?;
+    em.emit(row(name, "warm_frame_cache (once)", gemm, DType::F32, secs, None))?;
+    let first: Vec<Frame> = (0..slots as u128).map(frame).collect::<Result<_, _>>()?;
+    runner.predict(&inputs.conditions(ImageInput::Frames(vec![first.clone()])))?;
+    let mut next: Vec<Frame> = first[slots - cams..].to_vec();
+    for i in 0..cams as u128 {
+        next.push(frame(100 + i)?);
+    }
+    let (_, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Frames(vec![next])))?))?;
+    em.emit(row(name, "predict_steady", gemm, DType::F32, secs, None))?;
+    Ok(action)
+}
+
+/// The big linear layers alone, per backend (rdt-1b widths).
+fn linear_rows(opts: &BenchOptions, em: &mut Emitter) -> Result<(), BenchError> {
+    let dev = Device::Cpu;
+    let shapes = [(4374usize, 2048usize, 4096usize), (4374, 1152, 2048), (67, 2048, 2048), (67, 2048, 6144)];
+    for (m, k, n) in shapes {
+        let x = Tensor::randn(0f32, 1., (m, k), &dev)?;
+        let w = Tensor::randn(0f32, 1., (n, k), &dev)?;
+        let b = Tensor::randn(0f32, 1., n, &dev)?;
+        for &gemm in &opts.gemms {
+            let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm);
+            l.forward(&x)?;
+            let reps = 3;
+            let (_, secs) = timed(|| {
+                for _ in 0..reps {
+                    l.forward(&x)?;
+                }
+                Ok(())
+            })?;
+            let secs = secs / reps as f64;
+            let gflops = 2.0 * (m * k * n) as f64 / secs / 1e9;
+            em.emit(row("linear", &format!("{m}x{k}->{n} ({gflops:.0} GFLOP/s)"), gemm, DType::F32, secs, None))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,40 @@
+//! Condition adaptors (`build_condition_adapter` in `rdt_runner.py`): project language (4096),
+//! image (1152) and state (128 values ++ 128 mask) tokens into the hidden size.
+
+use candle_core::Tensor;
+
+use super::config::AdaptorKind;
+use super::error::Result;
+use super::linear::{Gemm, Linear};
+use super::weights::VarPath;
+
+/// `nn.Linear`, or `nn.Sequential(Linear, GELU(tanh), Linear, ...)` with Linear at indices 0, 2, 4...
+#[derive(Debug, Clone)]
+pub struct Adaptor {
+    layers: Vec<Linear>,
+}
+
+impl Adaptor {
+    /// Loads the adaptor under `vp` (e.g. `img_adaptor`).
+    pub fn new(vp: &VarPath, kind: AdaptorKind, in_dim: usize, out_dim: usize, gemm: Gemm) -> Result<Adaptor> {
+        let layers = match kind {
+            AdaptorKind::Linear => vec![Linear::new(vp, in_dim, out_dim, true, gemm)?],
+            AdaptorKind::MlpGelu(n) => (0..n)
+                .map(|i| {
+                    let d_in = if i == 0 { in_dim } else { out_dim };
+                    Linear::new(&vp.pp(2 * i), d_in, out_dim, true, gemm)
+                })
+                .collect::<Result<_>>()?,
+        };
+        Ok(Adaptor { layers })
+    }
+
+    /// Applies the adaptor to the last dimension of `x`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut y = self.layers[0].forward(x)?;
+        for l in &self.layers[1..] {
+            y = l.forward(&y.gelu()?)?;
+        }
+        Ok(y)
+    }
+}

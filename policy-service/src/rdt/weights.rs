@@ -1,0 +1,563 @@
+//! Weight files and the one strict path that turns them into model tensors.
+//!
+//! Official RDT checkpoints are torch zip pickles (`pytorch_model.bin`, bf16); fine-tunes and our
+//! own tools write safetensors. Both open as a [`StateDict`]. Modules take their tensors through a
+//! [`VarPath`]; the [`VarStore`] behind it records every name asked for, so after a model is built
+//! one call ([`VarStore::finish`]) reports *all* missing, unexpected and mis-shaped tensors at once.
+//! The same construction code, pointed at a random backing, creates seeded random weights in the
+//! official layout (`init-weights`).
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fmt::Write as _;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// A weight file that cannot be read, or that does not fit the model.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    #[error("{path}: cannot read weights: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: candle_core::Error,
+    },
+    #[error("{path}: cannot open: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a safetensors file or a torch zip pickle")]
+    UnknownFormat { path: String },
+    #[error("{path}: the pickle holds no tensors (expected a state dict)")]
+    NoTensors { path: String },
+    /// The file's tensors do not match what the model expects. Lists every problem.
+    #[error("weights {origin} do not fit the model:{report}")]
+    Mismatch {
+        origin: String,
+        missing: Vec<String>,
+        unexpected: Vec<String>,
+        /// (name, expected shape, shape in the file)
+        mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+        report: String,
+    },
+    #[error("tensor `{name}`: {source}")]
+    Tensor {
+        name: String,
+        #[source]
+        source: candle_core::Error,
+    },
+    #[error("{path}: cannot write weights: {source}")]
+    Write {
+        path: String,
+        #[source]
+        source: candle_core::Error,
+    },
+}
+
+type Result<T> = std::result::Result<T, WeightsError>;
+
+enum Source {
+    Safetensors(candle_core::safetensors::MmapedSafetensors),
+    Pth(candle_core::pickle::PthTensors),
+    Memory(HashMap<String, Tensor>),
+}
+
+/// Named tensors from a file or from memory, optionally restricted to one name prefix.
+pub struct StateDict {
+    origin: String,
+    source: Source,
+    /// Only names starting with this are visible, with it stripped.
+    prefix: String,
+    /// Visible name -> (shape, stored dtype).
+    index: BTreeMap<String, (Vec<usize>, DType)>,
+}
+
+impl StateDict {
+    /// Opens a safetensors file or a torch zip pickle (`pytorch_model.bin`), told apart by their
+    /// first bytes. Tensors are read when asked for, not here.
+    pub fn open(path: &Path) -> Result<StateDict> {
+        let origin = path.display().to_string();
+        let mut magic = [0u8; 4];
+        {
+            use std::io::Read;
+            let mut f = std::fs::File::open(path).map_err(|source| WeightsError::Io {
+                path: origin.clone(),
+                source,
+            })?;
+            f.read_exact(&mut magic).map_err(|source| WeightsError::Io {
+                path: origin.clone(),
+                source,
+            })?;
+        }
+        let read_err = |source| WeightsError::Read {
+            path: origin.clone(),
+            source,
+        };
+        let (source, index) = if &magic == b"PK\x03\x04" {
+            let pth = candle_core::pickle::PthTensors::new(path, None).map_err(read_err)?;
+            let index: BTreeMap<_, _> = pth
+                .tensor_infos()
+                .iter()
+                .map(|(n, ti)| (n.clone(), (ti.layout.dims().to_vec(), ti.dtype)))
+                .collect();
+            if index.is_empty() {
+                return Err(WeightsError::NoTensors { path: origin });
+            }
+            (Source::Pth(pth), index)
+        } else {
+            // The header length is a little-endian u64 followed by JSON; anything else is not ours.
+            let header_len = u64::from_le_bytes([magic[0], magic[1], magic[2], magic[3], 0, 0, 0, 0]);
+            if header_len == 0 {
+                return Err(WeightsError::UnknownFormat { path: origin });
+            }
+            // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on it not
+            // being truncated or rewritten while the model is being loaded.
+            let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
+                .map_err(|_| WeightsError::UnknownFormat { path: origin.clone() })?;
+            let mut index = BTreeMap::new();
+            for (name, view) in st.tensors() {
+                let dtype = DType::try_from(view.dtype()).map_err(|source| WeightsError::Tensor {
+                    name: name.clone(),
+                    source,
+                })?;
+                index.insert(name, (view.shape().to_vec(), dtype));
+            }
+            (Source::Safetensors(st), index)
+        };
+        Ok(StateDict {
+            origin,
+            source,
+            prefix: String::new(),
+            index,
+        })
+    }
+
+    /// Wraps tensors already in memory.
+    pub fn from_tensors(origin: impl Into<String>, tensors: HashMap<String, Tensor>) -> StateDict {
+        let index = tensors
+            .iter()
+            .map(|(n, t)| (n.clone(), (t.dims().to_vec(), t.dtype())))
+            .collect();
+        StateDict {
+            origin: origin.into(),
+            source: Source::Memory(tensors),
+            prefix: String::new(),
+            index,
+        }
+    }
+
+    /// Restricts the view to names starting with `prefix` and strips it (e.g. `weights.` in the
+    /// golden files, whose other tensors are inputs and traces).
+    pub fn with_prefix(mut self, prefix: &str) -> StateDict {
+        self.index = std::mem::take(&mut self.index)
+            .into_iter()
+            .filter_map(|(n, v)| n.strip_prefix(prefix).map(|s| (s.to_string(), v)))
+            .collect();
+        self.prefix = format!("{}{prefix}", self.prefix);
+        self
+    }
+
+    /// Where the tensors come from (for messages).
+    pub fn origin(&self) -> &str {
+        &self.origin
+    }
+
+    /// Visible names with their shapes and stored dtypes.
+    pub fn index(&self) -> &BTreeMap<String, (Vec<usize>, DType)> {
+        &self.index
+    }
+
+    /// Reads one tensor (by visible name) onto the CPU in its stored dtype.
+    pub fn tensor(&self, name: &str) -> Result<Tensor> {
+        let full = format!("{}{name}", self.prefix);
+        let err = |source| WeightsError::Tensor {
+            name: full.clone(),
+            source,
+        };
+        if !self.index.contains_key(name) {
+            return Err(err(candle_core::Error::Msg("no such tensor".into())));
+        }
+        match &self.source {
+            Source::Safetensors(st) => st.load(&full, &Device::Cpu).map_err(err),
+            Source::Pth(p) => p
+                .get(&full)
+                .map_err(err)?
+                .ok_or_else(|| err(candle_core::Error::Msg("no such tensor".into()))),
+            Source::Memory(m) => m
+                .get(&full)
+                .cloned()
+                .ok_or_else(|| err(candle_core::Error::Msg("no such tensor".into()))),
+        }
+    }
+}
+
+/// How a tensor is initialised when weights are random.
+#[derive(Debug, Clone)]
+pub enum Init {
+    /// N(0, 1) / sqrt(fan_in): keeps every layer's output O(1), so random models are sensitive
+    /// to their inputs (the golden files use the same scheme).
+    FanIn(usize),
+    /// 0.02 * N(0, 1).
+    Bias,
+    /// 1 + 0.1 * N(0, 1), for norm weights.
+    NormWeight,
+    /// A fixed value (the sin-cos position embeddings).
+    Value(Tensor),
+}
+
+struct DictBacking {
+    dict: StateDict,
+    used: BTreeSet<String>,
+    missing: Vec<String>,
+    mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+}
+
+struct RandomBacking {
+    seed: u64,
+    produced: Vec<(String, Tensor)>,
+}
+
+enum Backing {
+    Dict(DictBacking),
+    Random(RandomBacking),
+}
+
+/// Where module constructors get their tensors from, with bookkeeping for strictness.
+pub struct VarStore {
+    backing: RefCell<Backing>,
+    dtype: DType,
+    device: Device,
+}
+
+impl VarStore {
+    /// Tensors come from `dict`, converted to `dtype` on `device`.
+    pub fn from_dict(dict: StateDict, dtype: DType, device: &Device) -> VarStore {
+        VarStore {
+            backing: RefCell::new(Backing::Dict(DictBacking {
+                dict,
+                used: BTreeSet::new(),
+                missing: Vec::new(),
+                mis_shaped: Vec::new(),
+            })),
+            dtype,
+            device: device.clone(),
+        }
+    }
+
+    /// Tensors are drawn from a generator seeded per tensor name, so the values of a tensor do not
+    /// depend on the order modules are built in.
+    pub fn random(seed: u64, dtype: DType, device: &Device) -> VarStore {
+        VarStore {
+            backing: RefCell::new(Backing::Random(RandomBacking {
+                seed,
+                produced: Vec::new(),
+            })),
+            dtype,
+            device: device.clone(),
+        }
+    }
+
+    /// The root path (no prefix).
+    pub fn root(&self) -> VarPath<'_> {
+        VarPath {
+            store: self,
+            prefix: String::new(),
+        }
+    }
+
+    /// The dtype modules are built in.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// The device modules are built on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn get(&self, name: String, shape: &[usize], init: Init) -> Result<Tensor> {
+        let mut backing = self.backing.borrow_mut();
+        match &mut *backing {
+            Backing::Dict(d) => {
+                let placeholder = || {
+                    // Never computed with: `finish` fails whenever a placeholder was handed out.
+                    Tensor::zeros((), self.dtype, &self.device)
+                        .and_then(|z| z.broadcast_as(shape))
+                        .map_err(|source| WeightsError::Tensor {
+                            name: name.clone(),
+                            source,
+                        })
+                };
+                match d.dict.index.get(&name) {
+                    None => {
+                        d.missing.push(name.clone());
+                        placeholder()
+                    }
+                    Some((found, _)) if found.as_slice() != shape => {
+                        d.mis_shaped.push((name.clone(), shape.to_vec(), found.clone()));
+                        d.used.insert(name.clone());
+                        placeholder()
+                    }
+                    Some(_) => {
+                        d.used.insert(name.clone());
+                        let t = d.dict.tensor(&name)?;
+                        t.to_dtype(self.dtype)
+                            .and_then(|t| t.to_device(&self.device))
+                            .map_err(|source| WeightsError::Tensor { name, source })
+                    }
+                }
+            }
+            Backing::Random(r) => {
+                let t = random_tensor(r.seed, &name, shape, &init)
+                    .and_then(|t| t.to_dtype(self.dtype))
+                    .and_then(|t| t.to_device(&self.device))
+                    .map_err(|source| WeightsError::Tensor {
+                        name: name.clone(),
+                        source,
+                    })?;
+                r.produced.push((name, t.clone()));
+                Ok(t)
+            }
+        }
+    }
+
+    /// Ends construction. For file weights: fails with one error listing every missing,
+    /// unexpected and mis-shaped tensor. For random weights: returns them in the order built.
+    pub fn finish(self) -> Result<Vec<(String, Tensor)>> {
+        match self.backing.into_inner() {
+            Backing::Random(r) => Ok(r.produced),
+            Backing::Dict(d) => {
+                let unexpected: Vec<String> = d
+                    .dict
+                    .index
+                    .keys()
+                    .filter(|n| !d.used.contains(*n))
+                    .cloned()
+                    .collect();
+                if d.missing.is_empty() && unexpected.is_empty() && d.mis_shaped.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let mut report = String::new();
+                let mut section = |title: &str, items: Vec<String>| {
+                    if !items.is_empty() {
+                        let _ = write!(report, "\n  {title} ({}):", items.len());
+                        for i in items {
+                            let _ = write!(report, "\n    {i}");
+                        }
+                    }
+                };
+                section("missing", d.missing.clone());
+                section("unexpected", unexpected.clone());
+                section(
+                    "mis-shaped (expected vs file)",
+                    d.mis_shaped
+                        .iter()
+                        .map(|(n, e, f)| format!("{n}: {e:?} vs {f:?}"))
+                        .collect(),
+                );
+                Err(WeightsError::Mismatch {
+                    origin: d.dict.origin.clone(),
+                    missing: d.missing,
+                    unexpected,
+                    mis_shaped: d.mis_shaped,
+                    report,
+                })
+            }
+        }
+    }
+}
+
+/// A name prefix inside a [`VarStore`], like a module path in a torch state dict.
+#[derive(Clone)]
+pub struct VarPath<'a> {
+    store: &'a VarStore,
+    prefix: String,
+}
+
+impl<'a> VarPath<'a> {
+    /// The sub-path `prefix.name`.
+    pub fn pp(&self, name: impl std::fmt::Display) -> VarPath<'a> {
+        let prefix = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        VarPath {
+            store: self.store,
+            prefix,
+        }
+    }
+
+    /// The tensor `prefix.name` with the given shape.
+    pub fn get(&self, name: &str, shape: &[usize], init: Init) -> Result<Tensor> {
+        let full = if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        };
+        self.store.get(full, shape, init)
+    }
+
+    /// The dtype modules are built in.
+    pub fn dtype(&self) -> DType {
+        self.store.dtype
+    }
+
+    /// The device modules are built on.
+    pub fn device(&self) -> &Device {
+        &self.store.device
+    }
+}
+
+/// FNV-1a, to derive a per-tensor seed from its name.
+fn name_hash(name: &str) -> u64 {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in name.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+/// Elements drawn per generator; chunks are filled in parallel and each has its own seed, so the
+/// values do not depend on the number of threads.
+const CHUNK: usize = 1 << 20;
+
+fn random_tensor(seed: u64, name: &str, shape: &[usize], init: &Init) -> candle_core::Result<Tensor> {
+    let (scale, offset) = match init {
+        Init::Value(t) => {
+            if t.dims() != shape {
+                candle_core::bail!("init value has shape {:?}, expected {shape:?}", t.dims());
+            }
+            return t.to_dtype(DType::F32);
+        }
+        Init::FanIn(fan_in) => (1.0 / (*fan_in as f32).sqrt(), 0.0),
+        Init::Bias => (0.02, 0.0),
+        Init::NormWeight => (0.1, 1.0),
+    };
+    let n: usize = shape.iter().product();
+    let mut data = vec![0f32; n];
+    let base = seed ^ name_hash(name);
+    let fill = |ci: usize, chunk: &mut [f32]| {
+        let mut rng = ChaCha8Rng::seed_from_u64(base.wrapping_add((ci as u64).wrapping_mul(0x9E3779B97F4A7C15)));
+        for v in chunk.iter_mut() {
+            let z: f32 = StandardNormal.sample(&mut rng);
+            *v = offset + scale * z;
+        }
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if n <= CHUNK || threads == 1 {
+        for (ci, chunk) in data.chunks_mut(CHUNK).enumerate() {
+            fill(ci, chunk);
+        }
+    } else {
+        let chunks: Vec<(usize, &mut [f32])> = data.chunks_mut(CHUNK).enumerate().collect();
+        let per = chunks.len().div_ceil(threads);
+        let mut groups: Vec<Vec<(usize, &mut [f32])>> = Vec::new();
+        let mut it = chunks.into_iter().peekable();
+        while it.peek().is_some() {
+            groups.push(it.by_ref().take(per).collect());
+        }
+        std::thread::scope(|s| {
+            for g in groups {
+                s.spawn(move || {
+                    for (ci, chunk) in g {
+                        fill(ci, chunk);
+                    }
+                });
+            }
+        });
+    }
+    Tensor::from_vec(data, shape, &Device::Cpu)
+}
+
+/// Writes tensors as a safetensors file (the layout `init-weights` produces).
+pub fn save_safetensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
+    let map: HashMap<String, Tensor> = tensors.iter().cloned().collect();
+    candle_core::safetensors::save(&map, path).map_err(|source| WeightsError::Write {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dict(entries: &[(&str, &[usize])]) -> StateDict {
+        let m = entries
+            .iter()
+            .map(|(n, s)| (n.to_string(), Tensor::zeros(*s, DType::F32, &Device::Cpu).unwrap()))
+            .collect();
+        StateDict::from_tensors("test", m)
+    }
+
+    #[test]
+    fn strict_loading_lists_every_problem() {
+        let vs = VarStore::from_dict(
+            dict(&[("a.w", &[2, 3]), ("a.b", &[4]), ("extra", &[1])]),
+            DType::F32,
+            &Device::Cpu,
+        );
+        let a = vs.root().pp("a");
+        a.get("w", &[2, 3], Init::Bias).unwrap();
+        a.get("b", &[3], Init::Bias).unwrap();
+        a.get("c", &[3], Init::Bias).unwrap();
+        match vs.finish() {
+            Err(WeightsError::Mismatch {
+                missing,
+                unexpected,
+                mis_shaped,
+                report,
+                ..
+            }) => {
+                assert_eq!(missing, vec!["a.c".to_string()]);
+                assert_eq!(unexpected, vec!["extra".to_string()]);
+                assert_eq!(mis_shaped, vec![("a.b".to_string(), vec![3], vec![4])]);
+                assert!(report.contains("a.c") && report.contains("extra") && report.contains("a.b"));
+            }
+            other => panic!("expected a mismatch, got {:?}", other.map(|v| v.len())),
+        }
+    }
+
+    #[test]
+    fn exact_fit_passes_and_prefix_strips() {
+        let vs = VarStore::from_dict(
+            dict(&[("weights.x", &[2]), ("inputs.y", &[3])]).with_prefix("weights."),
+            DType::F32,
+            &Device::Cpu,
+        );
+        vs.root().get("x", &[2], Init::Bias).unwrap();
+        assert!(vs.finish().unwrap().is_empty());
+    }
+
+    #[test]
+    fn random_init_is_seeded_per_name() {
+        let make = |seed, order: &[&str]| {
+            let vs = VarStore::random(seed, DType::F32, &Device::Cpu);
+            for n in order {
+                vs.root().get(n, &[CHUNK + 7], Init::FanIn(4)).unwrap();
+            }
+            let mut v = vs.finish().unwrap();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v.into_iter()
+                .map(|(_, t)| t.to_vec1::<f32>().unwrap())
+                .collect::<Vec<_>>()
+        };
+        let a = make(1, &["p", "q"]);
+        assert_eq!(a, make(1, &["q", "p"]));
+        assert_ne!(a, make(2, &["p", "q"]));
+        assert_ne!(a[0], a[1]);
+        // N(0,1)/sqrt(4): the sample std should be close to 0.5.
+        let v = &a[0];
+        let mean = v.iter().sum::<f32>() / v.len() as f32;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.len() as f32;
+        assert!((var.sqrt() - 0.5).abs() < 0.01, "std {}", var.sqrt());
+    }
+}
