@@ -1,0 +1,66 @@
+//! The boundary between the agent and a robot: joint state in, joint targets out, camera frames.
+//!
+//! Every method takes `&self` so one robot can be shared (`Arc<dyn Robot>`) by the control thread
+//! and the camera threads; implementations use interior mutability and keep the locks the control
+//! path takes short (a camera must never hold up a joint command).
+
+use schemas::embodiment::Embodiment;
+use std::time::Duration;
+
+/// Joint positions and velocities in the embodiment's state units, native joint order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JointReading {
+    pub positions: Vec<f32>,
+    pub velocities: Vec<f32>,
+    /// When the joints were read, nanoseconds since the UNIX epoch.
+    pub stamp_ns: u64,
+}
+
+/// One JPEG-encoded camera image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraFrame {
+    pub camera: String,
+    pub jpeg: Vec<u8>,
+    pub width: u32,
+    pub height: u32,
+    /// When the image was exposed, nanoseconds since the UNIX epoch.
+    pub stamp_ns: u64,
+}
+
+/// What a robot refuses or fails to do.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RobotError {
+    #[error("command has {got} values; the embodiment has {expected} joints")]
+    CommandLength { expected: usize, got: usize },
+    #[error("command for joint {joint} is not finite: {value}")]
+    NonFinite { joint: String, value: f32 },
+    #[error("no camera named {camera:?}; this robot has {known}")]
+    UnknownCamera { camera: String, known: String },
+    #[error("camera {camera}: JPEG encoding failed: {message}")]
+    Encode { camera: String, message: String },
+    #[error("robot hardware: {0}")]
+    Hardware(String),
+}
+
+/// A bimanual (or any) robot as the agent drives it.
+pub trait Robot: Send + Sync {
+    /// Joint order, units and limits.
+    fn embodiment(&self) -> &Embodiment;
+
+    /// The latest joint state.
+    fn read_state(&self) -> Result<JointReading, RobotError>;
+
+    /// Sets joint targets in the embodiment's command units, one per joint in native order.
+    /// The robot moves toward them under its own velocity limits.
+    fn command(&self, targets: &[f32]) -> Result<(), RobotError>;
+
+    /// Captures and encodes one frame of the named camera (one of `embodiment().cameras`).
+    fn capture(&self, camera: &str) -> Result<CameraFrame, RobotError>;
+
+    /// Moves simulated time forward by `dt`. Hardware moves on its own, so the default does
+    /// nothing; a control loop calls this once per tick with the tick's period so a simulator
+    /// runs in step with it.
+    fn advance(&self, dt: Duration) {
+        let _ = dt;
+    }
+}
