@@ -1,0 +1,317 @@
+//! The whole agent on its own threads: [`Agent::start`] opens the Zenoh session and starts the
+//! control loop, the camera threads, the requester and the publisher; the returned
+//! [`AgentHandle`] stops them all (on [`AgentHandle::stop`] or drop). The binary is a thin
+//! wrapper around this, and an in-process demo can run several agents side by side.
+
+use crate::backend::{Backend, BackendError};
+use crate::camera::{CameraThread, FrameStore};
+use crate::clock::{Clock, SystemClock};
+use crate::config::{AgentConfig, ConfigError};
+use crate::control::{ControlLoop, Inbound, LoopLinks, LoopReport, LoopSettings};
+use crate::executor::ChunkExecutor;
+use crate::publish::{EventSink, Outbox, Publisher};
+use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
+use crate::stats::Counters;
+use schemas::codec::{self, WireMessage};
+use schemas::keys;
+use schemas::messages::{AgentStatus, Control, ControlCommand, Counter, EventKind, Instruction, Severity};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, SyncSender};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use zenoh::Wait;
+
+/// Why the agent could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Backend(#[from] BackendError),
+    #[error("the robot's embodiment ({robot}) does not match the config's ({config})")]
+    EmbodimentMismatch { robot: String, config: String },
+    #[error("zenoh: {what}: {message}")]
+    Zenoh { what: String, message: String },
+    #[error("cannot start the {name} thread: {message}")]
+    Thread { name: String, message: String },
+}
+
+fn zenoh_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> AgentError {
+    let what = what.into();
+    move |e| AgentError::Zenoh { what, message: e.to_string() }
+}
+
+/// Entry points.
+pub struct Agent;
+
+impl Agent {
+    /// Validates `config`, builds its backend and starts everything.
+    pub fn start(config: AgentConfig) -> Result<AgentHandle, AgentError> {
+        let validated = config.validate()?;
+        let backend = Backend::from_config(&config, &validated.embodiment)?;
+        Self::start_with_backend(config, backend)
+    }
+
+    /// Starts the agent on a given backend (a hardware driver, a prepared simulator).
+    pub fn start_with_backend(config: AgentConfig, backend: Backend) -> Result<AgentHandle, AgentError> {
+        Self::start_with_clock(config, backend, Arc::new(SystemClock))
+    }
+
+    /// As [`Agent::start_with_backend`], with the clock the executor compares due times against
+    /// (it must agree with the robot's joint-reading stamps).
+    pub fn start_with_clock(config: AgentConfig, backend: Backend, clock: Arc<dyn Clock>) -> Result<AgentHandle, AgentError> {
+        let v = config.validate()?;
+        let robot = backend.robot();
+        if robot.embodiment().joint_names() != v.embodiment.joint_names() || robot.embodiment().cameras != v.embodiment.cameras {
+            return Err(AgentError::EmbodimentMismatch { robot: robot.embodiment().name.clone(), config: v.embodiment.name.clone() });
+        }
+        let robot_id = config.robot_id.clone();
+        let session = zenoh::open(config.zenoh_config()?).wait().map_err(zenoh_err("opening the session"))?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let counters = Arc::new(Counters::new());
+        let (outbox, out_rx) = Outbox::new(config.control.publish_queue, counters.clone());
+        let events = Arc::new(EventSink::new(outbox.clone(), &robot_id));
+        let mut handle = AgentHandle {
+            stop: stop.clone(),
+            threads: Vec::new(),
+            publisher: None,
+            subscribers: Vec::new(),
+            token: None,
+            session: Some(session.clone()),
+            status: Arc::new(Mutex::new(AgentStatus::default())),
+            report: Arc::new(Mutex::new(LoopReport::default())),
+            counters: counters.clone(),
+            inbound: None,
+            robot_id: robot_id.clone(),
+        };
+        handle.publisher = Some(
+            Publisher::spawn(&session, &robot_id, out_rx, counters.clone(), stop.clone()).map_err(zenoh_err("declaring publishers"))?,
+        );
+        let alive = keys::robot_alive(&robot_id).map_err(|e| AgentError::Zenoh { what: "alive key".into(), message: e.to_string() })?;
+        handle.token = Some(session.liveliness().declare_token(alive).wait().map_err(zenoh_err("liveliness token"))?);
+
+        let frames = Arc::new(FrameStore::new(&v.embodiment.cameras));
+        for (index, name) in v.embodiment.cameras.iter().enumerate() {
+            let cam = CameraThread {
+                index,
+                name: name.clone(),
+                period: v.camera_period,
+                nice: config.cameras.nice,
+                robot: robot.clone(),
+                frames: frames.clone(),
+                counters: counters.clone(),
+                events: events.clone(),
+                stop: stop.clone(),
+                robot_id: robot_id.clone(),
+            };
+            handle.threads.push(cam.spawn(&session).map_err(zenoh_err(format!("camera {name}")))?);
+        }
+
+        let (inbound_tx, inbound_rx) = mpsc::sync_channel::<Inbound>(64);
+        handle.inbound = Some(inbound_tx.clone());
+        handle.subscribers.push(subscribe::<Control>(
+            &session,
+            keys::control(&robot_id),
+            "control",
+            inbound_tx.clone(),
+            counters.clone(),
+            events.clone(),
+            Inbound::Control,
+        )?);
+        handle.subscribers.push(subscribe::<Instruction>(
+            &session,
+            keys::instruction(&robot_id),
+            "instruction",
+            inbound_tx,
+            counters.clone(),
+            events.clone(),
+            Inbound::Instruction,
+        )?);
+
+        let context = Arc::new(Mutex::new(RequestContext::default()));
+        let request_stats = Arc::new(Mutex::new(RequestStats::default()));
+        let (chunk_tx, chunk_rx) = mpsc::sync_channel(4);
+        let selector = match &v.service {
+            Some(s) => keys::policy_infer(s).map_err(|e| AgentError::Zenoh { what: "service key".into(), message: e.to_string() })?,
+            None => keys::ANY_POLICY_INFER.to_string(),
+        };
+        let r = &config.requester;
+        let settings = RequesterSettings {
+            robot_id: robot_id.clone(),
+            embodiment: v.embodiment.name.clone(),
+            control_hz: v.rate_hz as f32,
+            selector,
+            timeout: v.request_timeout,
+            margin: v.request_margin,
+            initial_rtt: v.initial_rtt,
+            cold_start_replies: r.cold_start_replies,
+            max_in_flight: r.max_in_flight,
+            retry_backoff: v.retry_backoff,
+            noise_seed: r.noise_seed,
+        };
+        let links = RequesterLinks {
+            context: context.clone(),
+            stats: request_stats.clone(),
+            frames,
+            deliver: chunk_tx,
+            counters: counters.clone(),
+            events: events.clone(),
+            stop: stop.clone(),
+        };
+        handle.threads.push(
+            requester::spawn(session.clone(), settings, links)
+                .map_err(|e| AgentError::Thread { name: "requester".into(), message: e.to_string() })?,
+        );
+
+        let instruction = config.instruction.clone().or_else(|| backend.default_instruction());
+        let control = ControlLoop::new(
+            backend,
+            v.embodiment.clone(),
+            ChunkExecutor::new(v.executor.clone()),
+            v.safety.clone(),
+            clock,
+            LoopSettings {
+                robot_id: robot_id.clone(),
+                rate_hz: v.rate_hz,
+                status_every_ticks: v.status_every_ticks,
+                homing_speed: config.control.homing_speed,
+                autostart: config.autostart,
+                instruction,
+            },
+            LoopLinks {
+                inbound: inbound_rx,
+                chunks: chunk_rx,
+                outbox,
+                events,
+                counters,
+                context,
+                request_stats,
+                status: handle.status.clone(),
+                report: handle.report.clone(),
+                stop,
+            },
+        );
+        handle.threads.push(
+            std::thread::Builder::new()
+                .name("control".into())
+                .spawn(move || control.run())
+                .map_err(|e| AgentError::Thread { name: "control".into(), message: e.to_string() })?,
+        );
+        Ok(handle)
+    }
+}
+
+/// Subscribes to a console -> agent key; valid messages go to the control loop, bad ones are
+/// counted (`decode_error.<topic>.<reason>`) and reported as events.
+fn subscribe<M: WireMessage + Send + 'static>(
+    session: &zenoh::Session,
+    key: Result<String, keys::KeyError>,
+    topic: &'static str,
+    tx: SyncSender<Inbound>,
+    counters: Arc<Counters>,
+    events: Arc<EventSink>,
+    wrap: fn(M) -> Inbound,
+) -> Result<zenoh::pubsub::Subscriber<()>, AgentError> {
+    let key = key.map_err(|e| AgentError::Zenoh { what: format!("{topic} key"), message: e.to_string() })?;
+    session
+        .declare_subscriber(key)
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            match codec::decode::<M>(&bytes, sample.encoding()) {
+                Ok(msg) => {
+                    if tx.try_send(wrap(msg)).is_err() {
+                        counters.incr(&format!("inbound_dropped.{topic}"));
+                    }
+                }
+                Err(e) => {
+                    counters.incr(&format!("decode_error.{topic}.{}", e.reason()));
+                    events.emit(EventKind::BadMessage, Severity::Warning, e.reason(), "", format!("bad {topic} message: {e}"));
+                }
+            }
+        })
+        .wait()
+        .map_err(zenoh_err(format!("subscribing to {topic}")))
+}
+
+/// A running agent. Dropping it stops every thread and closes the session.
+pub struct AgentHandle {
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<()>>,
+    publisher: Option<JoinHandle<()>>,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    session: Option<zenoh::Session>,
+    status: Arc<Mutex<AgentStatus>>,
+    report: Arc<Mutex<LoopReport>>,
+    counters: Arc<Counters>,
+    inbound: Option<SyncSender<Inbound>>,
+    robot_id: String,
+}
+
+impl AgentHandle {
+    pub fn robot_id(&self) -> &str {
+        &self.robot_id
+    }
+
+    /// The latest AgentStatus the control loop built (default before the first).
+    pub fn status(&self) -> AgentStatus {
+        self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Loop timing over the whole run.
+    pub fn loop_report(&self) -> LoopReport {
+        self.report.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Every counter, by name.
+    pub fn counters(&self) -> Vec<Counter> {
+        self.counters.snapshot()
+    }
+
+    /// One counter.
+    pub fn counter(&self, name: &str) -> u64 {
+        self.counters.get(name)
+    }
+
+    /// Sends a Control command in-process (the same path as one received over Zenoh).
+    /// Returns false if the inbound queue is full.
+    pub fn control(&self, command: ControlCommand) -> bool {
+        let msg = Control { header: None, command: command as i32 };
+        self.inbound.as_ref().is_some_and(|tx| tx.try_send(Inbound::Control(msg)).is_ok())
+    }
+
+    /// The agent's Zenoh session (for in-process tools that want to share it).
+    pub fn session(&self) -> Option<&zenoh::Session> {
+        self.session.as_ref()
+    }
+
+    /// Stops every thread, undeclares everything and closes the session.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+        // The publisher goes last so the final events and status get out.
+        if let Some(p) = self.publisher.take() {
+            let _ = p.join();
+        }
+        self.subscribers.clear();
+        self.inbound = None;
+        if let Some(t) = self.token.take() {
+            let _ = t.undeclare().wait();
+        }
+        if let Some(s) = self.session.take() {
+            let _ = s.close().wait();
+        }
+    }
+}
+
+impl Drop for AgentHandle {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}

@@ -1,0 +1,236 @@
+//! `robot-agent bench`: how long the simulator takes to render and encode three cameras, and how
+//! steady the control loop's ticks are while the whole agent runs (three 640x480 JPEG cameras
+//! published over a real Zenoh session to a second session, chunks requested from and answered
+//! by a responder in that second session).
+
+use crate::agent::{Agent, AgentError};
+use crate::config::AgentConfig;
+use crate::sim::bench::{render_three, BenchError, Stats};
+use crate::sim::{tasks::Task, SimConfig};
+use schemas::codec;
+use schemas::embodiment::Embodiment;
+use schemas::messages::{ActionChunk, HeaderSource, InferenceRequest, StageTimings};
+use schemas::transport::ZenohSettings;
+use serde_json::json;
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use zenoh::Wait;
+
+/// Benchmark options.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Frames rendered per camera in the render benchmark.
+    pub frames: usize,
+    /// Seconds the agent runs at each loop rate.
+    pub seconds: f64,
+    /// Loop rates to measure.
+    pub rates: Vec<f64>,
+    pub width: u32,
+    pub height: u32,
+    pub camera_hz: f64,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions { frames: 100, seconds: 10.0, rates: vec![25.0, 50.0], width: 640, height: 480, camera_hz: 25.0 }
+    }
+}
+
+/// A benchmark that could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchRunError {
+    #[error("render benchmark: {0}")]
+    Render(#[from] BenchError),
+    #[error("agent: {0}")]
+    Agent(#[from] AgentError),
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("embodiment: {0}")]
+    Embodiment(String),
+    #[error("no free loopback port: {0}")]
+    Port(std::io::Error),
+}
+
+/// One printed row: a label and named values.
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub bench: &'static str,
+    pub label: String,
+    pub values: Vec<(&'static str, f64)>,
+}
+
+impl Row {
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut map = serde_json::Map::new();
+        map.insert("bench".into(), json!(self.bench));
+        map.insert("label".into(), json!(self.label));
+        for (k, v) in &self.values {
+            map.insert((*k).into(), json!(v));
+        }
+        serde_json::Value::Object(map)
+    }
+}
+
+/// Runs every benchmark, calling `emit` with each row as soon as it is measured.
+pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchRunError> {
+    let embodiment = Embodiment::builtin("agilex_aloha").map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
+    let sim = SimConfig { task: Task::LiftRedLeft, seed: 1, width: opts.width, height: opts.height, ..SimConfig::default() };
+    let r = render_three(&embodiment, sim, opts.frames)?;
+    let ms = |s: &Stats| [("p50_ms", s.p50_ms), ("p99_ms", s.p99_ms), ("max_ms", s.max_ms)];
+    for c in &r.cameras {
+        for (stage, stats) in [("render", &c.render), ("encode", &c.encode)] {
+            let mut values = vec![("frames", r.frames as f64)];
+            values.extend(ms(stats));
+            values.push(("jpeg_kib", c.mean_jpeg_bytes as f64 / 1024.0));
+            emit(&Row { bench: "sim_camera", label: format!("{} {stage} {}x{}", c.camera, r.width, r.height), values });
+        }
+    }
+    let mut values = vec![("frames", r.frames as f64)];
+    values.extend(ms(&r.all_cameras));
+    values.push(("budget_ms", 1e3 / embodiment.control_hz));
+    emit(&Row { bench: "sim_camera", label: format!("all 3 render+encode {}x{}", r.width, r.height), values });
+    for &rate in &opts.rates {
+        emit(&loop_jitter(opts, rate)?);
+    }
+    Ok(())
+}
+
+fn free_port() -> Result<u16, BenchRunError> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(BenchRunError::Port)?;
+    l.local_addr().map(|a| a.port()).map_err(BenchRunError::Port)
+}
+
+/// Runs the agent at `rate` Hz for `opts.seconds` and reports its tick lateness.
+fn loop_jitter(opts: &BenchOptions, rate: f64) -> Result<Row, BenchRunError> {
+    let port = free_port()?;
+    let robot_id = format!("bench_{}", rate as u32);
+    let toml = format!(
+        r#"robot_id = "{robot_id}"
+autostart = true
+[backend]
+kind = "sim"
+task = "lift_red_left"
+seed = 1
+width = {w}
+height = {h}
+[control]
+rate_hz = {rate}
+[cameras]
+rate_hz = {cam}
+[requester]
+service = "bench"
+"#,
+        w = opts.width,
+        h = opts.height,
+        cam = opts.camera_hz,
+    );
+    let mut config = AgentConfig::from_toml(&toml, "<bench>", Path::new("."))
+        .map_err(|e| BenchRunError::Agent(AgentError::Config(e)))?;
+    config.zenoh = ZenohSettings::loopback(Some(port), &[]);
+
+    // The far side: a second session that receives everything and answers inference requests.
+    let far = zenoh::open(
+        ZenohSettings::loopback(None, &[port]).to_config().map_err(|e| BenchRunError::Zenoh(e.to_string()))?,
+    )
+    .wait()
+    .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+    let frames = Arc::new(AtomicU64::new(0));
+    let f = frames.clone();
+    let _sub = far
+        .declare_subscriber(format!("rdt/{robot_id}/cam/*"))
+        .callback(move |_| {
+            f.fetch_add(1, Ordering::Relaxed);
+        })
+        .wait()
+        .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+    let embodiment = Embodiment::builtin("agilex_aloha").map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
+    let _responder = declare_hold_responder(&far, "bench", embodiment).map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+
+    let agent = Agent::start(config)?;
+    std::thread::sleep(Duration::from_secs_f64(opts.seconds));
+    let report = agent.loop_report();
+    let status = agent.status();
+    let dropped: u64 = agent.counters().iter().filter(|c| c.name.starts_with("publish_dropped.")).map(|c| c.value).sum();
+    agent.stop();
+    let _ = far.close().wait();
+    let l = &report.lateness;
+    Ok(Row {
+        bench: "control_loop",
+        label: format!("{rate} Hz, 3 cams {}x{} @ {} Hz", opts.width, opts.height, opts.camera_hz),
+        values: vec![
+            ("ticks", report.ticks as f64),
+            ("jitter_p50_us", l.quantile_us(0.5)),
+            ("jitter_p99_us", l.quantile_us(0.99)),
+            ("jitter_max_us", l.max_us()),
+            ("work_p99_us", report.work_us.quantile_us(0.99)),
+            ("overruns", report.overruns as f64),
+            ("frames_received", frames.load(Ordering::Relaxed) as f64),
+            ("chunks_accepted", status.chunks_accepted as f64),
+            ("starved_ticks", status.starved_ticks as f64),
+            ("publish_dropped", dropped as f64),
+        ],
+    })
+}
+
+/// A policy stand-in for benchmarks and demos without a model: answers every request on
+/// `rdt/policy/<service>/infer` with a 64-step chunk that holds the requested state.
+pub fn declare_hold_responder(
+    session: &zenoh::Session,
+    service: &str,
+    embodiment: Embodiment,
+) -> Result<zenoh::query::Queryable<()>, zenoh::Error> {
+    let key = schemas::keys::policy_infer(service)?;
+    let service = service.to_string();
+    let headers = HeaderSource::new("");
+    session
+        .declare_queryable(key)
+        .callback(move |query| {
+            let Some(payload) = query.payload() else { return };
+            let Some(encoding) = query.encoding() else { return };
+            let Ok(req) = codec::decode::<InferenceRequest>(&payload.to_bytes(), encoding) else { return };
+            const STEPS: usize = 64;
+            let row: Vec<f32> = embodiment.joints.iter().zip(&req.state).map(|(j, &s)| j.state_to_command(s)).collect();
+            let chunk = ActionChunk {
+                header: Some(headers.next()),
+                request_id: req.request_id,
+                model_id: "hold".into(),
+                service_id: service.clone(),
+                trained: false,
+                steps: STEPS as u32,
+                dims: row.len() as u32,
+                values: row.iter().copied().cycle().take(STEPS * row.len()).collect(),
+                state_stamp_ns: req.state_stamp_ns,
+                control_hz: req.control_hz,
+                instruction_id: req.instruction_id,
+                episode_id: req.episode_id,
+                timings: Some(StageTimings::default()),
+                batch_size: 1,
+            };
+            let _ = query
+                .reply(query.key_expr().clone(), codec::encode(&chunk))
+                .encoding(codec::encoding::<ActionChunk>())
+                .wait();
+        })
+        .wait()
+}
+
+/// Prints rows as an aligned table.
+pub fn print_table(rows: &[Row]) {
+    let mut last_bench = "";
+    for row in rows {
+        if row.bench != last_bench {
+            println!();
+            let header: Vec<String> = row.values.iter().map(|(k, _)| format!("{k:>15}")).collect();
+            println!("{:<44}{}", row.bench, header.join(""));
+            last_bench = row.bench;
+        }
+        let cells: Vec<String> = row
+            .values
+            .iter()
+            .map(|(_, v)| if v.fract() == 0.0 { format!("{v:>15}") } else { format!("{v:>15.3}") })
+            .collect();
+        println!("{:<44}{}", row.label, cells.join(""));
+    }
+}

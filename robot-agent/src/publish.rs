@@ -1,0 +1,277 @@
+//! Publishing off the control thread: the control loop hands messages to a bounded queue
+//! ([`Outbox::send`] never blocks; a full queue drops and counts), and one publisher thread
+//! encodes and puts them on Zenoh. Events go through [`EventSink`], which rate-limits what is
+//! published per (kind, reason, joint) while the callers count every occurrence.
+
+use crate::stats::Counters;
+use schemas::codec;
+use schemas::keys;
+use schemas::messages::{ActionChunk, AgentStatus, Event, EventKind, HeaderSource, JointCommand, JointState, Severity};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+/// A message for one of the agent's own keys.
+#[derive(Debug, Clone)]
+pub enum Outgoing {
+    JointState(JointState),
+    Command(JointCommand),
+    Status(AgentStatus),
+    Event(Event),
+    Chunk(ActionChunk),
+}
+
+impl Outgoing {
+    fn topic(&self) -> Topic {
+        match self {
+            Outgoing::JointState(_) => Topic::JointState,
+            Outgoing::Command(_) => Topic::Command,
+            Outgoing::Status(_) => Topic::Status,
+            Outgoing::Event(_) => Topic::Events,
+            Outgoing::Chunk(_) => Topic::Chunk,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Topic {
+    JointState,
+    Command,
+    Status,
+    Events,
+    Chunk,
+}
+
+impl Topic {
+    const ALL: [Topic; 5] = [Topic::JointState, Topic::Command, Topic::Status, Topic::Events, Topic::Chunk];
+
+    fn name(self) -> &'static str {
+        match self {
+            Topic::JointState => "joint_state",
+            Topic::Command => "command",
+            Topic::Status => "status",
+            Topic::Events => "events",
+            Topic::Chunk => "chunk",
+        }
+    }
+
+    fn key(self, robot: &str) -> Result<String, keys::KeyError> {
+        match self {
+            Topic::JointState => keys::joint_state(robot),
+            Topic::Command => keys::command(robot),
+            Topic::Status => keys::status(robot),
+            Topic::Events => keys::events(robot),
+            Topic::Chunk => keys::chunk(robot),
+        }
+    }
+
+    fn encoding(self) -> zenoh::bytes::Encoding {
+        match self {
+            Topic::JointState => codec::encoding::<JointState>(),
+            Topic::Command => codec::encoding::<JointCommand>(),
+            Topic::Status => codec::encoding::<AgentStatus>(),
+            Topic::Events => codec::encoding::<Event>(),
+            Topic::Chunk => codec::encoding::<ActionChunk>(),
+        }
+    }
+}
+
+/// The sending side of the publish queue; cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Outbox {
+    tx: SyncSender<Outgoing>,
+    counters: Arc<Counters>,
+}
+
+impl Outbox {
+    /// A queue of `capacity` messages and its receiving end (for [`Publisher::spawn`]).
+    pub fn new(capacity: usize, counters: Arc<Counters>) -> (Outbox, Receiver<Outgoing>) {
+        let (tx, rx) = mpsc::sync_channel(capacity);
+        (Outbox { tx, counters }, rx)
+    }
+
+    /// Queues `msg` without blocking; a full or closed queue drops it and counts
+    /// `publish_dropped.<topic>`. Returns whether it was queued.
+    pub fn send(&self, msg: Outgoing) -> bool {
+        let topic = msg.topic();
+        match self.tx.try_send(msg) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.counters.incr(&format!("publish_dropped.{}", topic.name()));
+                false
+            }
+        }
+    }
+}
+
+/// The publisher thread.
+pub struct Publisher;
+
+impl Publisher {
+    /// Declares the agent's publishers and starts the thread that drains `rx` into them until
+    /// `stop` is set (it then publishes what is still queued, so final events go out).
+    pub fn spawn(
+        session: &zenoh::Session,
+        robot: &str,
+        rx: Receiver<Outgoing>,
+        counters: Arc<Counters>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<JoinHandle<()>, zenoh::Error> {
+        let mut publishers = Vec::new();
+        for topic in Topic::ALL {
+            let key = topic.key(robot)?;
+            // Events, chunks and status are rare and matter to recorders: block rather than
+            // drop. Per-tick state and commands favour freshness. This thread absorbs either.
+            let congestion = match topic {
+                Topic::JointState | Topic::Command => CongestionControl::Drop,
+                _ => CongestionControl::Block,
+            };
+            let priority = match topic {
+                Topic::Events => Priority::InteractiveHigh,
+                _ => Priority::Data,
+            };
+            let p = session
+                .declare_publisher(key)
+                .encoding(topic.encoding())
+                .congestion_control(congestion)
+                .priority(priority)
+                .wait()?;
+            publishers.push((topic, p));
+        }
+        let thread = std::thread::Builder::new().name("publisher".into()).spawn(move || {
+            let put = |msg: Outgoing| {
+                let topic = msg.topic();
+                let bytes = match &msg {
+                    Outgoing::JointState(m) => codec::encode(m),
+                    Outgoing::Command(m) => codec::encode(m),
+                    Outgoing::Status(m) => codec::encode(m),
+                    Outgoing::Event(m) => codec::encode(m),
+                    Outgoing::Chunk(m) => codec::encode(m),
+                };
+                if let Some((_, p)) = publishers.iter().find(|(t, _)| *t == topic) {
+                    if p.put(bytes).wait().is_err() {
+                        counters.incr(&format!("publish_error.{}", topic.name()));
+                    }
+                }
+            };
+            loop {
+                match rx.recv_timeout(Duration::from_millis(50)) {
+                    Ok(msg) => put(msg),
+                    Err(RecvTimeoutError::Timeout) if !stop.load(Ordering::Relaxed) => {}
+                    Err(_) => break,
+                }
+            }
+            while let Ok(msg) = rx.try_recv() {
+                put(msg);
+            }
+        });
+        thread.map_err(|e| e.to_string().into())
+    }
+}
+
+/// Minimum time between two published events with the same (kind, reason, joint).
+pub const EVENT_INTERVAL: Duration = Duration::from_secs(1);
+
+#[derive(Debug)]
+struct Limit {
+    last: Instant,
+    suppressed: u64,
+}
+
+/// Publishes Events, at most one per (kind, reason, joint) per [`EVENT_INTERVAL`]; the next one
+/// published says how many were suppressed. Counting is the caller's job (every occurrence).
+#[derive(Debug)]
+pub struct EventSink {
+    outbox: Outbox,
+    headers: HeaderSource,
+    limits: Mutex<HashMap<(i32, String, String), Limit>>,
+    interval: Duration,
+}
+
+impl EventSink {
+    pub fn new(outbox: Outbox, robot: &str) -> Self {
+        Self::with_interval(outbox, robot, EVENT_INTERVAL)
+    }
+
+    /// A sink with another rate limit (tests).
+    pub fn with_interval(outbox: Outbox, robot: &str, interval: Duration) -> Self {
+        EventSink { outbox, headers: HeaderSource::new(robot), limits: Mutex::new(HashMap::new()), interval }
+    }
+
+    /// Publishes an event unless one like it went out less than the interval ago.
+    /// Returns whether it was published.
+    pub fn emit(&self, kind: EventKind, severity: Severity, reason: &str, joint: &str, message: impl Into<String>) -> bool {
+        let now = Instant::now();
+        let suppressed = {
+            let mut limits = self.limits.lock().unwrap_or_else(|p| p.into_inner());
+            let key = (kind as i32, reason.to_string(), joint.to_string());
+            match limits.get_mut(&key) {
+                Some(l) if now.duration_since(l.last) < self.interval => {
+                    l.suppressed += 1;
+                    return false;
+                }
+                Some(l) => {
+                    l.last = now;
+                    std::mem::take(&mut l.suppressed)
+                }
+                None => {
+                    limits.insert(key, Limit { last: now, suppressed: 0 });
+                    0
+                }
+            }
+        };
+        let mut message = message.into();
+        if suppressed > 0 {
+            message.push_str(&format!(" (+{suppressed} similar suppressed)"));
+        }
+        let event = Event {
+            header: Some(self.headers.next()),
+            kind: kind as i32,
+            severity: severity as i32,
+            message,
+            joint: joint.to_string(),
+            reason: reason.to_string(),
+        };
+        self.outbox.send(Outgoing::Event(event))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn events_are_rate_limited_but_report_suppressed_counts() {
+        let counters = Arc::new(Counters::new());
+        let (outbox, rx) = Outbox::new(16, counters.clone());
+        let sink = EventSink::with_interval(outbox, "r1", Duration::from_millis(30));
+        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "a"));
+        assert!(!sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "b"));
+        assert!(!sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "c"));
+        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j2", "other joint"));
+        std::thread::sleep(Duration::from_millis(40));
+        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "d"));
+        let msgs: Vec<String> = rx
+            .try_iter()
+            .map(|m| match m {
+                Outgoing::Event(e) => e.message,
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(msgs, ["a", "other joint", "d (+2 similar suppressed)"]);
+    }
+
+    #[test]
+    fn a_full_outbox_drops_and_counts() {
+        let counters = Arc::new(Counters::new());
+        let (outbox, _rx) = Outbox::new(1, counters.clone());
+        assert!(outbox.send(Outgoing::Status(AgentStatus::default())));
+        assert!(!outbox.send(Outgoing::Status(AgentStatus::default())));
+        assert_eq!(counters.get("publish_dropped.status"), 1);
+    }
+}
