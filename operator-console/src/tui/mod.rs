@@ -1,0 +1,395 @@
+//! The operator's terminal UI (the console's default mode).
+//!
+//! Threads and channels, so that the screen never waits on the network:
+//! - Zenoh callbacks ([`crate::live`]) decode samples and push [`AppEvent`]s into a bounded
+//!   channel (full: counted and dropped, never blocking a Zenoh thread);
+//! - two outbox threads publish what the keys asked for, one for controls (so an e-stop never
+//!   queues behind an instruction) and one for instructions, and report back on the same channel;
+//! - the draw loop drains the channel into [`App`], draws, and waits for a key at most one frame.
+//!
+//! The terminal is restored when [`run`] returns, errors or panics (ratatui's panic hook).
+
+pub mod app;
+pub mod input;
+pub mod ui;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender, SyncSender};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use ratatui::crossterm::event::{self, Event};
+use schemas::keys::{self, KeyError};
+use zenoh::Session;
+
+use crate::commands::{Commander, ControlVerb, Sent};
+use crate::foxglove_ws::{FoxgloveLive, FoxgloveWsError};
+use crate::live::{LiveError, LiveFeed};
+use crate::record::{RecordOptions, Recorder, RecorderHandle};
+pub use app::{App, AppEvent, RecordingState, SendFailure};
+use input::Action;
+
+/// Capacity of the channel into the draw loop; at 20 frames/s this is seconds of headroom.
+pub const INBOX_CAPACITY: usize = 8192;
+/// At most this many updates are folded in per frame, so a flood cannot starve the keys.
+const MAX_UPDATES_PER_FRAME: usize = 4 * INBOX_CAPACITY;
+
+/// Where the TUI records the session.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RecordTarget {
+    Off,
+    /// `rdt-<robot>-<UTC time>.mcap` in this directory.
+    Auto(PathBuf),
+    /// This file for the first robot; `<stem>-<robot>.mcap` beside it for later ones.
+    File(PathBuf),
+}
+
+/// What [`run`] needs besides a session.
+#[derive(Debug, Clone)]
+pub struct TuiOptions {
+    /// Preselected robot (watched before its liveliness token is seen).
+    pub robot: Option<String>,
+    pub record: RecordTarget,
+    /// Serve the live topics to the Foxglove app on this address.
+    pub foxglove_ws: Option<SocketAddr>,
+    /// Longest wait for a key between two frames.
+    pub frame_interval: Duration,
+    /// Panics right after the first frame; only for the terminal-restore test.
+    #[doc(hidden)]
+    pub panic_after_first_frame: bool,
+}
+
+impl Default for TuiOptions {
+    fn default() -> Self {
+        TuiOptions {
+            robot: None,
+            record: RecordTarget::Off,
+            foxglove_ws: None,
+            frame_interval: Duration::from_millis(50),
+            panic_after_first_frame: false,
+        }
+    }
+}
+
+/// Why the TUI could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum TuiError {
+    #[error("terminal: {0}")]
+    Terminal(#[from] std::io::Error),
+    #[error(transparent)]
+    Robot(#[from] KeyError),
+    #[error(transparent)]
+    Live(#[from] LiveError),
+    #[error(transparent)]
+    Foxglove(#[from] FoxgloveWsError),
+}
+
+/// Runs the TUI on `session` until the operator quits. Blocking: call it from a plain thread
+/// (not from inside an async task).
+pub fn run(session: &Session, options: TuiOptions) -> Result<(), TuiError> {
+    if let Some(robot) = &options.robot {
+        keys::robot_alive(robot)?;
+    }
+    let (tx, rx) = mpsc::sync_channel(INBOX_CAPACITY);
+    let inbox = Inbox {
+        tx,
+        dropped: Arc::new(AtomicU64::new(0)),
+    };
+    let live_inbox = inbox.clone();
+    let feed = LiveFeed::start(
+        session,
+        Arc::new(move |update| live_inbox.push(AppEvent::Live(update))),
+    )?;
+    if let Some(robot) = &options.robot {
+        feed.watch_robot(robot)?;
+    }
+    let foxglove = options
+        .foxglove_ws
+        .map(|addr| FoxgloveLive::start(session, options.robot.as_deref(), addr))
+        .transpose()?;
+    let outbox = Outbox::spawn(session, &inbox);
+    let mut recording = Recording::new(options.record.clone());
+    let mut app = App::new(options.robot.clone());
+
+    let mut terminal = TerminalGuard::enter()?;
+    let result = (|| -> Result<(), TuiError> {
+        let mut first = true;
+        while !app.quit {
+            pump(&mut app, &rx);
+            app.dropped_updates = inbox.dropped.load(Ordering::Relaxed);
+            recording.follow(session, app.selected.as_deref());
+            app.recording = recording.state();
+            app.foxglove = foxglove.as_ref().map(FoxgloveLive::stats);
+            app.tick(Instant::now(), schemas::time::now_ns());
+            terminal.0.draw(|frame| ui::draw(frame, &app))?;
+            if first && options.panic_after_first_frame {
+                panic!("panic requested by the terminal-restore test");
+            }
+            first = false;
+            if event::poll(options.frame_interval)? {
+                loop {
+                    if let Event::Key(key) = event::read()? {
+                        for action in input::handle_key(&mut app, key) {
+                            outbox.submit(action);
+                        }
+                    }
+                    // Resize events need nothing: the next draw lays out for the new size.
+                    if app.quit || !event::poll(Duration::ZERO)? {
+                        break;
+                    }
+                }
+            }
+        }
+        Ok(())
+    })();
+    drop(terminal);
+    drop(outbox);
+    recording.stop();
+    drop(foxglove);
+    drop(feed);
+    result
+}
+
+/// Folds everything waiting in the channel into the App.
+pub fn pump(app: &mut App, rx: &Receiver<AppEvent>) {
+    for event in rx.try_iter().take(MAX_UPDATES_PER_FRAME) {
+        app.apply(event);
+    }
+}
+
+/// The sending side of the draw loop's channel; never blocks.
+#[derive(Clone)]
+struct Inbox {
+    tx: SyncSender<AppEvent>,
+    dropped: Arc<AtomicU64>,
+}
+
+impl Inbox {
+    fn push(&self, event: AppEvent) {
+        if self.tx.try_send(event).is_err() {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// Raw mode and the alternate screen for as long as it lives.
+struct TerminalGuard(ratatui::DefaultTerminal);
+
+impl TerminalGuard {
+    fn enter() -> std::io::Result<Self> {
+        // try_init also installs a panic hook that restores the terminal before the message.
+        ratatui::try_init().map(TerminalGuard)
+    }
+}
+
+impl Drop for TerminalGuard {
+    fn drop(&mut self) {
+        ratatui::restore();
+    }
+}
+
+/// Publishes on behalf of the keys, off the draw thread.
+struct Outbox {
+    controls: Option<Sender<(String, ControlVerb)>>,
+    instructions: Option<Sender<(String, String)>>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl Outbox {
+    fn spawn(session: &Session, inbox: &Inbox) -> Self {
+        let (controls, control_rx) = mpsc::channel::<(String, ControlVerb)>();
+        let (instructions, instruction_rx) = mpsc::channel::<(String, String)>();
+        let mut threads = Vec::new();
+        let (s, i) = (session.clone(), inbox.clone());
+        threads.push(std::thread::spawn(move || {
+            let mut commander = Commander::new(&s);
+            for (robot, verb) in control_rx {
+                let result = commander.control(&robot, verb);
+                i.push(AppEvent::Sent(failure(result, &robot, verb.label())));
+            }
+        }));
+        let (s, i) = (session.clone(), inbox.clone());
+        threads.push(std::thread::spawn(move || {
+            let mut commander = Commander::new(&s);
+            for (robot, text) in instruction_rx {
+                let result = commander.instruction(&robot, &text);
+                i.push(AppEvent::Sent(failure(result, &robot, "instruction")));
+            }
+        }));
+        Outbox {
+            controls: Some(controls),
+            instructions: Some(instructions),
+            threads,
+        }
+    }
+
+    fn submit(&self, action: Action) {
+        // The threads only end when the Outbox is dropped, so the sends cannot fail before.
+        match action {
+            Action::Control { robot, verb } => {
+                if let Some(tx) = &self.controls {
+                    let _ = tx.send((robot, verb));
+                }
+            }
+            Action::Instruction { robot, text } => {
+                if let Some(tx) = &self.instructions {
+                    let _ = tx.send((robot, text));
+                }
+            }
+        }
+    }
+}
+
+fn failure(
+    result: Result<Sent, crate::commands::CommandError>,
+    robot: &str,
+    what: &str,
+) -> Result<Sent, SendFailure> {
+    result.map_err(|e| SendFailure {
+        robot: robot.to_string(),
+        what: what.to_string(),
+        error: e.to_string(),
+    })
+}
+
+impl Drop for Outbox {
+    fn drop(&mut self) {
+        // Closing the channels ends the threads once what is queued (an e-stop) has gone out.
+        self.controls.take();
+        self.instructions.take();
+        for thread in self.threads.drain(..) {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// The recording that follows the selected robot. The recorder subscribes on the same session
+/// the outbox publishes on, so the console's own instructions and controls are recorded too.
+struct Recording {
+    target: RecordTarget,
+    robot: Option<String>,
+    handle: Option<RecorderHandle>,
+    failed: Option<String>,
+    started: u32,
+}
+
+impl Recording {
+    fn new(target: RecordTarget) -> Self {
+        Recording {
+            target,
+            robot: None,
+            handle: None,
+            failed: None,
+            started: 0,
+        }
+    }
+
+    /// Starts a recording for `selected`, or a new file when the selection changed.
+    fn follow(&mut self, session: &Session, selected: Option<&str>) {
+        if self.target == RecordTarget::Off || selected == self.robot.as_deref() {
+            return;
+        }
+        let Some(robot) = selected else { return };
+        self.stop();
+        self.robot = Some(robot.to_string());
+        let path = record_path(&self.target, robot, self.started, schemas::time::now_ns());
+        let mut options = RecordOptions::new(robot, path);
+        options
+            .metadata
+            .insert("recorded_by".into(), "operator-console tui".into());
+        match Recorder::start(session, options) {
+            Ok(handle) => {
+                self.handle = Some(handle);
+                self.started += 1;
+            }
+            Err(e) => self.failed = Some(e.to_string()),
+        }
+    }
+
+    fn state(&self) -> RecordingState {
+        match (&self.target, &self.handle, &self.failed) {
+            (RecordTarget::Off, _, _) => RecordingState::Off,
+            (_, Some(handle), _) => RecordingState::Active(handle.stats()),
+            (_, None, Some(why)) => RecordingState::Failed(why.clone()),
+            (_, None, None) => RecordingState::Waiting,
+        }
+    }
+
+    fn stop(&mut self) {
+        self.failed = None;
+        if let Some(handle) = self.handle.take() {
+            if let Err(e) = handle.stop() {
+                tracing::error!("closing the recording: {e}");
+            }
+        }
+    }
+}
+
+/// The file for the `index`-th recording of this TUI run (index 0 is the first).
+pub fn record_path(target: &RecordTarget, robot: &str, index: u32, now_ns: u64) -> PathBuf {
+    match target {
+        RecordTarget::File(path) if index == 0 => path.clone(),
+        RecordTarget::File(path) => {
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("session");
+            path.with_file_name(format!("{stem}-{robot}-{index}.mcap"))
+        }
+        RecordTarget::Auto(dir) => auto_name(dir, robot, now_ns),
+        // Not reached (Off never records); named like Auto in the working directory.
+        RecordTarget::Off => auto_name(Path::new("."), robot, now_ns),
+    }
+}
+
+/// `rdt-<robot>-<YYYYMMDDTHHMMSSZ>.mcap`.
+fn auto_name(dir: &Path, robot: &str, now_ns: u64) -> PathBuf {
+    let secs = now_ns / 1_000_000_000;
+    let (y, m, d) = civil_from_days((secs / 86_400) as i64);
+    let t = secs % 86_400;
+    dir.join(format!(
+        "rdt-{robot}-{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z.mcap",
+        t / 3600,
+        (t / 60) % 60,
+        t % 60
+    ))
+}
+
+/// Days since 1970-01-01 to a proleptic Gregorian (year, month, day) (H. Hinnant's algorithm).
+fn civil_from_days(days: i64) -> (i64, u32, u32) {
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    (y, m, d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_names_carry_robot_and_utc_time() {
+        // 2024-02-29T13:05:09Z
+        let ns = 1_709_211_909u64 * 1_000_000_000;
+        let path = record_path(&RecordTarget::Auto("/data".into()), "r1", 0, ns);
+        assert_eq!(path, PathBuf::from("/data/rdt-r1-20240229T130509Z.mcap"));
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(-1), (1969, 12, 31));
+    }
+
+    #[test]
+    fn a_named_file_is_used_once_then_suffixed() {
+        let target = RecordTarget::File("/tmp/run.mcap".into());
+        assert_eq!(record_path(&target, "a", 0, 0), PathBuf::from("/tmp/run.mcap"));
+        assert_eq!(
+            record_path(&target, "b", 1, 0),
+            PathBuf::from("/tmp/run-b-1.mcap")
+        );
+    }
+}
