@@ -1,0 +1,6 @@
+//! The policy service: RDT in candle, its encoders, and serving action chunks over Zenoh.
+
+pub mod bench;
+pub mod encoders;
+pub mod rdt;
+pub mod verify;
