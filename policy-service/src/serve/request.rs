@@ -1,0 +1,417 @@
+//! One inference request from bytes to model inputs: decode, validate, map to the unified space.
+//!
+//! Everything a client can get wrong is caught here, before a request joins a batch, so a bad
+//! request costs one error reply and never fails the forward pass of other robots. Each failure
+//! is a [`RequestError`] with the wire [`ErrorKind`] it is answered with.
+
+use super::config::Limits;
+use crate::encoders::{FrameKey, RgbImage};
+use schemas::codec::{self, DecodeError};
+use schemas::embodiment::Embodiment;
+use schemas::messages::{ErrorKind, InferenceRequest};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+use zenoh::bytes::Encoding;
+
+/// Why a request is refused: the kind answered on the wire and a message for a person.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {message}", kind_name(*.kind))]
+pub struct RequestError {
+    pub kind: ErrorKind,
+    pub message: String,
+}
+
+impl RequestError {
+    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
+        RequestError { kind, message: message.into() }
+    }
+}
+
+/// The short counter name of an error kind (`bad_image` for `ERROR_KIND_BAD_IMAGE`).
+pub fn kind_name(kind: ErrorKind) -> String {
+    kind.as_str_name().trim_start_matches("ERROR_KIND_").to_ascii_lowercase()
+}
+
+/// The wire kind a decode failure is answered with.
+fn decode_error_kind(e: &DecodeError) -> ErrorKind {
+    match e {
+        DecodeError::Oversize { .. } => ErrorKind::TooLarge,
+        DecodeError::ProtocolVersion { .. } => ErrorKind::ProtocolVersion,
+        DecodeError::NonFinite { field, .. } | DecodeError::WrongDims { field, .. } | DecodeError::Invalid { field, .. }
+            if field.starts_with("state") =>
+        {
+            ErrorKind::BadState
+        }
+        DecodeError::Invalid { field, .. } if field.starts_with("images") => ErrorKind::BadImage,
+        _ => ErrorKind::Decode,
+    }
+}
+
+/// The embodiments a service accepts: the built-in files plus those its config names.
+#[derive(Debug, Clone)]
+pub struct Embodiments {
+    by_name: HashMap<String, Arc<Embodiment>>,
+}
+
+/// An embodiment file from the service config that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("embodiment {path}: {source}")]
+pub struct EmbodimentFileError {
+    pub path: PathBuf,
+    #[source]
+    pub source: schemas::embodiment::EmbodimentError,
+}
+
+impl Embodiments {
+    /// The built-in embodiments and the given files (a file may replace a built-in by name).
+    pub fn load(files: &[PathBuf]) -> Result<Self, EmbodimentFileError> {
+        let mut by_name = HashMap::new();
+        for (name, _) in schemas::embodiment::BUILTIN {
+            let e = Embodiment::builtin(name)
+                .map_err(|source| EmbodimentFileError { path: PathBuf::from(format!("built-in {name}")), source })?;
+            by_name.insert(name.to_string(), Arc::new(e));
+        }
+        for path in files {
+            let e = Embodiment::load(path).map_err(|source| EmbodimentFileError { path: path.clone(), source })?;
+            by_name.insert(e.name.clone(), Arc::new(e));
+        }
+        Ok(Embodiments { by_name })
+    }
+
+    /// The embodiment of that name.
+    pub fn get(&self, name: &str) -> Option<&Arc<Embodiment>> {
+        self.by_name.get(name)
+    }
+
+    /// Names, sorted, for error messages.
+    pub fn names(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = self.by_name.keys().map(String::as_str).collect();
+        names.sort_unstable();
+        names
+    }
+}
+
+/// One camera frame that passed validation.
+#[derive(Debug, Clone)]
+pub struct PreparedFrame {
+    /// Content key for the image-feature cache.
+    pub key: FrameKey,
+    /// The decoded pixels (the JPEG was decoded once, here, to prove it valid).
+    pub image: RgbImage,
+}
+
+/// A request ready for the model: validated, in the unified action space, frames decoded.
+#[derive(Debug, Clone)]
+pub struct PreparedRequest {
+    pub request_id: u64,
+    pub robot_id: String,
+    pub embodiment: Arc<Embodiment>,
+    /// The state in the 128-slot unified space (state units divided by the embodiment scales).
+    pub unified_state: Vec<f32>,
+    /// RDT's state and action mask: 1 on the slots the robot has.
+    pub mask: Vec<f32>,
+    pub control_hz: f32,
+    pub instruction: String,
+    pub instruction_id: u64,
+    pub episode_id: u64,
+    pub state_stamp_ns: u64,
+    /// Seed of the initial diffusion noise (never 0 here: 0 on the wire is replaced).
+    pub noise_seed: u64,
+    /// Six frames in RDT's order `[ext, right, left]` of t-1, then of t; `None` = missing camera.
+    pub frames: Vec<Option<PreparedFrame>>,
+    /// Protobuf decode and message checks.
+    pub decode_ns: u64,
+    /// Embodiment mapping and JPEG decoding.
+    pub preprocess_ns: u64,
+}
+
+/// Decodes the protobuf and checks what the message can check about itself.
+pub fn decode(payload: &[u8], encoding: Option<&Encoding>, limits: &Limits) -> Result<InferenceRequest, RequestError> {
+    if payload.len() > limits.max_request_bytes {
+        return Err(RequestError::new(
+            ErrorKind::TooLarge,
+            format!("request of {} bytes exceeds the {}-byte limit", payload.len(), limits.max_request_bytes),
+        ));
+    }
+    let encoding = encoding.cloned().unwrap_or_default();
+    codec::decode::<InferenceRequest>(payload, &encoding).map_err(|e| RequestError::new(decode_error_kind(&e), e.to_string()))
+}
+
+/// The request id inside bytes that failed validation (0 when they are not a request at all),
+/// so that the error reply names the request it refuses.
+pub fn request_id_of(payload: &[u8]) -> u64 {
+    <InferenceRequest as prost::Message>::decode(payload).map(|r| r.request_id).unwrap_or(0)
+}
+
+/// Validates a decoded request against its embodiment and the limits, maps its state to the
+/// unified space and decodes its frames.
+pub fn prepare(
+    req: InferenceRequest,
+    embodiments: &Embodiments,
+    limits: &Limits,
+    fallback_seed: u64,
+    decode_ns: u64,
+) -> Result<PreparedRequest, RequestError> {
+    let started = Instant::now();
+    let embodiment = embodiments.get(&req.embodiment).cloned().ok_or_else(|| {
+        RequestError::new(
+            ErrorKind::UnknownEmbodiment,
+            format!("embodiment {:?} is not served here; known: {}", req.embodiment, embodiments.names().join(", ")),
+        )
+    })?;
+    let (unified, mask) = embodiment
+        .state_to_unified(&req.state)
+        .map_err(|e| RequestError::new(ErrorKind::BadState, format!("state for {}: {e}", embodiment.name)))?;
+    check_state_range(&embodiment, &req.state, limits.state_limit_margin)?;
+    if req.instruction.len() > limits.max_instruction_bytes {
+        return Err(RequestError::new(
+            ErrorKind::TooLarge,
+            format!("instruction of {} bytes exceeds the {}-byte limit", req.instruction.len(), limits.max_instruction_bytes),
+        ));
+    }
+    let frames = prepare_frames(&req, &embodiment, limits)?;
+    let header = req.header.unwrap_or_default();
+    Ok(PreparedRequest {
+        request_id: req.request_id,
+        robot_id: header.robot_id,
+        embodiment,
+        unified_state: unified.to_vec(),
+        mask: mask.to_vec(),
+        control_hz: req.control_hz,
+        instruction: req.instruction,
+        instruction_id: req.instruction_id,
+        episode_id: req.episode_id,
+        state_stamp_ns: req.state_stamp_ns,
+        noise_seed: if req.noise_seed == 0 { fallback_seed.max(1) } else { req.noise_seed },
+        frames,
+        decode_ns,
+        preprocess_ns: started.elapsed().as_nanos() as u64,
+    })
+}
+
+/// Refuses states far outside the joint limits (wrong units or wrong joint order); states just
+/// past a limit, as sensors report at an end stop, pass.
+fn check_state_range(embodiment: &Embodiment, state: &[f32], margin: f32) -> Result<(), RequestError> {
+    for (j, &v) in embodiment.joints.iter().zip(state) {
+        let slack = margin * (j.position_max - j.position_min);
+        if v < j.position_min - slack || v > j.position_max + slack {
+            return Err(RequestError::new(
+                ErrorKind::BadState,
+                format!(
+                    "{} = {v} is outside its limits [{}, {}] (state units; margin {margin} of the range)",
+                    j.name, j.position_min, j.position_max
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that each camera of the embodiment has exactly one entry per history slot (a frame or
+/// a `missing` mark) and decodes the frames, in RDT's order.
+fn prepare_frames(
+    req: &InferenceRequest,
+    embodiment: &Embodiment,
+    limits: &Limits,
+) -> Result<Vec<Option<PreparedFrame>>, RequestError> {
+    let cams = &embodiment.cameras;
+    let mut slots: Vec<Option<usize>> = vec![None; 2 * cams.len()];
+    for (i, img) in req.images.iter().enumerate() {
+        let c = cams.iter().position(|c| *c == img.camera).ok_or_else(|| {
+            RequestError::new(
+                ErrorKind::BadImage,
+                format!("images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}", img.camera, embodiment.name),
+            )
+        })?;
+        let slot = img.history_index as usize * cams.len() + c;
+        if slots[slot].replace(i).is_some() {
+            return Err(RequestError::new(
+                ErrorKind::BadImage,
+                format!("images[{i}]: a second entry for camera {:?} at history index {}", img.camera, img.history_index),
+            ));
+        }
+    }
+    let mut frames = Vec::with_capacity(slots.len());
+    for (slot, entry) in slots.into_iter().enumerate() {
+        let camera = &cams[slot % cams.len()];
+        let when = if slot < cams.len() { "t-1 (history_index 0)" } else { "t (history_index 1)" };
+        let Some(i) = entry else {
+            return Err(RequestError::new(
+                ErrorKind::MissingCamera,
+                format!("camera {camera:?} frame {when} is neither sent nor marked missing"),
+            ));
+        };
+        let img = &req.images[i];
+        if img.missing {
+            frames.push(None);
+            continue;
+        }
+        let at = format!("images[{i}] ({camera} at {when})");
+        if !img.format.eq_ignore_ascii_case("jpeg") {
+            return Err(RequestError::new(ErrorKind::BadImage, format!("{at}: format {:?}; only \"jpeg\" is accepted", img.format)));
+        }
+        if img.data.is_empty() {
+            return Err(RequestError::new(ErrorKind::BadImage, format!("{at}: no image bytes and not marked missing")));
+        }
+        if img.data.len() > limits.max_image_bytes {
+            return Err(RequestError::new(
+                ErrorKind::TooLarge,
+                format!("{at}: {} bytes exceed the {}-byte image limit", img.data.len(), limits.max_image_bytes),
+            ));
+        }
+        let (w, h) = jpeg_dimensions(&img.data).map_err(|m| RequestError::new(ErrorKind::BadImage, format!("{at}: {m}")))?;
+        if w > limits.max_image_side || h > limits.max_image_side {
+            return Err(RequestError::new(
+                ErrorKind::TooLarge,
+                format!("{at}: {w}x{h} exceeds the {} pixel side limit", limits.max_image_side),
+            ));
+        }
+        let image = RgbImage::from_jpeg(&img.data).map_err(|e| RequestError::new(ErrorKind::BadImage, format!("{at}: {e}")))?;
+        frames.push(Some(PreparedFrame { key: FrameKey::of_jpeg(camera, &img.data), image }));
+    }
+    Ok(frames)
+}
+
+/// Width and height from the JPEG headers, without decoding the pixels.
+fn jpeg_dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    let mut decoder = zune_jpeg::JpegDecoder::new(ZCursor::new(bytes));
+    decoder.decode_headers().map_err(|e| format!("not a JPEG: {e:?}"))?;
+    let info = decoder.info().ok_or("not a JPEG: no frame header")?;
+    Ok((usize::from(info.width), usize::from(info.height)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use schemas::messages::CameraImage;
+    use schemas::messages::HeaderSource;
+
+    fn jpeg(w: usize, h: usize) -> Vec<u8> {
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut out = Vec::new();
+        jpeg_encoder::Encoder::new(&mut out, 90).encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb).unwrap();
+        out
+    }
+
+    fn request() -> InferenceRequest {
+        let e = Embodiment::builtin("agilex_aloha").unwrap();
+        let frame = jpeg(32, 24);
+        let mut images = Vec::new();
+        for h in 0..2 {
+            for cam in &e.cameras {
+                images.push(CameraImage {
+                    camera: cam.clone(),
+                    history_index: h,
+                    missing: h == 0 && cam == "left_wrist",
+                    stamp_ns: 1,
+                    format: "jpeg".into(),
+                    data: if h == 0 && cam == "left_wrist" { vec![] } else { frame.clone() },
+                });
+            }
+        }
+        InferenceRequest {
+            header: Some(HeaderSource::new("r1").next()),
+            request_id: 7,
+            embodiment: e.name.clone(),
+            state: e.home_state(),
+            state_stamp_ns: 5,
+            control_hz: 25.0,
+            instruction: "pick".into(),
+            images,
+            ..Default::default()
+        }
+    }
+
+    fn run(req: &InferenceRequest) -> Result<PreparedRequest, RequestError> {
+        let limits = Limits::default();
+        let bytes = codec::encode(req);
+        let decoded = decode(&bytes, Some(&codec::encoding::<InferenceRequest>()), &limits)?;
+        prepare(decoded, &Embodiments::load(&[]).unwrap(), &limits, 99, 0)
+    }
+
+    #[test]
+    fn a_good_request_maps_to_unified_order() {
+        let p = run(&request()).unwrap();
+        assert_eq!(p.unified_state.len(), 128);
+        assert_eq!(p.mask.iter().sum::<f32>(), 14.0);
+        assert_eq!(p.frames.len(), 6);
+        assert!(p.frames[2].is_none(), "left wrist t-1 is missing");
+        assert!(p.frames.iter().enumerate().all(|(i, f)| i == 2 || f.is_some()));
+        assert_eq!(p.noise_seed, 99);
+        assert_eq!(p.robot_id, "r1");
+        // The same bytes from the same camera share a cache key across history slots.
+        assert_eq!(p.frames[0].as_ref().unwrap().key, p.frames[3].as_ref().unwrap().key);
+        assert_ne!(p.frames[0].as_ref().unwrap().key, p.frames[1].as_ref().unwrap().key);
+    }
+
+    #[test]
+    fn each_bad_input_has_its_kind() {
+        let limits = Limits::default();
+        let mut cases: Vec<(InferenceRequest, ErrorKind)> = Vec::new();
+        let mut r = request();
+        r.embodiment = "unknown_bot".into();
+        cases.push((r, ErrorKind::UnknownEmbodiment));
+        let mut r = request();
+        r.state.pop();
+        cases.push((r, ErrorKind::BadState));
+        let mut r = request();
+        r.state[0] = f32::NAN;
+        cases.push((r, ErrorKind::BadState));
+        let mut r = request();
+        r.state[0] = 90.0; // degrees where radians are expected
+        cases.push((r, ErrorKind::BadState));
+        let mut r = request();
+        r.images.remove(4);
+        cases.push((r, ErrorKind::MissingCamera));
+        let mut r = request();
+        r.images[0].data = b"not a jpeg at all".to_vec();
+        cases.push((r, ErrorKind::BadImage));
+        let mut r = request();
+        r.images[0].data.truncate(r.images[0].data.len() / 2);
+        cases.push((r, ErrorKind::BadImage));
+        let mut r = request();
+        r.images[1].camera = "top".into();
+        cases.push((r, ErrorKind::BadImage));
+        let mut r = request();
+        let dup = r.images[0].clone();
+        r.images.push(dup);
+        cases.push((r, ErrorKind::BadImage));
+        let mut r = request();
+        r.images[0].format = "png".into();
+        cases.push((r, ErrorKind::BadImage));
+        let mut r = request();
+        r.images[0].data = vec![0xff; limits.max_image_bytes + 1];
+        cases.push((r, ErrorKind::TooLarge));
+        let mut r = request();
+        r.images[0].data = jpeg(8, limits.max_image_side + 1);
+        cases.push((r, ErrorKind::TooLarge));
+        let mut r = request();
+        r.instruction = "x".repeat(limits.max_instruction_bytes + 1);
+        cases.push((r, ErrorKind::TooLarge));
+        let mut r = request();
+        r.header.as_mut().unwrap().protocol_version = 99;
+        cases.push((r, ErrorKind::ProtocolVersion));
+        let mut r = request();
+        r.control_hz = 0.0;
+        cases.push((r, ErrorKind::Decode));
+        for (i, (r, kind)) in cases.into_iter().enumerate() {
+            let err = run(&r).expect_err(&format!("case {i} should fail"));
+            assert_eq!(err.kind, kind, "case {i}: {err}");
+        }
+        let garbage = decode(b"\xff\xff\xff", Some(&codec::encoding::<InferenceRequest>()), &limits).unwrap_err();
+        assert_eq!(garbage.kind, ErrorKind::Decode);
+        let wrong_type = decode(&codec::encode(&request()), Some(&Encoding::TEXT_PLAIN), &limits).unwrap_err();
+        assert_eq!(wrong_type.kind, ErrorKind::Decode);
+        let big = decode(&vec![0; limits.max_request_bytes + 1], None, &limits).unwrap_err();
+        assert_eq!(big.kind, ErrorKind::TooLarge);
+    }
+
+    #[test]
+    fn kind_names_are_short() {
+        assert_eq!(kind_name(ErrorKind::BadImage), "bad_image");
+        assert_eq!(kind_name(ErrorKind::TooLarge), "too_large");
+    }
+}

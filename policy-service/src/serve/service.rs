@@ -1,0 +1,499 @@
+//! The running service: a Zenoh queryable in front of two worker stages and the model.
+//!
+//! ```text
+//! zenoh callback ──> intake queue ──> preprocess workers ──> batch queue ──> inference worker
+//!  (enqueue only)     (bounded)        decode, validate,      (bounded)       one forward per batch,
+//!                                      map, JPEG decode                       reply per request
+//! ```
+//!
+//! Zenoh's callback threads only enqueue (or answer "overloaded"); everything heavy runs on the
+//! service's own threads. The liveliness token and the queryable are undeclared before the
+//! workers stop, so a replica takes over the key space while in-flight requests still finish.
+
+use super::batcher::{BatchQueue, PushError, Queued};
+use super::config::{ConfigError, ServeConfig};
+use super::model::{ModelError, ModelStack};
+use super::request::{self, EmbodimentFileError, Embodiments, PreparedRequest, RequestError};
+use super::status::{policy_status, ServiceInfo, ServiceStats, StatsSnapshot};
+use schemas::codec;
+use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
+use schemas::messages::HeaderSource;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use zenoh::key_expr::KeyExpr;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::query::{Query, Queryable};
+use zenoh::{Session, Wait};
+
+/// Why a service could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Embodiment(#[from] EmbodimentFileError),
+    #[error("loading the model: {0}")]
+    Model(#[from] ModelError),
+    #[error("zenoh: {what}: {message}")]
+    Zenoh { what: &'static str, message: String },
+    #[error("cannot start the {what} thread: {source}")]
+    Thread { what: &'static str, source: std::io::Error },
+}
+
+fn zenoh_err(what: &'static str) -> impl FnOnce(zenoh::Error) -> ServeError {
+    move |e| ServeError::Zenoh { what, message: e.to_string() }
+}
+
+/// A query waiting for a preprocess worker.
+struct Incoming {
+    query: Query,
+    arrived: Instant,
+}
+
+/// A validated request waiting for a batch.
+struct Job {
+    query: Query,
+    arrived: Instant,
+    /// Time from arrival until a preprocess worker took it.
+    intake_wait: Duration,
+    request: PreparedRequest,
+}
+
+/// State shared by the callback, the workers, the status thread and the handle.
+struct Shared {
+    config: ServeConfig,
+    info: ServiceInfo,
+    stats: ServiceStats,
+    embodiments: Embodiments,
+    model: ModelStack,
+    intake: BatchQueue<Incoming>,
+    batches: BatchQueue<Job>,
+    infer_key: KeyExpr<'static>,
+    /// Headers of chunks and error replies (robot id empty: service-wide sequence).
+    reply_headers: HeaderSource,
+    status_headers: HeaderSource,
+    /// Feeds noise seeds for requests that leave the choice to the service.
+    seeds: AtomicU64,
+}
+
+impl Shared {
+    fn queue_depth(&self) -> usize {
+        self.intake.len() + self.batches.len()
+    }
+
+    fn status(&self) -> PolicyStatus {
+        let snap = self.stats.snapshot(self.queue_depth());
+        policy_status(self.status_headers.next(), &self.info, &snap, &self.model.cache_counts())
+    }
+
+    /// Answers a query with an ErrorReply and counts it.
+    fn reply_error(&self, query: &Query, request_id: u64, err: &RequestError) {
+        self.stats.record_error(err.kind);
+        tracing::debug!(request_id, kind = ?err.kind, "{}", err.message);
+        let reply = ErrorReply {
+            header: Some(self.reply_headers.next()),
+            request_id,
+            service_id: self.info.service_id.clone(),
+            kind: err.kind as i32,
+            message: err.message.clone(),
+        };
+        if let Err(e) = query.reply_err(codec::encode(&reply)).encoding(codec::encoding::<ErrorReply>()).wait() {
+            tracing::warn!(request_id, "cannot send the error reply: {e}");
+        }
+    }
+
+    /// The zenoh callback: enqueue, or refuse at once when the queues are full.
+    fn accept(&self, query: Query) {
+        let arrived = Instant::now();
+        if self.queue_depth() >= self.config.batching.queue_capacity {
+            let err = overloaded(self.queue_depth());
+            self.reply_error(&query, 0, &err);
+            return;
+        }
+        match self.intake.push(Incoming { query, arrived }) {
+            Ok(()) => {}
+            Err(PushError::Full(inc)) => self.reply_error(&inc.query, 0, &overloaded(self.queue_depth())),
+            Err(PushError::Closed(inc)) => {
+                self.reply_error(&inc.query, 0, &RequestError::new(ErrorKind::Overloaded, "the service is stopping"))
+            }
+        }
+    }
+
+    /// Preprocess worker: decode, validate and map each query, then queue it for a batch.
+    fn preprocess_loop(&self) {
+        while let Some(items) = self.intake.pop_batch(1, Duration::ZERO) {
+            for Queued { item, .. } in items {
+                self.preprocess(item);
+            }
+        }
+    }
+
+    fn preprocess(&self, Incoming { query, arrived }: Incoming) {
+        let started = Instant::now();
+        let limits = &self.config.limits;
+        let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let decoded = request::decode(&payload, query.encoding(), limits);
+        let decode_ns = started.elapsed().as_nanos() as u64;
+        let mut request_id = match &decoded {
+            Err(e) if e.kind != ErrorKind::TooLarge => request::request_id_of(&payload),
+            _ => 0,
+        };
+        let prepared = decoded.and_then(|req| {
+            request_id = req.request_id;
+            let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
+            request::prepare(req, &self.embodiments, limits, seed, decode_ns)
+        });
+        match prepared {
+            Ok(request) => {
+                let job = Job { query, arrived, intake_wait: started - arrived, request };
+                match self.batches.push(job) {
+                    Ok(()) => {}
+                    Err(PushError::Full(job) | PushError::Closed(job)) => {
+                        self.reply_error(&job.query, request_id, &overloaded(self.queue_depth()))
+                    }
+                }
+            }
+            Err(err) => self.reply_error(&query, request_id, &err),
+        }
+    }
+
+    /// Inference worker: one forward pass per batch, one reply per request.
+    fn inference_loop(&self) {
+        let b = &self.config.batching;
+        while let Some(batch) = self.batches.pop_batch(b.max_batch, b.max_wait()) {
+            self.run_batch(batch);
+        }
+    }
+
+    fn run_batch(&self, batch: Vec<Queued<Job>>) {
+        let taken = Instant::now();
+        let requests: Vec<&PreparedRequest> = batch.iter().map(|q| &q.item.request).collect();
+        let result = catch_unwind(AssertUnwindSafe(|| self.model.run_batch(&requests)));
+        self.stats.record_batch(batch.len());
+        let output = match result {
+            Ok(Ok(out)) => out,
+            Ok(Err(e)) => {
+                tracing::error!(batch = batch.len(), "forward pass failed: {e}");
+                let err = RequestError::new(ErrorKind::Internal, format!("forward pass failed: {e}"));
+                for q in &batch {
+                    self.reply_error(&q.item.query, q.item.request.request_id, &err);
+                }
+                return;
+            }
+            Err(_) => {
+                tracing::error!(batch = batch.len(), "forward pass panicked");
+                let err = RequestError::new(ErrorKind::Internal, "forward pass panicked; see the service log");
+                for q in &batch {
+                    self.reply_error(&q.item.query, q.item.request.request_id, &err);
+                }
+                return;
+            }
+        };
+        let batch_size = batch.len() as u32;
+        for (Queued { item: job, enqueued }, unified) in batch.into_iter().zip(output.actions) {
+            let r = &job.request;
+            let native = unified.map_err(|e| model_error(&e)).and_then(|u| {
+                r.embodiment.unified_to_native_chunk(&u, output.horizon).map_err(|e| {
+                    RequestError::new(ErrorKind::Internal, format!("model output for {}: {e}", r.embodiment.name))
+                })
+            });
+            let native = match native {
+                Ok(n) => n,
+                Err(err) => {
+                    self.reply_error(&job.query, r.request_id, &err);
+                    continue;
+                }
+            };
+            let queue = job.intake_wait + taken.saturating_duration_since(enqueued);
+            let mut chunk = ActionChunk {
+                header: Some(self.reply_headers.next()),
+                request_id: r.request_id,
+                model_id: self.info.model_id.clone(),
+                service_id: self.info.service_id.clone(),
+                trained: self.info.trained,
+                steps: output.horizon as u32,
+                dims: r.embodiment.dims() as u32,
+                values: native,
+                state_stamp_ns: r.state_stamp_ns,
+                control_hz: r.control_hz,
+                instruction_id: r.instruction_id,
+                episode_id: r.episode_id,
+                timings: Some(StageTimings {
+                    decode_ns: r.decode_ns,
+                    preprocess_ns: r.preprocess_ns,
+                    image_encode_ns: output.image_encode_ns,
+                    language_encode_ns: output.language_encode_ns,
+                    sample_ns: output.sample_ns,
+                    total_ns: 0,
+                    queue_ns: queue.as_nanos() as u64,
+                }),
+                batch_size,
+            };
+            let total_ns = job.arrived.elapsed().as_nanos() as u64;
+            if let Some(t) = chunk.timings.as_mut() {
+                t.total_ns = total_ns;
+            }
+            let sent = job
+                .query
+                .reply(self.reply_key(&job.query), codec::encode(&chunk))
+                .encoding(codec::encoding::<ActionChunk>())
+                .wait();
+            match sent {
+                Ok(()) => self.stats.record_served(total_ns),
+                Err(e) => tracing::warn!(request_id = r.request_id, "cannot send the chunk: {e}"),
+            }
+        }
+    }
+
+    /// Replies go out on this service's own key when the query's key covers it (the anycast
+    /// `rdt/policy/*/infer`), so the replier is visible in the key; a query addressed to another
+    /// replica's key that Zenoh routed here is answered on the key it asked for.
+    fn reply_key<'a>(&'a self, query: &'a Query) -> &'a KeyExpr<'static> {
+        if query.key_expr().intersects(&self.infer_key) {
+            &self.infer_key
+        } else {
+            query.key_expr()
+        }
+    }
+
+    /// Status thread: one PolicyStatus per period until `stop` is dropped.
+    fn status_loop(&self, session: &Session, stop: mpsc::Receiver<()>) {
+        let key = match schemas::keys::policy_status(&self.info.service_id) {
+            Ok(k) => k,
+            Err(e) => return tracing::error!("status key: {e}"),
+        };
+        let publisher = match session.declare_publisher(key).encoding(codec::encoding::<PolicyStatus>()).wait() {
+            Ok(p) => p,
+            Err(e) => return tracing::error!("cannot declare the status publisher: {e}"),
+        };
+        let period = Duration::from_millis(self.config.status_period_ms);
+        loop {
+            if let Err(e) = publisher.put(codec::encode(&self.status())).wait() {
+                tracing::warn!("cannot publish the status: {e}");
+            }
+            match stop.recv_timeout(period) {
+                Err(mpsc::RecvTimeoutError::Timeout) => continue,
+                _ => break,
+            }
+        }
+    }
+}
+
+/// The wire kind of a per-request model failure: an instruction the precomputed table does not
+/// hold is the client's to fix; anything else is the service's.
+fn model_error(e: &ModelError) -> RequestError {
+    match e {
+        ModelError::Encoder { source: crate::encoders::EncoderError::UnknownInstruction { .. }, .. } => {
+            RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}"))
+        }
+        _ => RequestError::new(ErrorKind::Internal, e.to_string()),
+    }
+}
+
+fn overloaded(depth: usize) -> RequestError {
+    RequestError::new(ErrorKind::Overloaded, format!("{depth} requests are already waiting; retry later or add a replica"))
+}
+
+/// SplitMix64: turns a counter into well-spread seeds.
+fn splitmix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Starts services.
+pub struct Service;
+
+impl Service {
+    /// Loads the model, opens a Zenoh session from the config and starts serving. Blocks while
+    /// the model loads (seconds for RDT-1B); call it from a plain thread, not an async task.
+    pub fn start(config: ServeConfig) -> Result<ServiceHandle, ServeError> {
+        let zconfig = config.zenoh_config()?;
+        let session = zenoh::open(zconfig).wait().map_err(zenoh_err("opening the session"))?;
+        Self::start_on(config, session, true)
+    }
+
+    /// Serves on an existing session (a one-process demo shares one session between parts).
+    /// `owns_session`: close the session when the service stops.
+    pub fn start_on(config: ServeConfig, session: Session, owns_session: bool) -> Result<ServiceHandle, ServeError> {
+        config.validate("config")?;
+        let embodiments = Embodiments::load(&config.embodiments)?;
+        let model = ModelStack::load(&config)?;
+        let info = ServiceInfo {
+            service_id: config.service_id.clone(),
+            model_id: config.model_id(),
+            device: model.device_name(),
+            dtype: config.model.dtype.name().to_string(),
+            trained: model.trained(),
+            max_batch: config.batching.max_batch as u32,
+        };
+        if info.trained {
+            tracing::info!(service = %info.service_id, model = %info.model_id, device = %info.device, "serving trained weights");
+        } else {
+            tracing::warn!(
+                service = %info.service_id, model = %info.model_id, device = %info.device,
+                "serving RANDOM weights: chunks are untrained noise (PolicyStatus.trained = false)"
+            );
+        }
+        let infer_key = KeyExpr::try_from(
+            schemas::keys::policy_infer(&config.service_id).map_err(|e| ConfigError::Field {
+                origin: "config".into(),
+                field: "service_id",
+                message: e.to_string(),
+            })?,
+        )
+        .map_err(zenoh_err("infer key"))?;
+        let capacity = config.batching.queue_capacity;
+        let shared = Arc::new(Shared {
+            info,
+            stats: ServiceStats::new(),
+            embodiments,
+            model,
+            intake: BatchQueue::new(capacity),
+            batches: BatchQueue::new(capacity),
+            infer_key,
+            reply_headers: HeaderSource::new(""),
+            status_headers: HeaderSource::new(""),
+            seeds: AtomicU64::new(schemas::time::now_ns()),
+            config,
+        });
+
+        let mut threads = Vec::new();
+        let spawn = |name: String, what: &'static str, f: Box<dyn FnOnce() + Send>| {
+            std::thread::Builder::new().name(name).spawn(f).map_err(|source| ServeError::Thread { what, source })
+        };
+        for i in 0..shared.config.batching.preprocess_workers {
+            let s = shared.clone();
+            threads.push(spawn(format!("preprocess-{i}"), "preprocess", Box::new(move || s.preprocess_loop()))?);
+        }
+        let s = shared.clone();
+        threads.push(spawn("inference".into(), "inference", Box::new(move || s.inference_loop()))?);
+        let (stop_tx, stop_rx) = mpsc::channel();
+        let (s, sess) = (shared.clone(), session.clone());
+        threads.push(spawn("status".into(), "status", Box::new(move || s.status_loop(&sess, stop_rx)))?);
+
+        let mut handle = ServiceHandle {
+            shared: shared.clone(),
+            session: session.clone(),
+            owns_session,
+            queryable: None,
+            token: None,
+            threads,
+            stop: Some(stop_tx),
+        };
+        // One complete queryable on the whole inference key space: with Zenoh's default
+        // QueryTarget::BestMatching a query reaches exactly one complete queryable that covers its
+        // key, so of N replicas exactly one computes each request, and when it leaves the next
+        // query is routed to another. (A queryable on `rdt/policy/<id>/infer` alone would not
+        // cover `rdt/policy/*/infer`; BestMatching then falls back to all matches and every
+        // replica would compute every request.)
+        let s = shared.clone();
+        let queryable = session
+            .declare_queryable(schemas::keys::ANY_POLICY_INFER)
+            .complete(true)
+            .callback(move |query| s.accept(query))
+            .wait()
+            .map_err(zenoh_err("declaring the infer queryable"))?;
+        handle.queryable = Some(queryable);
+        let alive = schemas::keys::policy_alive(&shared.info.service_id).map_err(|e| ServeError::Zenoh {
+            what: "alive key",
+            message: e.to_string(),
+        })?;
+        let token = session.liveliness().declare_token(alive).wait().map_err(zenoh_err("declaring the liveliness token"))?;
+        handle.token = Some(token);
+        tracing::info!(key = %shared.infer_key, "serving");
+        Ok(handle)
+    }
+}
+
+/// A running service; dropping it stops it.
+pub struct ServiceHandle {
+    shared: Arc<Shared>,
+    session: Session,
+    owns_session: bool,
+    queryable: Option<Queryable<()>>,
+    token: Option<LivelinessToken>,
+    threads: Vec<JoinHandle<()>>,
+    stop: Option<mpsc::Sender<()>>,
+}
+
+impl ServiceHandle {
+    pub fn service_id(&self) -> &str {
+        &self.shared.info.service_id
+    }
+
+    /// `rdt/policy/<service>/infer`.
+    pub fn infer_key(&self) -> &str {
+        self.shared.infer_key.as_str()
+    }
+
+    /// Model, device, dtype, trained.
+    pub fn info(&self) -> &ServiceInfo {
+        &self.shared.info
+    }
+
+    /// The counters now.
+    pub fn stats(&self) -> StatsSnapshot {
+        self.shared.stats.snapshot(self.shared.queue_depth())
+    }
+
+    /// The PolicyStatus the service would publish now.
+    pub fn status(&self) -> PolicyStatus {
+        self.shared.status()
+    }
+
+    /// The session the service answers on.
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
+    /// Stops serving: leaves the key space first (so a replica takes the next query), finishes
+    /// the requests already accepted, then stops the threads.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        if let Some(q) = self.queryable.take() {
+            if let Err(e) = q.undeclare().wait() {
+                tracing::warn!("undeclaring the queryable: {e}");
+            }
+        }
+        if let Some(t) = self.token.take() {
+            if let Err(e) = t.undeclare().wait() {
+                tracing::warn!("undeclaring the liveliness token: {e}");
+            }
+        }
+        // Stage by stage, so every accepted request is answered: the preprocess workers drain the
+        // intake into the batch queue, then the inference worker drains that.
+        let mut threads = std::mem::take(&mut self.threads).into_iter();
+        let join = |t: JoinHandle<()>| {
+            if t.join().is_err() {
+                tracing::error!("a service thread panicked");
+            }
+        };
+        self.shared.intake.close();
+        threads.by_ref().take(self.shared.config.batching.preprocess_workers).for_each(join);
+        self.shared.batches.close();
+        threads.by_ref().take(1).for_each(join);
+        drop(self.stop.take());
+        threads.for_each(join);
+        if self.owns_session {
+            if let Err(e) = self.session.close().wait() {
+                tracing::warn!("closing the session: {e}");
+            }
+        }
+    }
+}
+
+impl Drop for ServiceHandle {
+    fn drop(&mut self) {
+        if !self.threads.is_empty() || self.queryable.is_some() {
+            self.shutdown();
+        }
+    }
+}
