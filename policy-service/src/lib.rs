@@ -3,4 +3,5 @@
 pub mod bench;
 pub mod encoders;
 pub mod rdt;
+pub mod serve;
 pub mod verify;

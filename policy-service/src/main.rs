@@ -7,6 +7,8 @@ use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use policy_service::bench::{self, BenchOptions};
 use policy_service::rdt::{Gemm, RdtRunner, RunnerConfig};
+use policy_service::serve::bench_serve::{self, BenchServeOptions};
+use policy_service::serve::{ServeConfig, Service};
 use policy_service::verify;
 
 #[derive(Parser)]
@@ -53,6 +55,50 @@ enum Command {
         /// Skip the single-layer GEMM rows.
         #[arg(long)]
         no_linear: bool,
+    },
+    /// Serve action chunks on rdt/policy/<service>/infer until interrupted.
+    Serve {
+        /// A policy.toml (see policy-service/configs/).
+        #[arg(long, required_unless_present = "random_weights", conflicts_with = "random_weights")]
+        config: Option<PathBuf>,
+        /// Serve seeded random weights of this model instead (small, rdt-170m, rdt-1b or a
+        /// config.json): for demos and tests; every chunk is marked untrained.
+        #[arg(long, value_name = "MODEL")]
+        random_weights: Option<String>,
+        /// Overrides the config's service id.
+        #[arg(long)]
+        service_id: Option<String>,
+        /// Zenoh endpoints to listen on (added to the config's).
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Zenoh endpoints to connect to (added to the config's).
+        #[arg(long)]
+        connect: Vec<String>,
+        /// A Zenoh JSON5 config file (replaces the config's).
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
+    },
+    /// Round trips over Zenoh: 1/2/4/8 simulated robots on the small model, RDT-170M with one
+    /// robot, and a bare Zenoh query/reply of the same sizes.
+    BenchServe {
+        /// One JSON object per row instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Counted requests per robot.
+        #[arg(long, default_value_t = 20)]
+        requests: usize,
+        /// Comma-separated robot counts.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+        robots: Vec<usize>,
+        /// Counted requests of the RDT-170M row (0 skips it).
+        #[arg(long, default_value_t = 3)]
+        rdt170m_requests: usize,
+        /// The service's batching wait.
+        #[arg(long, default_value_t = 2.0)]
+        max_wait_ms: f64,
+        /// Loopback port of the benchmarked service (and the next one).
+        #[arg(long, default_value_t = 17990)]
+        port: u16,
     },
 }
 
@@ -105,5 +151,71 @@ fn main() -> anyhow::Result<ExitCode> {
             bench::run(&opts, json, &mut std::io::stdout().lock())?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Serve {
+            config,
+            random_weights,
+            service_id,
+            listen,
+            connect,
+            zenoh_config,
+        } => {
+            init_logging();
+            let mut cfg = match (&config, &random_weights) {
+                (Some(path), _) => ServeConfig::load(path)?,
+                (None, Some(model)) => ServeConfig::random(service_id.as_deref().unwrap_or("demo"), model),
+                (None, None) => bail!("give --config <policy.toml> or --random-weights <model>"),
+            };
+            if let Some(id) = service_id {
+                cfg.service_id = id;
+            }
+            cfg.zenoh.listen.extend(listen);
+            cfg.zenoh.connect.extend(connect);
+            if zenoh_config.is_some() {
+                cfg.zenoh.config_file = zenoh_config;
+            }
+            let handle = Service::start(cfg).context("starting the service")?;
+            wait_for_shutdown_signal()?;
+            tracing::info!(service = handle.service_id(), "stopping");
+            handle.stop();
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::BenchServe {
+            json,
+            requests,
+            robots,
+            rdt170m_requests,
+            max_wait_ms,
+            port,
+        } => {
+            let opts = BenchServeOptions {
+                robots,
+                requests,
+                rdt170m_requests,
+                max_wait_ms,
+                port,
+                ..BenchServeOptions::default()
+            };
+            bench_serve::run(&opts, json, &mut std::io::stdout().lock())?;
+            Ok(ExitCode::SUCCESS)
+        }
     }
+}
+
+/// Logs to stderr; `RUST_LOG` overrides the default `info`.
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+/// Blocks until SIGINT (Ctrl-C) or SIGTERM.
+fn wait_for_shutdown_signal() -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    rt.block_on(async {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r,
+            _ = term.recv() => Ok(()),
+        }
+    })?;
+    Ok(())
 }
