@@ -1,6 +1,12 @@
 //! operator-console
+pub mod bench_record;
 pub mod commands;
 pub mod foxglove_ws;
 pub mod live;
+pub mod plot;
+pub mod record;
+pub mod repair;
+pub mod replay;
+pub mod review;
 pub mod tui;
 pub mod zenoh_config;

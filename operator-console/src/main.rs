@@ -27,6 +27,91 @@ enum Command {
     Send(SendArgs),
     /// Send a mode change (start, pause, resume, stop, estop, reset, home) to a robot.
     Control(ControlArgs),
+    /// Record a robot's session (and the policy services') to MCAP until Ctrl-C or --duration.
+    Record(RecordArgs),
+    /// Rewrite a recording that was cut short (killed recorder) with a summary and indexes.
+    Repair(RepairArgs),
+    /// Summarise a recording: topics, instructions, chunk round trips, safety, drops; PNG plots.
+    Review(ReviewArgs),
+    /// Republish a recording on its Zenoh keys with the recorded timing.
+    Replay(ReplayArgs),
+    /// Measure recorder throughput at a bimanual robot's load and multiples of it.
+    BenchRecord(BenchRecordArgs),
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    #[arg(long)]
+    robot: String,
+    /// The MCAP file to create (never overwritten).
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+    /// Stop after this many seconds (default: until Ctrl-C or SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    /// Extra session metadata, e.g. `--meta operator=ana` (repeatable).
+    #[arg(long, value_name = "KEY=VALUE", value_parser = parse_key_value)]
+    meta: Vec<(String, String)>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Args)]
+struct RepairArgs {
+    file: PathBuf,
+    /// Write the repaired file here instead of replacing FILE.
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct ReviewArgs {
+    file: PathBuf,
+    /// Write PNG plots (joints, round-trip histogram, queue depth) into this folder.
+    #[arg(long, value_name = "DIR")]
+    plot: Option<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    file: PathBuf,
+    /// Speed factor: 2 replays twice as fast.
+    #[arg(long, default_value_t = 1.0)]
+    rate: f64,
+    /// Only these key expressions (wildcards allowed; repeatable or comma-separated).
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    topics: Vec<String>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Args)]
+struct BenchRecordArgs {
+    /// One JSON object per row instead of the table.
+    #[arg(long)]
+    json: bool,
+    /// Seconds per row.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Load multipliers of the base load (3 cameras at 30 Hz + state at 50 Hz).
+    #[arg(long, value_delimiter = ',', default_value = "1,10")]
+    loads: Vec<u32>,
+    /// Folder for the benchmark's recordings.
+    #[arg(long, value_name = "DIR")]
+    dir: Option<PathBuf>,
+    /// Keep the recordings.
+    #[arg(long)]
+    keep: bool,
+}
+
+fn parse_key_value(s: &str) -> Result<(String, String), String> {
+    s.split_once('=')
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .ok_or_else(|| format!("{s:?} is not KEY=VALUE"))
 }
 
 /// The TUI (no subcommand).
@@ -101,14 +186,150 @@ fn main() -> anyhow::Result<()> {
                 commander.deliver_control(&args.robot, args.command, timeout)
             })
         }
+        Some(Command::Record(args)) => {
+            log_to_stderr();
+            record(args)
+        }
+        Some(Command::Repair(args)) => {
+            let report = operator_console::repair::repair(&args.file, args.out.as_deref())?;
+            print_report(&report, args.json)
+        }
+        Some(Command::Review(args)) => {
+            let review = operator_console::review::review(&args.file, args.plot.as_deref())?;
+            print_report(&review, args.json)
+        }
+        Some(Command::Replay(args)) => {
+            log_to_stderr();
+            let session = args.zenoh.open()?;
+            let options = operator_console::replay::ReplayOptions {
+                file: args.file,
+                rate: args.rate,
+                topics: args.topics,
+            };
+            let report = operator_console::replay::replay(&session, &options);
+            let _ = session.close().wait();
+            println!("{}", report?);
+            Ok(())
+        }
+        Some(Command::BenchRecord(args)) => bench_record(args),
     }
+}
+
+/// Prints a report as text, or as one JSON object.
+fn print_report<T: serde::Serialize + std::fmt::Display>(
+    report: &T,
+    json: bool,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        println!("{report}");
+    }
+    Ok(())
+}
+
+fn record(args: RecordArgs) -> anyhow::Result<()> {
+    use operator_console::record::{RecordOptions, Recorder};
+    let session = args.zenoh.open()?;
+    let mut options = RecordOptions::new(&args.robot, &args.out);
+    let settings = args.zenoh.settings();
+    options
+        .metadata
+        .insert("recorded_by".into(), "operator-console record".into());
+    options
+        .metadata
+        .insert("zenoh.connect".into(), settings.connect.join(","));
+    options
+        .metadata
+        .insert("zenoh.listen".into(), settings.listen.join(","));
+    if let Some(file) = &settings.config_file {
+        options
+            .metadata
+            .insert("zenoh.config_file".into(), file.display().to_string());
+    }
+    options.metadata.extend(args.meta);
+    let recorder = Recorder::start(&session, options)?;
+    let duration = args
+        .duration
+        .map(Duration::try_from_secs_f64)
+        .transpose()
+        .with_context(|| format!("--duration {:?}", args.duration))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let mut sigterm =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let until = async {
+            match duration {
+                Some(d) => tokio::time::sleep(d).await,
+                None => std::future::pending().await,
+            }
+        };
+        tokio::pin!(until);
+        let mut tick = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            tokio::select! {
+                _ = &mut until => break,
+                _ = tokio::signal::ctrl_c() => break,
+                _ = sigterm.recv() => break,
+                _ = tick.tick() => {
+                    let s = recorder.stats();
+                    eprintln!(
+                        "recording {}: {} messages, {:.1} MB, {:.0} s, {} dropped",
+                        s.file.display(), s.messages, s.bytes as f64 / 1e6, s.duration_s, s.dropped
+                    );
+                }
+            }
+        }
+        anyhow::Ok(())
+    })?;
+    let summary = recorder.stop()?;
+    let _ = session.close().wait();
+    let s = summary.stats;
+    println!(
+        "recorded {}: {} messages on {} channels in {} chunks, {:.1} MB, {:.1} s, {} dropped, {} rejected",
+        s.file.display(),
+        s.messages,
+        summary.written.channels,
+        summary.written.chunks,
+        s.bytes as f64 / 1e6,
+        s.duration_s,
+        s.dropped,
+        s.rejected_total()
+    );
+    Ok(())
+}
+
+fn bench_record(args: BenchRecordArgs) -> anyhow::Result<()> {
+    use operator_console::bench_record::{self, BenchOptions};
+    let options = BenchOptions {
+        seconds: args.seconds,
+        loads: args.loads,
+        dir: args.dir.unwrap_or_else(std::env::temp_dir),
+        keep: args.keep,
+    };
+    if !args.json {
+        println!("{}", bench_record::table_header());
+    }
+    bench_record::run(&options, |row| {
+        if args.json {
+            match serde_json::to_string(row) {
+                Ok(line) => println!("{line}"),
+                Err(e) => eprintln!("serialising a row: {e}"),
+            }
+        } else {
+            println!("{row}");
+        }
+    })?;
+    Ok(())
 }
 
 fn log_to_stderr() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -152,7 +373,10 @@ fn deliver(
     send: impl FnOnce(
         &mut Commander,
         Duration,
-    ) -> Result<operator_console::commands::Sent, operator_console::commands::CommandError>,
+    ) -> Result<
+        operator_console::commands::Sent,
+        operator_console::commands::CommandError,
+    >,
 ) -> anyhow::Result<()> {
     let timeout = Duration::try_from_secs_f64(args.timeout)
         .with_context(|| format!("--timeout {}", args.timeout))?;
