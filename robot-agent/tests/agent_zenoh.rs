@@ -1,0 +1,373 @@
+//! The whole agent in-process with a real Zenoh session on loopback: a test-side policy
+//! queryable answers with chunks computed from each request (a slow sine around home), and a
+//! second session watches every key the agent publishes.
+
+use robot_agent::{Agent, AgentConfig, AgentHandle};
+use schemas::codec;
+use schemas::embodiment::Embodiment;
+use schemas::keys;
+use schemas::messages::{
+    ActionChunk, AgentStatus, CommandSource, Control, ControlCommand, ErrorKind, ErrorReply, Event, EventKind,
+    HeaderSource, InferenceRequest, Instruction, JointCommand, JointState, Mode,
+};
+use schemas::transport::ZenohSettings;
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+const AMPLITUDE: f32 = 0.1;
+const FREQ_HZ: f32 = 0.25;
+
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+fn start_agent(robot_id: &str, port: u16, extra: &str) -> AgentHandle {
+    let text = format!(
+        r#"robot_id = "{robot_id}"
+[backend]
+kind = "sim"
+task = "lift_red_left"
+seed = 3
+width = 160
+height = 120
+[cameras]
+rate_hz = 10.0
+[requester]
+service = "test"
+{extra}"#
+    );
+    let mut config = AgentConfig::from_toml(&text, "test.toml", Path::new(".")).unwrap();
+    config.zenoh = ZenohSettings::loopback(Some(port), &[]);
+    Agent::start(config).unwrap()
+}
+
+fn peer(port: u16) -> zenoh::Session {
+    zenoh::open(ZenohSettings::loopback(None, &[port]).to_config().unwrap()).wait().unwrap()
+}
+
+/// The sine every chunk samples: joint j's command at wall time `t_ns`.
+fn sine(home: &[f32], t0_ns: u64, t_ns: u64, j: usize) -> f32 {
+    if j == 6 || j == 13 {
+        return home[j];
+    }
+    let t = (t_ns as f64 - t0_ns as f64) / 1e9;
+    home[j] + AMPLITUDE * (2.0 * std::f64::consts::PI * FREQ_HZ as f64 * t).sin() as f32
+}
+
+#[derive(Clone, Copy)]
+enum Behaviour {
+    Answer,
+    Refuse,
+    AnswerLate(Duration),
+}
+
+#[derive(Default)]
+struct Seen {
+    requests: Vec<InferenceRequest>,
+    answered: BTreeSet<u64>,
+}
+
+/// A policy queryable on `rdt/policy/test/infer`; `behaviour(request_id)` picks what it does.
+fn responder(
+    session: &zenoh::Session,
+    t0_ns: u64,
+    behaviour: impl Fn(u64) -> Behaviour + Send + Sync + 'static,
+) -> (zenoh::query::Queryable<()>, Arc<Mutex<Seen>>) {
+    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let home: Vec<f32> = e.joints.iter().map(|j| j.state_to_command(j.home)).collect();
+    let seen = Arc::new(Mutex::new(Seen::default()));
+    let s = seen.clone();
+    let headers = Arc::new(HeaderSource::new(""));
+    let q = session
+        .declare_queryable(keys::policy_infer("test").unwrap())
+        .callback(move |query| {
+            let bytes = query.payload().unwrap().to_bytes().into_owned();
+            let req: InferenceRequest = codec::decode(&bytes, query.encoding().unwrap()).unwrap();
+            let id = req.request_id;
+            let steps = 64usize;
+            let values: Vec<f32> = (0..steps)
+                .flat_map(|k| {
+                    let t = req.state_stamp_ns + (k as f64 * 1e9 / req.control_hz as f64) as u64;
+                    let home = home.clone();
+                    (0..14).map(move |j| sine(&home, t0_ns, t, j))
+                })
+                .collect();
+            let chunk = ActionChunk {
+                header: Some(headers.next()),
+                request_id: id,
+                model_id: "sine".into(),
+                service_id: "test".into(),
+                steps: steps as u32,
+                dims: 14,
+                values,
+                state_stamp_ns: req.state_stamp_ns,
+                control_hz: req.control_hz,
+                instruction_id: req.instruction_id,
+                episode_id: req.episode_id,
+                ..Default::default()
+            };
+            s.lock().unwrap().requests.push(req);
+            match behaviour(id) {
+                Behaviour::Answer => {
+                    s.lock().unwrap().answered.insert(id);
+                    query.reply(query.key_expr().clone(), codec::encode(&chunk)).encoding(codec::encoding::<ActionChunk>()).wait().unwrap();
+                }
+                Behaviour::Refuse => {
+                    let err = ErrorReply {
+                        header: Some(headers.next()),
+                        request_id: id,
+                        service_id: "test".into(),
+                        kind: ErrorKind::Overloaded as i32,
+                        message: "busy".into(),
+                    };
+                    query.reply_err(codec::encode(&err)).encoding(codec::encoding::<ErrorReply>()).wait().unwrap();
+                }
+                Behaviour::AnswerLate(delay) => {
+                    std::thread::spawn(move || {
+                        std::thread::sleep(delay);
+                        let _ = query
+                            .reply(query.key_expr().clone(), codec::encode(&chunk))
+                            .encoding(codec::encoding::<ActionChunk>())
+                            .wait();
+                    });
+                }
+            }
+        })
+        .wait()
+        .unwrap();
+    (q, seen)
+}
+
+#[derive(Default)]
+struct Watched {
+    keys: BTreeSet<String>,
+    commands: Vec<JointCommand>,
+    states: usize,
+    statuses: Vec<AgentStatus>,
+    events: Vec<Event>,
+    frames: Vec<(String, Vec<u8>, u64)>,
+}
+
+fn watch(session: &zenoh::Session, robot: &str) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Watched>>) {
+    let w = Arc::new(Mutex::new(Watched::default()));
+    let ww = w.clone();
+    let sub = session
+        .declare_subscriber(keys::robot_all(robot).unwrap())
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str().to_string();
+            let bytes = sample.payload().to_bytes().into_owned();
+            let enc = sample.encoding();
+            let mut w = ww.lock().unwrap();
+            match keys::Key::parse(&key).unwrap() {
+                keys::Key::Command { .. } => w.commands.push(codec::decode(&bytes, enc).unwrap()),
+                keys::Key::JointState { .. } => {
+                    let s: JointState = codec::decode(&bytes, enc).unwrap();
+                    assert_eq!(s.position.len(), 14);
+                    w.states += 1;
+                }
+                keys::Key::Status { .. } => w.statuses.push(codec::decode(&bytes, enc).unwrap()),
+                keys::Key::Events { .. } => w.events.push(codec::decode(&bytes, enc).unwrap()),
+                keys::Key::Chunk { .. } => {
+                    let _: ActionChunk = codec::decode(&bytes, enc).unwrap();
+                }
+                keys::Key::Camera { camera, .. } => {
+                    let img: foxglove::messages::CompressedImage = codec::decode(&bytes, enc).unwrap();
+                    let header = codec::decode_frame_attachment(&sample.attachment().unwrap().to_bytes()).unwrap();
+                    assert_eq!(img.frame_id, camera);
+                    assert_eq!(img.format, "jpeg");
+                    w.frames.push((camera, img.data.to_vec(), header.seq));
+                }
+                _ => {}
+            }
+            w.keys.insert(key);
+        })
+        .wait()
+        .unwrap();
+    (sub, w)
+}
+
+fn publish<M: schemas::WireMessage>(session: &zenoh::Session, key: String, msg: &M) {
+    session.put(key, codec::encode(msg)).encoding(codec::encoding::<M>()).wait().unwrap();
+}
+
+fn control(session: &zenoh::Session, robot: &str, command: ControlCommand) {
+    let msg = Control { header: Some(HeaderSource::new("console").next()), command: command as i32 };
+    publish(session, keys::control(robot).unwrap(), &msg);
+}
+
+fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !f() {
+        assert!(start.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn alive(session: &zenoh::Session, robot: &str) -> bool {
+    let replies = session.liveliness().get(keys::robot_alive(robot).unwrap()).timeout(Duration::from_millis(500)).wait().unwrap();
+    let mut n = 0;
+    while let Ok(r) = replies.recv() {
+        if r.result().is_ok() {
+            n += 1;
+        }
+    }
+    n > 0
+}
+
+#[test]
+fn the_agent_executes_policy_chunks_and_publishes_every_key() {
+    let robot = "zt_main";
+    let port = free_port();
+    let t0 = schemas::time::now_ns();
+    let agent = start_agent(robot, port, "");
+    let far = peer(port);
+    let (_sub, watched) = watch(&far, robot);
+    let (_q, seen) = responder(&far, t0, |_| Behaviour::Answer);
+    wait_for("the agent's status", Duration::from_secs(10), || !watched.lock().unwrap().statuses.is_empty());
+    assert!(alive(&far, robot), "liveliness token");
+
+    let instruction = Instruction {
+        header: Some(HeaderSource::new("console").next()),
+        instruction_id: 7,
+        text: "lift the red cube with the left arm".into(),
+    };
+    publish(&far, keys::instruction(robot).unwrap(), &instruction);
+    std::thread::sleep(Duration::from_millis(100));
+    control(&far, robot, ControlCommand::Start);
+    let start = Instant::now();
+    wait_for("chunk-driven commands", Duration::from_secs(10), || {
+        watched.lock().unwrap().commands.iter().filter(|c| c.source == CommandSource::Chunk as i32).count() > 60
+    });
+    let run_time = start.elapsed();
+
+    // Undecodable control bytes are counted and reported, and the agent carries on.
+    far.put(keys::control(robot).unwrap(), vec![0xff, 0x01, 0x02]).encoding(codec::encoding::<Control>()).wait().unwrap();
+    far.put(keys::instruction(robot).unwrap(), b"text".to_vec()).wait().unwrap();
+    wait_for("decode error counters", Duration::from_secs(5), || {
+        agent.counter("decode_error.control.malformed") == 1 && agent.counter("decode_error.instruction.wrong_type") == 1
+    });
+
+    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let home: Vec<f32> = e.joints.iter().map(|j| j.state_to_command(j.home)).collect();
+    {
+        let w = watched.lock().unwrap();
+        let s = seen.lock().unwrap();
+        // Requests are self-contained: state, instruction, two frames of every camera.
+        let req = s.requests.last().unwrap();
+        assert_eq!(req.embodiment, "agilex_aloha");
+        assert_eq!(req.state.len(), 14);
+        assert_eq!(req.control_hz, 25.0);
+        assert_eq!(req.instruction_id, 7);
+        assert_eq!(req.instruction, instruction.text);
+        assert_eq!(req.episode_id, 1);
+        assert_eq!(req.images.len(), 6);
+        for cam in ["exterior", "right_wrist", "left_wrist"] {
+            let mut idx: Vec<u32> = req.images.iter().filter(|i| i.camera == cam).map(|i| i.history_index).collect();
+            idx.sort();
+            assert_eq!(idx, [0, 1], "{cam}");
+        }
+        let newest = req.images.iter().find(|i| i.history_index == 1 && !i.missing).unwrap();
+        let mut dec = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(&newest.data));
+        dec.decode().unwrap();
+        assert_eq!(dec.dimensions(), Some((160, 120)));
+
+        // Every key the agent owns was published.
+        for suffix in ["cam/exterior", "cam/right_wrist", "cam/left_wrist", "joint_state", "command", "chunk", "status", "events"] {
+            assert!(w.keys.contains(&format!("rdt/{robot}/{suffix}")), "missing {suffix}; saw {:?}", w.keys);
+        }
+        assert!(w.states > 50);
+        // Frames are real JPEGs with increasing sequence numbers per camera.
+        let ext: Vec<&(String, Vec<u8>, u64)> = w.frames.iter().filter(|f| f.0 == "exterior").collect();
+        assert!(ext.len() >= 5, "{} frames", ext.len());
+        assert!(ext.windows(2).all(|p| p[1].2 > p[0].2));
+        let mut dec = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(&ext.last().unwrap().1));
+        dec.decode().unwrap();
+
+        // Executed commands come from answered requests and follow the policy's sine.
+        let chunk_cmds: Vec<&JointCommand> = w.commands.iter().filter(|c| c.source == CommandSource::Chunk as i32).collect();
+        for c in &chunk_cmds {
+            assert!(s.answered.contains(&c.request_id), "command from unanswered request {}", c.request_id);
+        }
+        // Skip the first second: the crossfade from the held pose onto the sine.
+        let first_stamp = chunk_cmds[0].header.as_ref().unwrap().stamp_ns;
+        let mut checked = 0;
+        for c in chunk_cmds.iter().filter(|c| c.header.as_ref().unwrap().stamp_ns > first_stamp + 1_000_000_000) {
+            let t = c.header.as_ref().unwrap().stamp_ns;
+            for j in [0usize, 1, 7, 9] {
+                let expected = sine(&home, t0, t, j);
+                assert!((c.position[j] - expected).abs() < 0.02, "joint {j}: {} vs {expected}", c.position[j]);
+            }
+            checked += 1;
+        }
+        assert!(checked > 20, "only {checked} commands checked after {run_time:?}");
+        assert!(w.events.iter().any(|e| e.kind == EventKind::ModeChange as i32 && e.reason == "running"));
+        assert!(w.events.iter().any(|e| e.kind == EventKind::BadMessage as i32 && e.reason == "malformed"));
+    }
+    let status = agent.status();
+    assert_eq!(status.mode, Mode::Running as i32);
+    assert_eq!(status.instruction_id, 7);
+    assert!(status.chunks_accepted >= 1);
+    assert_eq!(status.requests_failed, 0);
+    assert!(status.loop_hz > 20.0 && status.loop_hz < 30.0, "{}", status.loop_hz);
+
+    // E-stop: latched, holding the measured pose; start is refused until reset.
+    control(&far, robot, ControlCommand::Estop);
+    wait_for("estop", Duration::from_secs(5), || agent.status().mode == Mode::Estop as i32);
+    let n = watched.lock().unwrap().commands.len();
+    wait_for("estop commands", Duration::from_secs(5), || watched.lock().unwrap().commands.len() > n + 5);
+    assert!(watched.lock().unwrap().commands.last().unwrap().source == CommandSource::Estop as i32);
+    control(&far, robot, ControlCommand::Start);
+    wait_for("refused start", Duration::from_secs(5), || agent.counter("control_refused.start") == 1);
+    assert!(agent.status().estop_latched);
+    control(&far, robot, ControlCommand::Reset);
+    wait_for("idle after reset", Duration::from_secs(5), || {
+        let s = agent.status();
+        s.mode == Mode::Idle as i32 && !s.estop_latched
+    });
+
+    agent.stop();
+    assert!(!alive(&far, robot), "the liveliness token goes with the agent");
+}
+
+#[test]
+fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
+    let robot = "zt_fail";
+    let port = free_port();
+    let t0 = schemas::time::now_ns();
+    let agent = start_agent(
+        robot,
+        port,
+        "timeout_ms = 300\nretry_backoff_ms = 100\ninitial_rtt_ms = 200\n",
+    );
+    let far = peer(port);
+    let (_sub, watched) = watch(&far, robot);
+    let (_q, seen) = responder(&far, t0, |id| match id {
+        1 => Behaviour::Refuse,
+        2 => Behaviour::AnswerLate(Duration::from_millis(700)),
+        _ => Behaviour::Answer,
+    });
+    wait_for("the agent's status", Duration::from_secs(10), || !watched.lock().unwrap().statuses.is_empty());
+    control(&far, robot, ControlCommand::Start);
+    wait_for("a chunk from a retry", Duration::from_secs(10), || agent.status().chunks_accepted >= 2);
+    // Let the late reply to request 2 arrive (700 ms after it was asked).
+    std::thread::sleep(Duration::from_millis(800));
+
+    assert_eq!(agent.counter("policy_error.overloaded"), 1);
+    assert!(agent.counter("request_timed_out") >= 1);
+    let status = agent.status();
+    assert!(status.requests_failed >= 1 && status.requests_timed_out >= 1, "{status:?}");
+    assert!(status.starved_ticks > 0, "the queue ran empty while the first requests failed");
+    let w = watched.lock().unwrap();
+    assert!(w.commands.iter().all(|c| c.request_id != 2), "a reply to an abandoned request was executed");
+    assert!(w.commands.iter().any(|c| c.request_id >= 3 && c.source == CommandSource::Chunk as i32));
+    assert!(w.events.iter().any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "policy_error"));
+    assert!(w.events.iter().any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "timeout"));
+    assert!(w.events.iter().any(|e| e.kind == EventKind::Starvation as i32));
+    assert!(seen.lock().unwrap().requests.len() >= 3);
+    drop(w);
+    agent.stop();
+}
