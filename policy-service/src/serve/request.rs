@@ -274,9 +274,15 @@ fn prepare_frames(
     Ok(frames)
 }
 
-/// Width and height from the JPEG headers, without decoding the pixels.
+/// Width and height from the JPEG headers, without decoding the pixels. Also refuses a stream
+/// without its end-of-image marker: the decoder fills a truncated frame with grey instead of
+/// failing, and half a frame is not an observation.
 fn jpeg_dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
     use zune_jpeg::zune_core::bytestream::ZCursor;
+    let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    if end < 2 || bytes[end - 2..end] != [0xFF, 0xD9] {
+        return Err("JPEG stream has no end-of-image marker (truncated?)".into());
+    }
     let mut decoder = zune_jpeg::JpegDecoder::new(ZCursor::new(bytes));
     decoder.decode_headers().map_err(|e| format!("not a JPEG: {e:?}"))?;
     let info = decoder.info().ok_or("not a JPEG: no frame header")?;
@@ -370,7 +376,8 @@ mod tests {
         r.images[0].data = b"not a jpeg at all".to_vec();
         cases.push((r, ErrorKind::BadImage));
         let mut r = request();
-        r.images[0].data.truncate(r.images[0].data.len() / 2);
+        let half = r.images[0].data.len() / 2;
+        r.images[0].data.truncate(half);
         cases.push((r, ErrorKind::BadImage));
         let mut r = request();
         r.images[1].camera = "top".into();
