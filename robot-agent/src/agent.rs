@@ -14,7 +14,9 @@ use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, Reque
 use crate::stats::Counters;
 use schemas::codec::{self, WireMessage};
 use schemas::keys;
-use schemas::messages::{AgentStatus, Control, ControlCommand, Counter, EventKind, Instruction, Severity};
+use schemas::messages::{
+    AgentStatus, Control, ControlCommand, Counter, EventKind, Instruction, Severity,
+};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, SyncSender};
 use std::sync::{Arc, Mutex};
@@ -38,7 +40,10 @@ pub enum AgentError {
 
 fn zenoh_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> AgentError {
     let what = what.into();
-    move |e| AgentError::Zenoh { what, message: e.to_string() }
+    move |e| AgentError::Zenoh {
+        what,
+        message: e.to_string(),
+    }
 }
 
 /// Entry points.
@@ -53,20 +58,34 @@ impl Agent {
     }
 
     /// Starts the agent on a given backend (a hardware driver, a prepared simulator).
-    pub fn start_with_backend(config: AgentConfig, backend: Backend) -> Result<AgentHandle, AgentError> {
+    pub fn start_with_backend(
+        config: AgentConfig,
+        backend: Backend,
+    ) -> Result<AgentHandle, AgentError> {
         Self::start_with_clock(config, backend, Arc::new(SystemClock))
     }
 
     /// As [`Agent::start_with_backend`], with the clock the executor compares due times against
     /// (it must agree with the robot's joint-reading stamps).
-    pub fn start_with_clock(config: AgentConfig, backend: Backend, clock: Arc<dyn Clock>) -> Result<AgentHandle, AgentError> {
+    pub fn start_with_clock(
+        config: AgentConfig,
+        backend: Backend,
+        clock: Arc<dyn Clock>,
+    ) -> Result<AgentHandle, AgentError> {
         let v = config.validate()?;
         let robot = backend.robot();
-        if robot.embodiment().joint_names() != v.embodiment.joint_names() || robot.embodiment().cameras != v.embodiment.cameras {
-            return Err(AgentError::EmbodimentMismatch { robot: robot.embodiment().name.clone(), config: v.embodiment.name.clone() });
+        if robot.embodiment().joint_names() != v.embodiment.joint_names()
+            || robot.embodiment().cameras != v.embodiment.cameras
+        {
+            return Err(AgentError::EmbodimentMismatch {
+                robot: robot.embodiment().name.clone(),
+                config: v.embodiment.name.clone(),
+            });
         }
         let robot_id = config.robot_id.clone();
-        let session = zenoh::open(config.zenoh_config()?).wait().map_err(zenoh_err("opening the session"))?;
+        let session = zenoh::open(config.zenoh_config()?)
+            .wait()
+            .map_err(zenoh_err("opening the session"))?;
         let stop = Arc::new(AtomicBool::new(false));
         let counters = Arc::new(Counters::new());
         let (outbox, out_rx) = Outbox::new(config.control.publish_queue, counters.clone());
@@ -85,10 +104,20 @@ impl Agent {
             robot_id: robot_id.clone(),
         };
         handle.publisher = Some(
-            Publisher::spawn(&session, &robot_id, out_rx, counters.clone(), stop.clone()).map_err(zenoh_err("declaring publishers"))?,
+            Publisher::spawn(&session, &robot_id, out_rx, counters.clone(), stop.clone())
+                .map_err(zenoh_err("declaring publishers"))?,
         );
-        let alive = keys::robot_alive(&robot_id).map_err(|e| AgentError::Zenoh { what: "alive key".into(), message: e.to_string() })?;
-        handle.token = Some(session.liveliness().declare_token(alive).wait().map_err(zenoh_err("liveliness token"))?);
+        let alive = keys::robot_alive(&robot_id).map_err(|e| AgentError::Zenoh {
+            what: "alive key".into(),
+            message: e.to_string(),
+        })?;
+        handle.token = Some(
+            session
+                .liveliness()
+                .declare_token(alive)
+                .wait()
+                .map_err(zenoh_err("liveliness token"))?,
+        );
 
         let frames = Arc::new(FrameStore::new(&v.embodiment.cameras));
         for (index, name) in v.embodiment.cameras.iter().enumerate() {
@@ -104,7 +133,10 @@ impl Agent {
                 stop: stop.clone(),
                 robot_id: robot_id.clone(),
             };
-            handle.threads.push(cam.spawn(&session).map_err(zenoh_err(format!("camera {name}")))?);
+            handle.threads.push(
+                cam.spawn(&session)
+                    .map_err(zenoh_err(format!("camera {name}")))?,
+            );
         }
 
         let (inbound_tx, inbound_rx) = mpsc::sync_channel::<Inbound>(64);
@@ -132,7 +164,10 @@ impl Agent {
         let request_stats = Arc::new(Mutex::new(RequestStats::default()));
         let (chunk_tx, chunk_rx) = mpsc::sync_channel(4);
         let selector = match &v.service {
-            Some(s) => keys::policy_infer(s).map_err(|e| AgentError::Zenoh { what: "service key".into(), message: e.to_string() })?,
+            Some(s) => keys::policy_infer(s).map_err(|e| AgentError::Zenoh {
+                what: "service key".into(),
+                message: e.to_string(),
+            })?,
             None => keys::ANY_POLICY_INFER.to_string(),
         };
         let r = &config.requester;
@@ -159,11 +194,16 @@ impl Agent {
             stop: stop.clone(),
         };
         handle.threads.push(
-            requester::spawn(session.clone(), settings, links)
-                .map_err(|e| AgentError::Thread { name: "requester".into(), message: e.to_string() })?,
+            requester::spawn(session.clone(), settings, links).map_err(|e| AgentError::Thread {
+                name: "requester".into(),
+                message: e.to_string(),
+            })?,
         );
 
-        let instruction = config.instruction.clone().or_else(|| backend.default_instruction());
+        let instruction = config
+            .instruction
+            .clone()
+            .or_else(|| backend.default_instruction());
         let control = ControlLoop::new(
             backend,
             v.embodiment.clone(),
@@ -195,7 +235,10 @@ impl Agent {
             std::thread::Builder::new()
                 .name("control".into())
                 .spawn(move || control.run())
-                .map_err(|e| AgentError::Thread { name: "control".into(), message: e.to_string() })?,
+                .map_err(|e| AgentError::Thread {
+                    name: "control".into(),
+                    message: e.to_string(),
+                })?,
         );
         Ok(handle)
     }
@@ -212,7 +255,10 @@ fn subscribe<M: WireMessage + Send + 'static>(
     events: Arc<EventSink>,
     wrap: fn(M) -> Inbound,
 ) -> Result<zenoh::pubsub::Subscriber<()>, AgentError> {
-    let key = key.map_err(|e| AgentError::Zenoh { what: format!("{topic} key"), message: e.to_string() })?;
+    let key = key.map_err(|e| AgentError::Zenoh {
+        what: format!("{topic} key"),
+        message: e.to_string(),
+    })?;
     session
         .declare_subscriber(key)
         .callback(move |sample| {
@@ -225,7 +271,13 @@ fn subscribe<M: WireMessage + Send + 'static>(
                 }
                 Err(e) => {
                     counters.incr(&format!("decode_error.{topic}.{}", e.reason()));
-                    events.emit(EventKind::BadMessage, Severity::Warning, e.reason(), "", format!("bad {topic} message: {e}"));
+                    events.emit(
+                        EventKind::BadMessage,
+                        Severity::Warning,
+                        e.reason(),
+                        "",
+                        format!("bad {topic} message: {e}"),
+                    );
                 }
             }
         })
@@ -255,12 +307,18 @@ impl AgentHandle {
 
     /// The latest AgentStatus the control loop built (default before the first).
     pub fn status(&self) -> AgentStatus {
-        self.status.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.status
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Loop timing over the whole run.
     pub fn loop_report(&self) -> LoopReport {
-        self.report.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        self.report
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
     }
 
     /// Every counter, by name.
@@ -276,8 +334,13 @@ impl AgentHandle {
     /// Sends a Control command in-process (the same path as one received over Zenoh).
     /// Returns false if the inbound queue is full.
     pub fn control(&self, command: ControlCommand) -> bool {
-        let msg = Control { header: None, command: command as i32 };
-        self.inbound.as_ref().is_some_and(|tx| tx.try_send(Inbound::Control(msg)).is_ok())
+        let msg = Control {
+            header: None,
+            command: command as i32,
+        };
+        self.inbound
+            .as_ref()
+            .is_some_and(|tx| tx.try_send(Inbound::Control(msg)).is_ok())
     }
 
     /// The agent's Zenoh session (for in-process tools that want to share it).

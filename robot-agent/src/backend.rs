@@ -27,12 +27,27 @@ pub enum BackendError {
 
 impl Backend {
     /// Builds the backend a config names.
-    pub fn from_config(config: &AgentConfig, embodiment: &Embodiment) -> Result<Backend, BackendError> {
+    pub fn from_config(
+        config: &AgentConfig,
+        embodiment: &Embodiment,
+    ) -> Result<Backend, BackendError> {
         match &config.backend {
             BackendConfig::Sim(sim) => {
-                let task: Task = sim.task.parse().map_err(|e: SimError| BackendError::Task(e.to_string()))?;
-                let sim_config = SimConfig { task, seed: sim.seed, width: sim.width, height: sim.height, ..SimConfig::default() };
-                Ok(Backend::Sim(Arc::new(SimRobot::new(embodiment.clone(), sim_config)?)))
+                let task: Task = sim
+                    .task
+                    .parse()
+                    .map_err(|e: SimError| BackendError::Task(e.to_string()))?;
+                let sim_config = SimConfig {
+                    task,
+                    seed: sim.seed,
+                    width: sim.width,
+                    height: sim.height,
+                    ..SimConfig::default()
+                };
+                Ok(Backend::Sim(Arc::new(SimRobot::new(
+                    embodiment.clone(),
+                    sim_config,
+                )?)))
             }
         }
     }

@@ -34,7 +34,14 @@ pub struct BenchOptions {
 
 impl Default for BenchOptions {
     fn default() -> Self {
-        BenchOptions { frames: 100, seconds: 10.0, rates: vec![25.0, 50.0], width: 640, height: 480, camera_hz: 25.0 }
+        BenchOptions {
+            frames: 100,
+            seconds: 10.0,
+            rates: vec![25.0, 50.0],
+            width: 640,
+            height: 480,
+            camera_hz: 25.0,
+        }
     }
 }
 
@@ -75,22 +82,43 @@ impl Row {
 
 /// Runs every benchmark, calling `emit` with each row as soon as it is measured.
 pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchRunError> {
-    let embodiment = Embodiment::builtin("agilex_aloha").map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
-    let sim = SimConfig { task: Task::LiftRedLeft, seed: 1, width: opts.width, height: opts.height, ..SimConfig::default() };
+    let embodiment = Embodiment::builtin("agilex_aloha")
+        .map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
+    let sim = SimConfig {
+        task: Task::LiftRedLeft,
+        seed: 1,
+        width: opts.width,
+        height: opts.height,
+        ..SimConfig::default()
+    };
     let r = render_three(&embodiment, sim, opts.frames)?;
-    let ms = |s: &Stats| [("p50_ms", s.p50_ms), ("p99_ms", s.p99_ms), ("max_ms", s.max_ms)];
+    let ms = |s: &Stats| {
+        [
+            ("p50_ms", s.p50_ms),
+            ("p99_ms", s.p99_ms),
+            ("max_ms", s.max_ms),
+        ]
+    };
     for c in &r.cameras {
         for (stage, stats) in [("render", &c.render), ("encode", &c.encode)] {
             let mut values = vec![("frames", r.frames as f64)];
             values.extend(ms(stats));
             values.push(("jpeg_kib", c.mean_jpeg_bytes as f64 / 1024.0));
-            emit(&Row { bench: "sim_camera", label: format!("{} {stage} {}x{}", c.camera, r.width, r.height), values });
+            emit(&Row {
+                bench: "sim_camera",
+                label: format!("{} {stage} {}x{}", c.camera, r.width, r.height),
+                values,
+            });
         }
     }
     let mut values = vec![("frames", r.frames as f64)];
     values.extend(ms(&r.all_cameras));
     values.push(("budget_ms", 1e3 / embodiment.control_hz));
-    emit(&Row { bench: "sim_camera", label: format!("all 3 render+encode {}x{}", r.width, r.height), values });
+    emit(&Row {
+        bench: "sim_camera",
+        label: format!("all 3 render+encode {}x{}", r.width, r.height),
+        values,
+    });
     for &rate in &opts.rates {
         emit(&loop_jitter(opts, rate)?);
     }
@@ -99,7 +127,9 @@ pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchR
 
 fn free_port() -> Result<u16, BenchRunError> {
     let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(BenchRunError::Port)?;
-    l.local_addr().map(|a| a.port()).map_err(BenchRunError::Port)
+    l.local_addr()
+        .map(|a| a.port())
+        .map_err(BenchRunError::Port)
 }
 
 /// Runs the agent at `rate` Hz for `opts.seconds` and reports its tick lateness.
@@ -132,7 +162,9 @@ service = "bench"
 
     // The far side: a second session that receives everything and answers inference requests.
     let far = zenoh::open(
-        ZenohSettings::loopback(None, &[port]).to_config().map_err(|e| BenchRunError::Zenoh(e.to_string()))?,
+        ZenohSettings::loopback(None, &[port])
+            .to_config()
+            .map_err(|e| BenchRunError::Zenoh(e.to_string()))?,
     )
     .wait()
     .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
@@ -145,20 +177,30 @@ service = "bench"
         })
         .wait()
         .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
-    let embodiment = Embodiment::builtin("agilex_aloha").map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
-    let _responder = declare_hold_responder(&far, "bench", embodiment).map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+    let embodiment = Embodiment::builtin("agilex_aloha")
+        .map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
+    let _responder = declare_hold_responder(&far, "bench", embodiment)
+        .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
 
     let agent = Agent::start(config)?;
     std::thread::sleep(Duration::from_secs_f64(opts.seconds));
     let report = agent.loop_report();
     let status = agent.status();
-    let dropped: u64 = agent.counters().iter().filter(|c| c.name.starts_with("publish_dropped.")).map(|c| c.value).sum();
+    let dropped: u64 = agent
+        .counters()
+        .iter()
+        .filter(|c| c.name.starts_with("publish_dropped."))
+        .map(|c| c.value)
+        .sum();
     agent.stop();
     let _ = far.close().wait();
     let l = &report.lateness;
     Ok(Row {
         bench: "control_loop",
-        label: format!("{rate} Hz, 3 cams {}x{} @ {} Hz", opts.width, opts.height, opts.camera_hz),
+        label: format!(
+            "{rate} Hz, 3 cams {}x{} @ {} Hz",
+            opts.width, opts.height, opts.camera_hz
+        ),
         values: vec![
             ("ticks", report.ticks as f64),
             ("jitter_p50_us", l.quantile_us(0.5)),
@@ -187,11 +229,22 @@ pub fn declare_hold_responder(
     session
         .declare_queryable(key)
         .callback(move |query| {
-            let Some(payload) = query.payload() else { return };
-            let Some(encoding) = query.encoding() else { return };
-            let Ok(req) = codec::decode::<InferenceRequest>(&payload.to_bytes(), encoding) else { return };
+            let Some(payload) = query.payload() else {
+                return;
+            };
+            let Some(encoding) = query.encoding() else {
+                return;
+            };
+            let Ok(req) = codec::decode::<InferenceRequest>(&payload.to_bytes(), encoding) else {
+                return;
+            };
             const STEPS: usize = 64;
-            let row: Vec<f32> = embodiment.joints.iter().zip(&req.state).map(|(j, &s)| j.state_to_command(s)).collect();
+            let row: Vec<f32> = embodiment
+                .joints
+                .iter()
+                .zip(&req.state)
+                .map(|(j, &s)| j.state_to_command(s))
+                .collect();
             let chunk = ActionChunk {
                 header: Some(headers.next()),
                 request_id: req.request_id,
@@ -200,7 +253,12 @@ pub fn declare_hold_responder(
                 trained: false,
                 steps: STEPS as u32,
                 dims: row.len() as u32,
-                values: row.iter().copied().cycle().take(STEPS * row.len()).collect(),
+                values: row
+                    .iter()
+                    .copied()
+                    .cycle()
+                    .take(STEPS * row.len())
+                    .collect(),
                 state_stamp_ns: req.state_stamp_ns,
                 control_hz: req.control_hz,
                 instruction_id: req.instruction_id,
@@ -229,7 +287,13 @@ pub fn print_table(rows: &[Row]) {
         let cells: Vec<String> = row
             .values
             .iter()
-            .map(|(_, v)| if v.fract() == 0.0 { format!("{v:>15}") } else { format!("{v:>15.3}") })
+            .map(|(_, v)| {
+                if v.fract() == 0.0 {
+                    format!("{v:>15}")
+                } else {
+                    format!("{v:>15.3}")
+                }
+            })
             .collect();
         println!("{:<44}{}", row.label, cells.join(""));
     }

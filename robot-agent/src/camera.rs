@@ -38,7 +38,10 @@ pub struct FrameStore {
 
 impl FrameStore {
     pub fn new(cameras: &[String]) -> Self {
-        FrameStore { cameras: cameras.to_vec(), frames: cameras.iter().map(|_| Mutex::new([None, None])).collect() }
+        FrameStore {
+            cameras: cameras.to_vec(),
+            frames: cameras.iter().map(|_| Mutex::new([None, None])).collect(),
+        }
     }
 
     pub fn cameras(&self) -> &[String] {
@@ -56,7 +59,9 @@ impl FrameStore {
 
     /// `[t-1, t]` of camera `index` (either may be missing).
     pub fn latest_two(&self, index: usize) -> [Option<StoredFrame>; 2] {
-        self.frames.get(index).map_or([None, None], |slot| slot.lock().unwrap_or_else(|p| p.into_inner()).clone())
+        self.frames.get(index).map_or([None, None], |slot| {
+            slot.lock().unwrap_or_else(|p| p.into_inner()).clone()
+        })
     }
 }
 
@@ -106,7 +111,9 @@ impl CameraThread {
             .encoding(codec::encoding::<CompressedImage>())
             .congestion_control(CongestionControl::Drop)
             .wait()?;
-        let thread = std::thread::Builder::new().name(format!("camera-{}", self.name)).spawn(move || self.run(publisher));
+        let thread = std::thread::Builder::new()
+            .name(format!("camera-{}", self.name))
+            .spawn(move || self.run(publisher));
         thread.map_err(|e| e.to_string().into())
     }
 
@@ -130,34 +137,71 @@ impl CameraThread {
                 Ok(frame) => self.publish(&publisher, &headers, frame),
                 Err(e) => {
                     self.counters.incr(&format!("camera_error.{}", self.name));
-                    self.events.emit(EventKind::BadMessage, Severity::Error, "camera_error", "", format!("camera {}: {e}", self.name));
+                    self.events.emit(
+                        EventKind::BadMessage,
+                        Severity::Error,
+                        "camera_error",
+                        "",
+                        format!("camera {}: {e}", self.name),
+                    );
                 }
             }
             // Skip the slots a slow capture overran instead of bursting to catch up.
-            let next = ((start.elapsed().as_secs_f64() / self.period.as_secs_f64()).floor() as u32 + 1).max(k + 1);
+            let next = ((start.elapsed().as_secs_f64() / self.period.as_secs_f64()).floor() as u32
+                + 1)
+            .max(k + 1);
             if next > k + 1 {
-                self.counters.add(&format!("camera_overrun.{}", self.name), u64::from(next - k - 1));
+                self.counters.add(
+                    &format!("camera_overrun.{}", self.name),
+                    u64::from(next - k - 1),
+                );
             }
             k = next;
         }
     }
 
-    fn publish(&self, publisher: &zenoh::pubsub::Publisher<'static>, headers: &HeaderSource, frame: CameraFrame) {
-        let CameraFrame { jpeg, width, height, stamp_ns, .. } = frame;
+    fn publish(
+        &self,
+        publisher: &zenoh::pubsub::Publisher<'static>,
+        headers: &HeaderSource,
+        frame: CameraFrame,
+    ) {
+        let CameraFrame {
+            jpeg,
+            width,
+            height,
+            stamp_ns,
+            ..
+        } = frame;
         let jpeg = Bytes::from(jpeg);
-        let stored = StoredFrame { stamp_ns, width, height, jpeg: jpeg.clone() };
+        let stored = StoredFrame {
+            stamp_ns,
+            width,
+            height,
+            jpeg: jpeg.clone(),
+        };
         self.frames.push(self.index, stored);
         let msg = CompressedImage {
-            timestamp: Timestamp::new_checked((stamp_ns / 1_000_000_000) as u32, (stamp_ns % 1_000_000_000) as u32),
+            timestamp: Timestamp::new_checked(
+                (stamp_ns / 1_000_000_000) as u32,
+                (stamp_ns % 1_000_000_000) as u32,
+            ),
             frame_id: self.name.clone(),
             data: jpeg,
             format: "jpeg".into(),
         };
         let header = headers.next();
-        let put = publisher.put(codec::encode(&msg)).attachment(codec::frame_attachment(&header)).wait();
+        let put = publisher
+            .put(codec::encode(&msg))
+            .attachment(codec::frame_attachment(&header))
+            .wait();
         match put {
-            Ok(()) => self.counters.incr(&format!("frames_published.{}", self.name)),
-            Err(_) => self.counters.incr(&format!("publish_error.cam.{}", self.name)),
+            Ok(()) => self
+                .counters
+                .incr(&format!("frames_published.{}", self.name)),
+            Err(_) => self
+                .counters
+                .incr(&format!("publish_error.cam.{}", self.name)),
         }
     }
 }

@@ -32,7 +32,9 @@ pub struct FakeClock {
 impl FakeClock {
     /// A fake clock reading `start_ns`.
     pub fn new(start_ns: u64) -> Self {
-        FakeClock { now: Arc::new(AtomicU64::new(start_ns)) }
+        FakeClock {
+            now: Arc::new(AtomicU64::new(start_ns)),
+        }
     }
 
     /// Moves time forward by `d`.

@@ -71,13 +71,23 @@ pub const REFERENCE: &str = r#"CONFIG FILE (TOML; unknown keys are errors; paths
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: cannot read: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("{origin}: field `{field}`: {message}")]
-    Field { origin: String, field: String, message: String },
+    Field {
+        origin: String,
+        field: String,
+        message: String,
+    },
     #[error("{origin}: field `embodiment`: {source}")]
-    Embodiment { origin: String, source: EmbodimentError },
+    Embodiment {
+        origin: String,
+        source: EmbodimentError,
+    },
 }
 
 /// The whole file.
@@ -158,7 +168,12 @@ pub struct ControlSection {
 
 impl Default for ControlSection {
     fn default() -> Self {
-        ControlSection { rate_hz: None, status_hz: 4.0, homing_speed: 0.5, publish_queue: 256 }
+        ControlSection {
+            rate_hz: None,
+            status_hz: 4.0,
+            homing_speed: 0.5,
+            publish_queue: 256,
+        }
     }
 }
 
@@ -172,7 +187,10 @@ pub struct CameraSection {
 
 impl Default for CameraSection {
     fn default() -> Self {
-        CameraSection { rate_hz: 25.0, nice: 10 }
+        CameraSection {
+            rate_hz: 25.0,
+            nice: 10,
+        }
     }
 }
 
@@ -249,7 +267,10 @@ impl AgentConfig {
     /// Reads, parses and validates a config file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         let config = Self::from_toml(&text, &path.display().to_string(), &base)?;
         config.validate()?;
@@ -258,15 +279,21 @@ impl AgentConfig {
 
     /// Parses TOML text (not yet validated); `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str, base_dir: &Path) -> Result<Self, ConfigError> {
-        let mut config: AgentConfig =
-            toml::from_str(text).map_err(|e| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() })?;
+        let mut config: AgentConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
         config.base_dir = base_dir.to_path_buf();
         config.origin = origin.to_string();
         Ok(config)
     }
 
     fn field(&self, field: &str, message: impl Into<String>) -> ConfigError {
-        ConfigError::Field { origin: self.origin_name(), field: field.to_string(), message: message.into() }
+        ConfigError::Field {
+            origin: self.origin_name(),
+            field: field.to_string(),
+            message: message.into(),
+        }
     }
 
     fn origin_name(&self) -> String {
@@ -288,18 +315,24 @@ impl AgentConfig {
 
     /// The embodiment named by `embodiment` (a built-in name or a file).
     pub fn load_embodiment(&self) -> Result<Embodiment, ConfigError> {
-        let is_builtin = schemas::embodiment::BUILTIN.iter().any(|(n, _)| *n == self.embodiment);
+        let is_builtin = schemas::embodiment::BUILTIN
+            .iter()
+            .any(|(n, _)| *n == self.embodiment);
         let result = if is_builtin {
             Embodiment::builtin(&self.embodiment)
         } else {
             Embodiment::load(self.resolve_path(Path::new(&self.embodiment)))
         };
-        result.map_err(|source| ConfigError::Embodiment { origin: self.origin_name(), source })
+        result.map_err(|source| ConfigError::Embodiment {
+            origin: self.origin_name(),
+            source,
+        })
     }
 
     /// Checks every field and derives the runtime settings.
     pub fn validate(&self) -> Result<Validated, ConfigError> {
-        schemas::keys::joint_state(&self.robot_id).map_err(|e| self.field("robot_id", e.to_string()))?;
+        schemas::keys::joint_state(&self.robot_id)
+            .map_err(|e| self.field("robot_id", e.to_string()))?;
         if let Some(text) = &self.instruction {
             if text.trim().is_empty() {
                 return Err(self.field("instruction", "must not be empty (leave it out instead)"));
@@ -309,7 +342,13 @@ impl AgentConfig {
         match &self.backend {
             BackendConfig::Sim(sim) => {
                 if !(16..=4096).contains(&sim.width) || !(16..=4096).contains(&sim.height) {
-                    return Err(self.field("backend.width", format!("{}x{} is not a resolution in 16..=4096", sim.width, sim.height)));
+                    return Err(self.field(
+                        "backend.width",
+                        format!(
+                            "{}x{} is not a resolution in 16..=4096",
+                            sim.width, sim.height
+                        ),
+                    ));
                 }
                 if sim.task.trim().is_empty() {
                     return Err(self.field("backend.task", "must not be empty"));
@@ -319,20 +358,35 @@ impl AgentConfig {
         let c = &self.control;
         let rate_hz = c.rate_hz.unwrap_or(embodiment.control_hz);
         if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= 1000.0) {
-            return Err(self.field("control.rate_hz", format!("{rate_hz} is not a rate in (0, 1000] Hz")));
+            return Err(self.field(
+                "control.rate_hz",
+                format!("{rate_hz} is not a rate in (0, 1000] Hz"),
+            ));
         }
         if !(c.status_hz.is_finite() && c.status_hz > 0.0 && c.status_hz <= rate_hz) {
-            return Err(self.field("control.status_hz", format!("{} must be in (0, rate_hz = {rate_hz}]", c.status_hz)));
+            return Err(self.field(
+                "control.status_hz",
+                format!("{} must be in (0, rate_hz = {rate_hz}]", c.status_hz),
+            ));
         }
         if !(c.homing_speed.is_finite() && c.homing_speed > 0.0 && c.homing_speed <= 1.0) {
-            return Err(self.field("control.homing_speed", format!("{} must be in (0, 1]", c.homing_speed)));
+            return Err(self.field(
+                "control.homing_speed",
+                format!("{} must be in (0, 1]", c.homing_speed),
+            ));
         }
         if !(8..=65536).contains(&c.publish_queue) {
-            return Err(self.field("control.publish_queue", format!("{} must be in 8..=65536", c.publish_queue)));
+            return Err(self.field(
+                "control.publish_queue",
+                format!("{} must be in 8..=65536", c.publish_queue),
+            ));
         }
         let cam = &self.cameras;
         if !(cam.rate_hz.is_finite() && cam.rate_hz > 0.0 && cam.rate_hz <= 120.0) {
-            return Err(self.field("cameras.rate_hz", format!("{} is not a rate in (0, 120] Hz", cam.rate_hz)));
+            return Err(self.field(
+                "cameras.rate_hz",
+                format!("{} is not a rate in (0, 120] Hz", cam.rate_hz),
+            ));
         }
         if !(0..=19).contains(&cam.nice) {
             return Err(self.field("cameras.nice", format!("{} must be in 0..=19", cam.nice)));
@@ -342,13 +396,21 @@ impl AgentConfig {
             BlendKind::Replace => Blend::Replace,
             BlendKind::Crossfade => {
                 if !(1..=1000).contains(&e.blend_steps) {
-                    return Err(self.field("executor.blend_steps", format!("{} must be in 1..=1000", e.blend_steps)));
+                    return Err(self.field(
+                        "executor.blend_steps",
+                        format!("{} must be in 1..=1000", e.blend_steps),
+                    ));
                 }
-                Blend::Crossfade { steps: e.blend_steps }
+                Blend::Crossfade {
+                    steps: e.blend_steps,
+                }
             }
             BlendKind::Ensemble => {
                 if !(e.ensemble_m.is_finite() && e.ensemble_m >= 0.0) {
-                    return Err(self.field("executor.ensemble_m", format!("{} must be finite and >= 0", e.ensemble_m)));
+                    return Err(self.field(
+                        "executor.ensemble_m",
+                        format!("{} must be finite and >= 0", e.ensemble_m),
+                    ));
                 }
                 Blend::Ensemble { m: e.ensemble_m }
             }
@@ -363,7 +425,8 @@ impl AgentConfig {
         let service = match r.service.as_str() {
             "any" | "*" => None,
             name => {
-                schemas::keys::policy_infer(name).map_err(|err| self.field("requester.service", err.to_string()))?;
+                schemas::keys::policy_infer(name)
+                    .map_err(|err| self.field("requester.service", err.to_string()))?;
                 Some(name.to_string())
             }
         };
@@ -371,7 +434,10 @@ impl AgentConfig {
             return Err(self.field("requester.timeout_ms", "must be positive"));
         }
         if !(1..=8).contains(&r.max_in_flight) {
-            return Err(self.field("requester.max_in_flight", format!("{} must be in 1..=8", r.max_in_flight)));
+            return Err(self.field(
+                "requester.max_in_flight",
+                format!("{} must be in 1..=8", r.max_in_flight),
+            ));
         }
         if r.initial_rtt_ms == 0 {
             return Err(self.field("requester.initial_rtt_ms", "must be positive"));
@@ -409,7 +475,9 @@ impl AgentConfig {
         settings.to_config().map_err(|e| {
             let field = match &e {
                 schemas::transport::TransportError::File { .. } => "zenoh.config_file".to_string(),
-                schemas::transport::TransportError::Setting { field, .. } => format!("zenoh.{field}"),
+                schemas::transport::TransportError::Setting { field, .. } => {
+                    format!("zenoh.{field}")
+                }
             };
             self.field(&field, e.to_string())
         })
@@ -446,21 +514,45 @@ listen = ["tcp/127.0.0.1:0"]
     #[test]
     fn bad_fields_are_named() {
         let cases = [
-            (GOOD.replace("robot_id = \"r1\"", "robot_id = \"r 1\""), "robot_id"),
-            (format!("{GOOD}[control]\nrate_hz = -3.0\n"), "control.rate_hz"),
-            (format!("{GOOD}[executor]\nblend = \"crossfade\"\nblend_steps = 0\n"), "executor.blend_steps"),
-            (format!("{GOOD}[requester]\nservice = \"a/b\"\n"), "requester.service"),
-            (format!("{GOOD}[safety]\nvelocity_scale = 2.0\n"), "safety.velocity_scale"),
+            (
+                GOOD.replace("robot_id = \"r1\"", "robot_id = \"r 1\""),
+                "robot_id",
+            ),
+            (
+                format!("{GOOD}[control]\nrate_hz = -3.0\n"),
+                "control.rate_hz",
+            ),
+            (
+                format!("{GOOD}[executor]\nblend = \"crossfade\"\nblend_steps = 0\n"),
+                "executor.blend_steps",
+            ),
+            (
+                format!("{GOOD}[requester]\nservice = \"a/b\"\n"),
+                "requester.service",
+            ),
+            (
+                format!("{GOOD}[safety]\nvelocity_scale = 2.0\n"),
+                "safety.velocity_scale",
+            ),
             (
                 format!("{GOOD}[[safety.joints]]\nname = \"left_joint1\"\nvelocity_max = 9.0\n"),
                 "safety.joints[0].velocity_max",
             ),
-            (GOOD.replace("listen = [\"tcp/127.0.0.1:0\"]", "connect = [\"nonsense\"]"), "zenoh.connect"),
-            (format!("{GOOD}[cameras]\nrate_hz = 0.0\n"), "cameras.rate_hz"),
+            (
+                GOOD.replace("listen = [\"tcp/127.0.0.1:0\"]", "connect = [\"nonsense\"]"),
+                "zenoh.connect",
+            ),
+            (
+                format!("{GOOD}[cameras]\nrate_hz = 0.0\n"),
+                "cameras.rate_hz",
+            ),
         ];
         for (text, field) in cases {
             let err = parse(&text).unwrap_err().to_string();
-            assert!(err.starts_with("agent.toml") && err.contains(&format!("`{field}`")), "{field}: {err}");
+            assert!(
+                err.starts_with("agent.toml") && err.contains(&format!("`{field}`")),
+                "{field}: {err}"
+            );
         }
         for (text, needle) in [
             (format!("{GOOD}[executor]\nblend = \"average\"\n"), "blend"),
@@ -469,10 +561,20 @@ listen = ["tcp/127.0.0.1:0"]
             (format!("{GOOD}[control]\nrate_hz = \"fast\"\n"), "rate_hz"),
         ] {
             let err = parse(&text).unwrap_err().to_string();
-            assert!(err.starts_with("agent.toml") && err.contains(needle), "{needle}: {err}");
+            assert!(
+                err.starts_with("agent.toml") && err.contains(needle),
+                "{needle}: {err}"
+            );
         }
-        let err = parse(&GOOD.replace("robot_id = \"r1\"", "robot_id = \"r1\"\nembodiment = \"nope.toml\"")).unwrap_err();
-        assert!(err.to_string().contains("`embodiment`") && err.to_string().contains("nope.toml"), "{err}");
+        let err = parse(&GOOD.replace(
+            "robot_id = \"r1\"",
+            "robot_id = \"r1\"\nembodiment = \"nope.toml\"",
+        ))
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("`embodiment`") && err.to_string().contains("nope.toml"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -19,8 +19,8 @@ use crate::safety::{Intervention, SafetyFilter};
 use crate::stats::{Counters, Window};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{
-    AgentStatus, CommandSource, Control, ControlCommand, EventKind, HeaderSource, Instruction, JointCommand, JointState,
-    Severity, StageTimings,
+    AgentStatus, CommandSource, Control, ControlCommand, EventKind, HeaderSource, Instruction,
+    JointCommand, JointState, Severity, StageTimings,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, TryRecvError};
@@ -46,7 +46,11 @@ const BUCKET_US: f64 = 10.0;
 
 impl Default for LatenessHistogram {
     fn default() -> Self {
-        LatenessHistogram { buckets: vec![0; 100_000], max_us: 0.0, count: 0 }
+        LatenessHistogram {
+            buckets: vec![0; 100_000],
+            max_us: 0.0,
+            count: 0,
+        }
     }
 }
 
@@ -204,7 +208,13 @@ impl ControlLoop {
     /// Measured joints in command units (the e-stop hold and the start-up hold).
     fn measured_command(&self) -> Vec<f32> {
         match &self.last_reading {
-            Some(r) => self.embodiment.joints.iter().zip(&r.positions).map(|(j, &p)| j.state_to_command(p)).collect(),
+            Some(r) => self
+                .embodiment
+                .joints
+                .iter()
+                .zip(&r.positions)
+                .map(|(j, &p)| j.state_to_command(p))
+                .collect(),
             None => self.last_command.clone(),
         }
     }
@@ -224,12 +234,21 @@ impl ControlLoop {
                     EventKind::BadMessage,
                     Severity::Error,
                     "state_length",
-                    format!("robot reported {} joint positions, expected {}", r.positions.len(), self.embodiment.dims()),
+                    format!(
+                        "robot reported {} joint positions, expected {}",
+                        r.positions.len(),
+                        self.embodiment.dims()
+                    ),
                 );
             }
             Err(e) => {
                 self.links.counters.incr("robot_error.read_state");
-                self.event(EventKind::BadMessage, Severity::Error, "read_state", format!("reading the joints failed: {e}"));
+                self.event(
+                    EventKind::BadMessage,
+                    Severity::Error,
+                    "read_state",
+                    format!("reading the joints failed: {e}"),
+                );
             }
         }
     }
@@ -265,7 +284,8 @@ impl ControlLoop {
             self.robot.advance(self.period * steps as u32);
             let late_us = late.as_secs_f64() * 1e6;
             self.lateness.push(late_us);
-            self.tick_starts.push(began.duration_since(start).as_secs_f64());
+            self.tick_starts
+                .push(began.duration_since(start).as_secs_f64());
             self.tick();
             let work_us = began.elapsed().as_secs_f64() * 1e6;
             {
@@ -286,13 +306,28 @@ impl ControlLoop {
         self.drain_inbound(now_ns);
         let measured = self.measured_command();
         let (target, source, request_id) = self.choose_target(now_ns);
-        let latched = self.safety.apply(&target, &self.last_command, &measured, &mut self.out, &mut self.interventions);
-        let source = if latched { CommandSource::Estop } else { source };
+        let latched = self.safety.apply(
+            &target,
+            &self.last_command,
+            &measured,
+            &mut self.out,
+            &mut self.interventions,
+        );
+        let source = if latched {
+            CommandSource::Estop
+        } else {
+            source
+        };
         let clamped = !self.interventions.is_empty();
         self.report_interventions();
         if let Err(e) = self.robot.command(&self.out) {
             self.links.counters.incr("robot_error.command");
-            self.event(EventKind::BadMessage, Severity::Error, "command", format!("commanding the joints failed: {e}"));
+            self.event(
+                EventKind::BadMessage,
+                Severity::Error,
+                "command",
+                format!("commanding the joints failed: {e}"),
+            );
         }
         self.last_command.clone_from(&self.out);
         if self.mode == Mode::Homing && self.at_home() {
@@ -301,7 +336,7 @@ impl ControlLoop {
         self.publish_tick(source, request_id, clamped);
         self.update_context(now_ns);
         self.check_success();
-        if self.ticks % self.settings.status_every_ticks == 0 {
+        if self.ticks.is_multiple_of(self.settings.status_every_ticks) {
             self.publish_status(now_ns);
         }
     }
@@ -330,7 +365,11 @@ impl ControlLoop {
             let message = format!("{} -> {} ({why})", self.mode.name(), mode.name());
             self.mode = mode;
             self.links.counters.incr(&format!("mode.{}", mode.name()));
-            let severity = if mode == Mode::Estop { Severity::Error } else { Severity::Info };
+            let severity = if mode == Mode::Estop {
+                Severity::Error
+            } else {
+                Severity::Info
+            };
             self.event(EventKind::ModeChange, severity, mode.name(), message);
         }
     }
@@ -345,7 +384,12 @@ impl ControlLoop {
                         self.episode_id += 1;
                         if let Err(e) = self.backend.new_episode(self.episode_id) {
                             self.links.counters.incr("episode_reset_failed");
-                            self.event(EventKind::BadMessage, Severity::Error, "episode_reset", format!("new episode: {e}"));
+                            self.event(
+                                EventKind::BadMessage,
+                                Severity::Error,
+                                "episode_reset",
+                                format!("new episode: {e}"),
+                            );
                         }
                         self.read_state();
                         self.hold_measured();
@@ -359,7 +403,13 @@ impl ControlLoop {
                         self.executor.clear();
                         self.safety.latch_estop(format!("{name} command"));
                         self.links.counters.incr("estop");
-                        self.links.events.emit(EventKind::Estop, Severity::Error, "estop", "", "e-stop latched; reset to clear");
+                        self.links.events.emit(
+                            EventKind::Estop,
+                            Severity::Error,
+                            "estop",
+                            "",
+                            "e-stop latched; reset to clear",
+                        );
                     }
                     Effect::Reset => {
                         self.executor.clear();
@@ -372,62 +422,106 @@ impl ControlLoop {
             }
             Err(refused) => {
                 self.links.counters.incr(&format!("control_refused.{name}"));
-                self.event(EventKind::ModeChange, Severity::Warning, "refused", refused.to_string());
+                self.event(
+                    EventKind::ModeChange,
+                    Severity::Warning,
+                    "refused",
+                    refused.to_string(),
+                );
             }
         }
     }
 
     fn apply_instruction(&mut self, i: Instruction) {
-        if i.instruction_id == self.instruction_id && self.instruction.as_deref() == Some(i.text.as_str()) {
+        if i.instruction_id == self.instruction_id
+            && self.instruction.as_deref() == Some(i.text.as_str())
+        {
             return;
         }
         self.instruction_id = i.instruction_id;
         self.executor.set_instruction(i.instruction_id);
         self.links.counters.incr("instructions");
-        self.event(EventKind::Instruction, Severity::Info, "instruction", format!("instruction {}: {}", i.instruction_id, i.text));
+        self.event(
+            EventKind::Instruction,
+            Severity::Info,
+            "instruction",
+            format!("instruction {}: {}", i.instruction_id, i.text),
+        );
         self.instruction = Some(i.text);
     }
 
     fn accept_chunk(&mut self, d: Delivered, now_ns: u64) {
         self.chunks_handled += 1;
         let reject = |this: &mut Self, reason: &str, message: String| {
-            this.links.counters.incr(&format!("chunk_rejected.{reason}"));
+            this.links
+                .counters
+                .incr(&format!("chunk_rejected.{reason}"));
             this.event(EventKind::ChunkRejected, Severity::Warning, reason, message);
         };
         if self.mode != Mode::Running {
-            return reject(self, "not_running", format!("chunk {} arrived while {}", d.chunk.request_id, self.mode.name()));
+            return reject(
+                self,
+                "not_running",
+                format!(
+                    "chunk {} arrived while {}",
+                    d.chunk.request_id,
+                    self.mode.name()
+                ),
+            );
         }
         if let Err(e) = self.safety.check_chunk(&d.chunk) {
-            return reject(self, e.reason(), format!("chunk {}: {e}", d.chunk.request_id));
+            return reject(
+                self,
+                e.reason(),
+                format!("chunk {}: {e}", d.chunk.request_id),
+            );
         }
         match self.executor.accept(&d.chunk, now_ns, &self.last_command) {
             Ok(a) => {
                 self.links.counters.incr("chunk_accepted");
-                self.links.counters.add("chunk_steps_dropped_late", a.dropped_past as u64);
+                self.links
+                    .counters
+                    .add("chunk_steps_dropped_late", a.dropped_past as u64);
                 self.last_timings = d.chunk.timings;
                 self.links.outbox.send(Outgoing::Chunk(d.chunk));
             }
-            Err(e) => reject(self, e.reason(), format!("chunk {}: {e}", d.chunk.request_id)),
+            Err(e) => reject(
+                self,
+                e.reason(),
+                format!("chunk {}: {e}", d.chunk.request_id),
+            ),
         }
     }
 
     fn choose_target(&mut self, now_ns: u64) -> (Vec<f32>, CommandSource, u64) {
         match self.mode {
             Mode::Running => match self.executor.tick(now_ns) {
-                Tick::Act { values, request_id, .. } => (values, CommandSource::Chunk, request_id),
+                Tick::Act {
+                    values, request_id, ..
+                } => (values, CommandSource::Chunk, request_id),
                 Tick::Hold { reason, first } => {
                     match reason {
                         HoldReason::Starved => {
                             self.links.counters.incr("starved_ticks");
                             if first {
-                                self.event(EventKind::Starvation, Severity::Warning, "starved", "action queue empty: holding");
+                                self.event(
+                                    EventKind::Starvation,
+                                    Severity::Warning,
+                                    "starved",
+                                    "action queue empty: holding",
+                                );
                             }
                         }
                         HoldReason::Watchdog => {
                             if first {
                                 self.links.counters.incr("watchdog");
                                 let ms = self.executor.config().watchdog_ns / 1_000_000;
-                                self.event(EventKind::Watchdog, Severity::Error, "watchdog", format!("no chunk for {ms} ms: holding"));
+                                self.event(
+                                    EventKind::Watchdog,
+                                    Severity::Error,
+                                    "watchdog",
+                                    format!("no chunk for {ms} ms: holding"),
+                                );
                             }
                         }
                     }
@@ -446,13 +540,18 @@ impl ControlLoop {
                 (target, CommandSource::Home, 0)
             }
             Mode::Estop => (self.measured_command(), CommandSource::Estop, 0),
-            Mode::Idle | Mode::Paused | Mode::Stopped => (self.last_command.clone(), CommandSource::Hold, 0),
+            Mode::Idle | Mode::Paused | Mode::Stopped => {
+                (self.last_command.clone(), CommandSource::Hold, 0)
+            }
         }
     }
 
     fn at_home(&self) -> bool {
         let home = self.safety.home();
-        self.last_command.iter().zip(&home).all(|(c, h)| (c - h).abs() <= 1e-4)
+        self.last_command
+            .iter()
+            .zip(&home)
+            .all(|(c, h)| (c - h).abs() <= 1e-4)
     }
 
     fn report_interventions(&mut self) {
@@ -465,7 +564,10 @@ impl ControlLoop {
                 Severity::Warning,
                 reason,
                 joint,
-                format!("{joint}: {reason}: requested {}, sent {}", iv.requested, iv.applied),
+                format!(
+                    "{joint}: {reason}: requested {}, sent {}",
+                    iv.requested, iv.applied
+                ),
             );
         }
     }
@@ -477,7 +579,11 @@ impl ControlLoop {
                 header: Some(self.h_state.next()),
                 names: names.clone(),
                 position: r.positions.clone(),
-                velocity: if r.velocities.len() == names.len() { r.velocities.clone() } else { Vec::new() },
+                velocity: if r.velocities.len() == names.len() {
+                    r.velocities.clone()
+                } else {
+                    Vec::new()
+                },
             }));
         }
         self.links.outbox.send(Outgoing::Command(JointCommand {
@@ -511,20 +617,38 @@ impl ControlLoop {
         if self.backend.task_success() == Some(true) {
             self.task_success = true;
             self.links.counters.incr("task_success");
-            self.event(EventKind::TaskSuccess, Severity::Info, "task_success", format!("episode {}: task succeeded", self.episode_id));
+            self.event(
+                EventKind::TaskSuccess,
+                Severity::Info,
+                "task_success",
+                format!("episode {}: task succeeded", self.episode_id),
+            );
         }
     }
 
     fn publish_status(&mut self, now_ns: u64) {
         let [p50, p99] = self.lateness.quantiles([0.5, 0.99]).unwrap_or([0.0; 2]);
-        let loop_hz = match (self.tick_starts.len(), self.tick_starts.max(), self.tick_starts.quantiles([0.0])) {
-            (n, Some(last), Some([first])) if n > 1 && last > first => (n - 1) as f64 / (last - first),
+        let loop_hz = match (
+            self.tick_starts.len(),
+            self.tick_starts.max(),
+            self.tick_starts.quantiles([0.0]),
+        ) {
+            (n, Some(last), Some([first])) if n > 1 && last > first => {
+                (n - 1) as f64 / (last - first)
+            }
             _ => 0.0,
         };
         let c = self.executor.counters();
         let (rtt, req) = {
-            let s = self.links.request_stats.lock().unwrap_or_else(|p| p.into_inner());
-            (s.rtt_p50_p95(), (s.sent, s.failed, s.timed_out, s.last_service.clone()))
+            let s = self
+                .links
+                .request_stats
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            (
+                s.rtt_p50_p95(),
+                (s.sent, s.failed, s.timed_out, s.last_service.clone()),
+            )
         };
         let counters = &self.links.counters;
         let status = AgentStatus {

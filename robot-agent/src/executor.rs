@@ -213,12 +213,19 @@ impl ChunkExecutor {
 
     /// How far ahead the queue reaches: until the last queued action is due, 0 if empty.
     pub fn remaining_ns(&self, now_ns: u64) -> u64 {
-        self.queue.back().map_or(0, |q| q.due_ns.saturating_sub(now_ns))
+        self.queue
+            .back()
+            .map_or(0, |q| q.due_ns.saturating_sub(now_ns))
     }
 
     /// Checks a reply's context and aligns, blends and queues it. `current` is the last command
     /// sent (command units), the trajectory's continuation when the queue is empty.
-    pub fn accept(&mut self, chunk: &ActionChunk, now_ns: u64, current: &[f32]) -> Result<Accepted, Rejection> {
+    pub fn accept(
+        &mut self,
+        chunk: &ActionChunk,
+        now_ns: u64,
+        current: &[f32],
+    ) -> Result<Accepted, Rejection> {
         let result = self.try_accept(chunk, now_ns, current);
         match result {
             Ok(a) => {
@@ -232,31 +239,53 @@ impl ChunkExecutor {
         result
     }
 
-    fn try_accept(&mut self, chunk: &ActionChunk, now_ns: u64, current: &[f32]) -> Result<Accepted, Rejection> {
+    fn try_accept(
+        &mut self,
+        chunk: &ActionChunk,
+        now_ns: u64,
+        current: &[f32],
+    ) -> Result<Accepted, Rejection> {
         let dims = self.cfg.dims;
         if chunk.dims as usize != dims || chunk.values.len() != chunk.steps as usize * dims {
-            return Err(Rejection::WrongDims { got: chunk.dims as usize, expected: dims });
+            return Err(Rejection::WrongDims {
+                got: chunk.dims as usize,
+                expected: dims,
+            });
         }
         if chunk.episode_id != self.episode_id {
-            return Err(Rejection::StaleEpisode { got: chunk.episode_id, current: self.episode_id });
+            return Err(Rejection::StaleEpisode {
+                got: chunk.episode_id,
+                current: self.episode_id,
+            });
         }
         if chunk.instruction_id != self.instruction_id {
-            return Err(Rejection::StaleInstruction { got: chunk.instruction_id, current: self.instruction_id });
+            return Err(Rejection::StaleInstruction {
+                got: chunk.instruction_id,
+                current: self.instruction_id,
+            });
         }
         let hz = chunk.control_hz as f64;
         if !(hz.is_finite() && ((hz - self.cfg.rate_hz) / self.cfg.rate_hz).abs() < 1e-3) {
-            return Err(Rejection::RateMismatch { got: chunk.control_hz, expected: self.cfg.rate_hz });
+            return Err(Rejection::RateMismatch {
+                got: chunk.control_hz,
+                expected: self.cfg.rate_hz,
+            });
         }
         let age = now_ns.saturating_sub(chunk.state_stamp_ns);
         if age > self.cfg.max_chunk_age_ns {
-            return Err(Rejection::TooOld { age_ms: age as f64 / 1e6, limit_ms: self.cfg.max_chunk_age_ns as f64 / 1e6 });
+            return Err(Rejection::TooOld {
+                age_ms: age as f64 / 1e6,
+                limit_ms: self.cfg.max_chunk_age_ns as f64 / 1e6,
+            });
         }
         let period = self.cfg.period_ns();
         let half = period / 2;
         let due = |k: usize| chunk.state_stamp_ns + (k as f64 * 1e9 / hz).round() as u64;
         let steps = chunk.steps as usize;
         // A step whose slot [due - half, due + half) ended before now has passed.
-        let first = (0..steps).find(|&k| due(k) + half > now_ns).ok_or(Rejection::AllPast { steps })?;
+        let first = (0..steps)
+            .find(|&k| due(k) + half > now_ns)
+            .ok_or(Rejection::AllPast { steps })?;
 
         let old: Vec<Queued> = self.queue.drain(..).collect();
         let hold_value: &[f32] = old.last().map_or(current, |q| &q.values);
@@ -272,7 +301,11 @@ impl ChunkExecutor {
                     let w = (i + 1) as f32 / (n + 1) as f32;
                     let base = trajectory_at(&old, due_ns, hold_value);
                     blended += 1;
-                    (base.iter().zip(new).map(|(o, v)| o + w * (v - o)).collect(), 1.0, 1)
+                    (
+                        base.iter().zip(new).map(|(o, v)| o + w * (v - o)).collect(),
+                        1.0,
+                        1,
+                    )
                 }
                 Blend::Crossfade { .. } => (new.to_vec(), 1.0, 1),
                 Blend::Ensemble { m } => match nearest(&old, due_ns).filter(|_| within_old) {
@@ -281,15 +314,29 @@ impl ChunkExecutor {
                         let w = (-m * prior.count as f32).exp();
                         let sum = prior.weight + w;
                         blended += 1;
-                        let values = base.iter().zip(new).map(|(o, v)| (o * prior.weight + v * w) / sum).collect();
+                        let values = base
+                            .iter()
+                            .zip(new)
+                            .map(|(o, v)| (o * prior.weight + v * w) / sum)
+                            .collect();
                         (values, sum, prior.count + 1)
                     }
                     None => (new.to_vec(), 1.0, 1),
                 },
             };
-            self.queue.push_back(Queued { due_ns, values, request_id: chunk.request_id, weight, count });
+            self.queue.push_back(Queued {
+                due_ns,
+                values,
+                request_id: chunk.request_id,
+                weight,
+                count,
+            });
         }
-        Ok(Accepted { dropped_past: first, queued: steps - first, blended })
+        Ok(Accepted {
+            dropped_past: first,
+            queued: steps - first,
+            blended,
+        })
     }
 
     /// The action for the tick at `now`, or a hold. Call only while the robot runs a policy.
@@ -316,7 +363,12 @@ impl ChunkExecutor {
                 self.hold = None;
                 self.counters.executed += 1;
                 self.counters.dropped_steps += skipped as u64;
-                Tick::Act { values: q.values, request_id: q.request_id, due_ns: q.due_ns, skipped }
+                Tick::Act {
+                    values: q.values,
+                    request_id: q.request_id,
+                    due_ns: q.due_ns,
+                    skipped,
+                }
             }
             // Queued actions not yet due (a reply stamped slightly ahead of this clock) hold
             // like an empty queue: nothing is due now.
@@ -337,7 +389,9 @@ impl ChunkExecutor {
 /// The queued trajectory at time `t`: linear interpolation between queued actions, the first
 /// action before the queue starts, and `hold` after it ends (or when it is empty).
 fn trajectory_at(old: &[Queued], t: u64, hold: &[f32]) -> Vec<f32> {
-    let Some(last) = old.last() else { return hold.to_vec() };
+    let Some(last) = old.last() else {
+        return hold.to_vec();
+    };
     if t >= last.due_ns {
         return hold.to_vec();
     }
@@ -348,7 +402,11 @@ fn trajectory_at(old: &[Queued], t: u64, hold: &[f32]) -> Vec<f32> {
     let (a, b) = (&old[after - 1], &old[after]);
     let span = (b.due_ns - a.due_ns).max(1) as f32;
     let w = (t - a.due_ns) as f32 / span;
-    a.values.iter().zip(&b.values).map(|(x, y)| x + w * (y - x)).collect()
+    a.values
+        .iter()
+        .zip(&b.values)
+        .map(|(x, y)| x + w * (y - x))
+        .collect()
 }
 
 /// The queued entry due nearest to `t`.

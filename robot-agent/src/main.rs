@@ -49,13 +49,28 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     match cli.command {
-        Some(Command::Bench { json, seconds, frames, rates, camera_hz }) => {
-            let opts = BenchOptions { frames, seconds, rates, camera_hz, ..BenchOptions::default() };
+        Some(Command::Bench {
+            json,
+            seconds,
+            frames,
+            rates,
+            camera_hz,
+        }) => {
+            let opts = BenchOptions {
+                frames,
+                seconds,
+                rates,
+                camera_hz,
+                ..BenchOptions::default()
+            };
             let mut rows = Vec::new();
             bench::run(&opts, |row| {
                 if json {
@@ -71,14 +86,17 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         None => {
-            let path = cli.config.context("--config FILE is required (see --help)")?;
+            let path = cli
+                .config
+                .context("--config FILE is required (see --help)")?;
             let config = AgentConfig::load(&path)?;
             if cli.check {
                 println!("{}: ok", path.display());
                 return Ok(());
             }
             let robot_id = config.robot_id.clone();
-            let agent = Agent::start(config).with_context(|| format!("starting the agent from {}", path.display()))?;
+            let agent = Agent::start(config)
+                .with_context(|| format!("starting the agent from {}", path.display()))?;
             tracing::info!(robot = %robot_id, "running; Ctrl-C to stop");
             let stop = Arc::new(AtomicBool::new(false));
             let s = stop.clone();
@@ -95,7 +113,10 @@ fn main() -> anyhow::Result<()> {
 
 /// Ctrl-C / SIGTERM without another dependency: tokio's signal handling on a small runtime.
 fn ctrlc_handler(f: impl FnOnce() + Send + 'static) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
     std::thread::Builder::new().name("signals".into()).spawn(move || {
         rt.block_on(async {
             #[cfg(unix)]

@@ -106,7 +106,10 @@ pub fn transition(mode: Mode, command: ControlCommand) -> Result<(Mode, Effect),
 }
 
 fn refused(mode: Mode, command: ControlCommand) -> Refused {
-    Refused { from: mode.name(), command: command_name(command) }
+    Refused {
+        from: mode.name(),
+        command: command_name(command),
+    }
 }
 
 #[cfg(test)]
@@ -121,16 +124,31 @@ mod tests {
         for c in [C::Start, C::Resume, C::Home, C::Pause, C::Stop] {
             assert!(transition(Mode::Estop, c).is_err(), "{c:?}");
         }
-        assert_eq!(transition(Mode::Estop, C::Reset).unwrap(), (Mode::Idle, Effect::Reset));
+        assert_eq!(
+            transition(Mode::Estop, C::Reset).unwrap(),
+            (Mode::Idle, Effect::Reset)
+        );
     }
 
     #[test]
     fn episodes_start_from_idle_or_stopped_only() {
-        assert_eq!(transition(Mode::Idle, C::Start).unwrap().1, Effect::NewEpisode);
-        assert_eq!(transition(Mode::Stopped, C::Start).unwrap().1, Effect::NewEpisode);
-        assert_eq!(transition(Mode::Paused, C::Resume).unwrap(), (Mode::Running, Effect::Resume));
+        assert_eq!(
+            transition(Mode::Idle, C::Start).unwrap().1,
+            Effect::NewEpisode
+        );
+        assert_eq!(
+            transition(Mode::Stopped, C::Start).unwrap().1,
+            Effect::NewEpisode
+        );
+        assert_eq!(
+            transition(Mode::Paused, C::Resume).unwrap(),
+            (Mode::Running, Effect::Resume)
+        );
         assert!(transition(Mode::Running, C::Start).is_err());
         assert!(transition(Mode::Idle, C::Resume).is_err());
-        assert_eq!(transition(Mode::Running, C::Pause).unwrap(), (Mode::Paused, Effect::Hold));
+        assert_eq!(
+            transition(Mode::Running, C::Pause).unwrap(),
+            (Mode::Paused, Effect::Hold)
+        );
     }
 }

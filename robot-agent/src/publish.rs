@@ -6,7 +6,9 @@
 use crate::stats::Counters;
 use schemas::codec;
 use schemas::keys;
-use schemas::messages::{ActionChunk, AgentStatus, Event, EventKind, HeaderSource, JointCommand, JointState, Severity};
+use schemas::messages::{
+    ActionChunk, AgentStatus, Event, EventKind, HeaderSource, JointCommand, JointState, Severity,
+};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
@@ -48,7 +50,13 @@ enum Topic {
 }
 
 impl Topic {
-    const ALL: [Topic; 5] = [Topic::JointState, Topic::Command, Topic::Status, Topic::Events, Topic::Chunk];
+    const ALL: [Topic; 5] = [
+        Topic::JointState,
+        Topic::Command,
+        Topic::Status,
+        Topic::Events,
+        Topic::Chunk,
+    ];
 
     fn name(self) -> &'static str {
         match self {
@@ -102,7 +110,8 @@ impl Outbox {
         match self.tx.try_send(msg) {
             Ok(()) => true,
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                self.counters.incr(&format!("publish_dropped.{}", topic.name()));
+                self.counters
+                    .incr(&format!("publish_dropped.{}", topic.name()));
                 false
             }
         }
@@ -143,33 +152,35 @@ impl Publisher {
                 .wait()?;
             publishers.push((topic, p));
         }
-        let thread = std::thread::Builder::new().name("publisher".into()).spawn(move || {
-            let put = |msg: Outgoing| {
-                let topic = msg.topic();
-                let bytes = match &msg {
-                    Outgoing::JointState(m) => codec::encode(m),
-                    Outgoing::Command(m) => codec::encode(m),
-                    Outgoing::Status(m) => codec::encode(m),
-                    Outgoing::Event(m) => codec::encode(m),
-                    Outgoing::Chunk(m) => codec::encode(m),
+        let thread = std::thread::Builder::new()
+            .name("publisher".into())
+            .spawn(move || {
+                let put = |msg: Outgoing| {
+                    let topic = msg.topic();
+                    let bytes = match &msg {
+                        Outgoing::JointState(m) => codec::encode(m),
+                        Outgoing::Command(m) => codec::encode(m),
+                        Outgoing::Status(m) => codec::encode(m),
+                        Outgoing::Event(m) => codec::encode(m),
+                        Outgoing::Chunk(m) => codec::encode(m),
+                    };
+                    if let Some((_, p)) = publishers.iter().find(|(t, _)| *t == topic) {
+                        if p.put(bytes).wait().is_err() {
+                            counters.incr(&format!("publish_error.{}", topic.name()));
+                        }
+                    }
                 };
-                if let Some((_, p)) = publishers.iter().find(|(t, _)| *t == topic) {
-                    if p.put(bytes).wait().is_err() {
-                        counters.incr(&format!("publish_error.{}", topic.name()));
+                loop {
+                    match rx.recv_timeout(Duration::from_millis(50)) {
+                        Ok(msg) => put(msg),
+                        Err(RecvTimeoutError::Timeout) if !stop.load(Ordering::Relaxed) => {}
+                        Err(_) => break,
                     }
                 }
-            };
-            loop {
-                match rx.recv_timeout(Duration::from_millis(50)) {
-                    Ok(msg) => put(msg),
-                    Err(RecvTimeoutError::Timeout) if !stop.load(Ordering::Relaxed) => {}
-                    Err(_) => break,
+                while let Ok(msg) = rx.try_recv() {
+                    put(msg);
                 }
-            }
-            while let Ok(msg) = rx.try_recv() {
-                put(msg);
-            }
-        });
+            });
         thread.map_err(|e| e.to_string().into())
     }
 }
@@ -200,12 +211,24 @@ impl EventSink {
 
     /// A sink with another rate limit (tests).
     pub fn with_interval(outbox: Outbox, robot: &str, interval: Duration) -> Self {
-        EventSink { outbox, headers: HeaderSource::new(robot), limits: Mutex::new(HashMap::new()), interval }
+        EventSink {
+            outbox,
+            headers: HeaderSource::new(robot),
+            limits: Mutex::new(HashMap::new()),
+            interval,
+        }
     }
 
     /// Publishes an event unless one like it went out less than the interval ago.
     /// Returns whether it was published.
-    pub fn emit(&self, kind: EventKind, severity: Severity, reason: &str, joint: &str, message: impl Into<String>) -> bool {
+    pub fn emit(
+        &self,
+        kind: EventKind,
+        severity: Severity,
+        reason: &str,
+        joint: &str,
+        message: impl Into<String>,
+    ) -> bool {
         let now = Instant::now();
         let suppressed = {
             let mut limits = self.limits.lock().unwrap_or_else(|p| p.into_inner());
@@ -220,7 +243,13 @@ impl EventSink {
                     std::mem::take(&mut l.suppressed)
                 }
                 None => {
-                    limits.insert(key, Limit { last: now, suppressed: 0 });
+                    limits.insert(
+                        key,
+                        Limit {
+                            last: now,
+                            suppressed: 0,
+                        },
+                    );
                     0
                 }
             }
@@ -250,12 +279,42 @@ mod tests {
         let counters = Arc::new(Counters::new());
         let (outbox, rx) = Outbox::new(16, counters.clone());
         let sink = EventSink::with_interval(outbox, "r1", Duration::from_millis(30));
-        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "a"));
-        assert!(!sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "b"));
-        assert!(!sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "c"));
-        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j2", "other joint"));
+        assert!(sink.emit(
+            EventKind::SafetyClamp,
+            Severity::Warning,
+            "velocity_limit",
+            "j1",
+            "a"
+        ));
+        assert!(!sink.emit(
+            EventKind::SafetyClamp,
+            Severity::Warning,
+            "velocity_limit",
+            "j1",
+            "b"
+        ));
+        assert!(!sink.emit(
+            EventKind::SafetyClamp,
+            Severity::Warning,
+            "velocity_limit",
+            "j1",
+            "c"
+        ));
+        assert!(sink.emit(
+            EventKind::SafetyClamp,
+            Severity::Warning,
+            "velocity_limit",
+            "j2",
+            "other joint"
+        ));
         std::thread::sleep(Duration::from_millis(40));
-        assert!(sink.emit(EventKind::SafetyClamp, Severity::Warning, "velocity_limit", "j1", "d"));
+        assert!(sink.emit(
+            EventKind::SafetyClamp,
+            Severity::Warning,
+            "velocity_limit",
+            "j1",
+            "d"
+        ));
         let msgs: Vec<String> = rx
             .try_iter()
             .map(|m| match m {

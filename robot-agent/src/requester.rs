@@ -13,7 +13,10 @@ use crate::camera::FrameStore;
 use crate::publish::EventSink;
 use crate::stats::{Counters, Window};
 use schemas::codec;
-use schemas::messages::{ActionChunk, CameraImage, ErrorKind, ErrorReply, EventKind, HeaderSource, InferenceRequest, Severity};
+use schemas::messages::{
+    ActionChunk, CameraImage, ErrorKind, ErrorReply, EventKind, HeaderSource, InferenceRequest,
+    Severity,
+};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, SyncSender, TrySendError};
@@ -54,7 +57,13 @@ pub struct RequestStats {
 
 impl Default for RequestStats {
     fn default() -> Self {
-        RequestStats { sent: 0, failed: 0, timed_out: 0, rtt_ms: Window::new(64), last_service: String::new() }
+        RequestStats {
+            sent: 0,
+            failed: 0,
+            timed_out: 0,
+            rtt_ms: Window::new(64),
+            last_service: String::new(),
+        }
     }
 }
 
@@ -101,8 +110,17 @@ pub struct RequesterLinks {
 }
 
 enum ReplyEvent {
-    Ok { id: u64, payload: Vec<u8>, encoding: Encoding, at: Instant },
-    Err { id: u64, payload: Vec<u8>, encoding: Encoding },
+    Ok {
+        id: u64,
+        payload: Vec<u8>,
+        encoding: Encoding,
+        at: Instant,
+    },
+    Err {
+        id: u64,
+        payload: Vec<u8>,
+        encoding: Encoding,
+    },
     /// Zenoh finished the query (all replies in, or timed out) and dropped its callback.
     Done { id: u64 },
 }
@@ -148,31 +166,40 @@ struct Requester {
 }
 
 /// Starts the requester thread.
-pub fn spawn(session: zenoh::Session, settings: RequesterSettings, links: RequesterLinks) -> std::io::Result<JoinHandle<()>> {
-    std::thread::Builder::new().name("requester".into()).spawn(move || {
-        let (reply_tx, reply_rx) = mpsc::channel();
-        let mut r = Requester {
-            headers: HeaderSource::new(settings.robot_id.clone()),
-            settings,
-            links,
-            session,
-            reply_tx,
-            in_flight: HashMap::new(),
-            abandoned: VecDeque::new(),
-            replies_per_service: HashMap::new(),
-            next_id: 1,
-            not_before: Instant::now(),
-            last_sent: None,
-            last_context: None,
-            delivered: 0,
-        };
-        r.run(reply_rx);
-    })
+pub fn spawn(
+    session: zenoh::Session,
+    settings: RequesterSettings,
+    links: RequesterLinks,
+) -> std::io::Result<JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("requester".into())
+        .spawn(move || {
+            let (reply_tx, reply_rx) = mpsc::channel();
+            let mut r = Requester {
+                headers: HeaderSource::new(settings.robot_id.clone()),
+                settings,
+                links,
+                session,
+                reply_tx,
+                in_flight: HashMap::new(),
+                abandoned: VecDeque::new(),
+                replies_per_service: HashMap::new(),
+                next_id: 1,
+                not_before: Instant::now(),
+                last_sent: None,
+                last_context: None,
+                delivered: 0,
+            };
+            r.run(reply_rx);
+        })
 }
 
 fn error_kind_name(kind: i32) -> String {
     match ErrorKind::try_from(kind) {
-        Ok(k) => k.as_str_name().trim_start_matches("ERROR_KIND_").to_ascii_lowercase(),
+        Ok(k) => k
+            .as_str_name()
+            .trim_start_matches("ERROR_KIND_")
+            .to_ascii_lowercase(),
         Err(_) => format!("unknown_{kind}"),
     }
 }
@@ -212,8 +239,16 @@ impl Requester {
     fn fail(&mut self, id: u64, reason: &str, message: String) {
         self.in_flight.remove(&id);
         self.stats().failed += 1;
-        self.links.counters.incr(&format!("request_failed.{reason}"));
-        self.links.events.emit(EventKind::RequestFailed, Severity::Warning, reason, "", message);
+        self.links
+            .counters
+            .incr(&format!("request_failed.{reason}"));
+        self.links.events.emit(
+            EventKind::RequestFailed,
+            Severity::Warning,
+            reason,
+            "",
+            message,
+        );
         self.backoff();
     }
 
@@ -227,7 +262,10 @@ impl Requester {
                 Severity::Warning,
                 "timeout",
                 "",
-                format!("request {id} got no reply within {} ms; retrying", self.settings.timeout.as_millis()),
+                format!(
+                    "request {id} got no reply within {} ms; retrying",
+                    self.settings.timeout.as_millis()
+                ),
             );
             self.backoff();
         }
@@ -235,7 +273,12 @@ impl Requester {
 
     fn expire(&mut self) {
         let now = Instant::now();
-        let expired: Vec<u64> = self.in_flight.iter().filter(|(_, f)| now >= f.deadline).map(|(&id, _)| id).collect();
+        let expired: Vec<u64> = self
+            .in_flight
+            .iter()
+            .filter(|(_, f)| now >= f.deadline)
+            .map(|(&id, _)| id)
+            .collect();
         for id in expired {
             self.time_out(id);
         }
@@ -243,8 +286,17 @@ impl Requester {
 
     fn on_event(&mut self, ev: ReplyEvent) {
         match ev {
-            ReplyEvent::Ok { id, payload, encoding, at } => self.on_reply(id, &payload, &encoding, at),
-            ReplyEvent::Err { id, payload, encoding } => {
+            ReplyEvent::Ok {
+                id,
+                payload,
+                encoding,
+                at,
+            } => self.on_reply(id, &payload, &encoding, at),
+            ReplyEvent::Err {
+                id,
+                payload,
+                encoding,
+            } => {
                 if !self.in_flight.contains_key(&id) {
                     return;
                 }
@@ -257,18 +309,34 @@ impl Requester {
                     Ok(err) => {
                         let kind = error_kind_name(err.kind);
                         self.links.counters.incr(&format!("policy_error.{kind}"));
-                        let message = format!("service {:?} refused request {id}: {kind}: {}", err.service_id, err.message);
+                        let message = format!(
+                            "service {:?} refused request {id}: {kind}: {}",
+                            err.service_id, err.message
+                        );
                         self.fail(id, "policy_error", message);
                     }
                     Err(e) => {
-                        self.links.counters.incr(&format!("policy_error.undecodable.{}", e.reason()));
-                        self.fail(id, "policy_error", format!("request {id}: undecodable error reply: {e}"));
+                        self.links
+                            .counters
+                            .incr(&format!("policy_error.undecodable.{}", e.reason()));
+                        self.fail(
+                            id,
+                            "policy_error",
+                            format!("request {id}: undecodable error reply: {e}"),
+                        );
                     }
                 }
             }
             ReplyEvent::Done { id } => {
                 if self.in_flight.contains_key(&id) {
-                    self.fail(id, "no_reply", format!("request {id}: no policy service answered on {}", self.settings.selector));
+                    self.fail(
+                        id,
+                        "no_reply",
+                        format!(
+                            "request {id}: no policy service answered on {}",
+                            self.settings.selector
+                        ),
+                    );
                 }
             }
         }
@@ -276,7 +344,11 @@ impl Requester {
 
     fn on_reply(&mut self, id: u64, payload: &[u8], encoding: &Encoding, at: Instant) {
         let Some(flight) = self.in_flight.get(&id) else {
-            let reason = if self.abandoned.contains(&id) { "reply_late" } else { "reply_unexpected" };
+            let reason = if self.abandoned.contains(&id) {
+                "reply_late"
+            } else {
+                "reply_unexpected"
+            };
             self.links.counters.incr(reason);
             self.links.events.emit(
                 EventKind::ChunkRejected,
@@ -291,15 +363,31 @@ impl Requester {
         let chunk = match codec::decode::<ActionChunk>(payload, encoding) {
             Ok(c) => c,
             Err(e) => {
-                self.links.counters.incr(&format!("reply_decode.{}", e.reason()));
-                return self.fail(id, "bad_reply", format!("request {id}: bad ActionChunk: {e}"));
+                self.links
+                    .counters
+                    .incr(&format!("reply_decode.{}", e.reason()));
+                return self.fail(
+                    id,
+                    "bad_reply",
+                    format!("request {id}: bad ActionChunk: {e}"),
+                );
             }
         };
         if chunk.request_id != id {
-            return self.fail(id, "bad_reply", format!("reply to request {id} carries request_id {}", chunk.request_id));
+            return self.fail(
+                id,
+                "bad_reply",
+                format!(
+                    "reply to request {id} carries request_id {}",
+                    chunk.request_id
+                ),
+            );
         }
         self.in_flight.remove(&id);
-        let seen = self.replies_per_service.entry(chunk.service_id.clone()).or_insert(0);
+        let seen = self
+            .replies_per_service
+            .entry(chunk.service_id.clone())
+            .or_insert(0);
         *seen += 1;
         let cold = *seen <= self.settings.cold_start_replies;
         {
@@ -313,7 +401,9 @@ impl Requester {
         }
         match self.links.deliver.try_send(Delivered { chunk, rtt }) {
             Ok(()) => self.delivered += 1,
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.links.counters.incr("inbound_dropped.chunk"),
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.links.counters.incr("inbound_dropped.chunk")
+            }
         }
     }
 
@@ -326,11 +416,18 @@ impl Requester {
     }
 
     fn maybe_send(&mut self) {
-        let ctx = self.links.context.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let ctx = self
+            .links
+            .context
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
         if !ctx.running {
             return;
         }
-        let Some(instruction) = ctx.instruction.clone() else { return };
+        let Some(instruction) = ctx.instruction.clone() else {
+            return;
+        };
         let context = (ctx.instruction_id, ctx.episode_id);
         // Requests for an earlier instruction or episode would only produce stale chunks.
         let superseded: Vec<u64> = self
@@ -356,7 +453,9 @@ impl Requester {
         let low = ctx.queue_remaining < threshold;
         let staggered = match (self.in_flight.is_empty(), self.last_sent) {
             (true, _) | (_, None) => true,
-            (false, Some(t)) => now.duration_since(t) >= threshold / self.settings.max_in_flight as u32,
+            (false, Some(t)) => {
+                now.duration_since(t) >= threshold / self.settings.max_in_flight as u32
+            }
         };
         if !(changed || low) || !staggered || ctx.state.is_empty() {
             return;
@@ -406,7 +505,10 @@ impl Requester {
             noise_seed: self.settings.noise_seed,
         };
         let tx = self.reply_tx.clone();
-        let guard = DoneGuard { tx: self.reply_tx.clone(), id };
+        let guard = DoneGuard {
+            tx: self.reply_tx.clone(),
+            id,
+        };
         let result = self
             .session
             .get(&self.settings.selector)
@@ -442,13 +544,24 @@ impl Requester {
                 let deadline = now + self.settings.timeout + Duration::from_millis(50);
                 self.in_flight.insert(
                     id,
-                    InFlight { sent: now, deadline, instruction_id: ctx.instruction_id, episode_id: ctx.episode_id },
+                    InFlight {
+                        sent: now,
+                        deadline,
+                        instruction_id: ctx.instruction_id,
+                        episode_id: ctx.episode_id,
+                    },
                 );
             }
             Err(e) => {
                 self.stats().failed += 1;
                 self.links.counters.incr("request_failed.send");
-                self.links.events.emit(EventKind::RequestFailed, Severity::Error, "send", "", format!("request {id}: {e}"));
+                self.links.events.emit(
+                    EventKind::RequestFailed,
+                    Severity::Error,
+                    "send",
+                    "",
+                    format!("request {id}: {e}"),
+                );
                 self.backoff();
             }
         }

@@ -104,9 +104,18 @@ pub enum ChunkCheckError {
     #[error("chunk has {got} dims; the embodiment has {expected} joints")]
     WrongDims { expected: usize, got: usize },
     #[error("chunk declares {steps}x{dims} but carries {values} values")]
-    WrongLength { steps: usize, dims: usize, values: usize },
+    WrongLength {
+        steps: usize,
+        dims: usize,
+        values: usize,
+    },
     #[error("chunk value {index} (step {step}, joint {joint}) is not finite: {value}")]
-    NonFinite { index: usize, step: usize, joint: String, value: f32 },
+    NonFinite {
+        index: usize,
+        step: usize,
+        joint: String,
+        value: f32,
+    },
 }
 
 impl ChunkCheckError {
@@ -132,36 +141,59 @@ pub struct SafetyFilter {
 
 impl SafetyFilter {
     /// Limits from the embodiment, tightened by `overrides`, for a loop running at `rate_hz`.
-    pub fn new(embodiment: &Embodiment, overrides: &SafetyOverrides, rate_hz: f64) -> Result<Self, SafetyConfigError> {
+    pub fn new(
+        embodiment: &Embodiment,
+        overrides: &SafetyOverrides,
+        rate_hz: f64,
+    ) -> Result<Self, SafetyConfigError> {
         let err = |field: String, message: String| SafetyConfigError { field, message };
         if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            return Err(err("control.rate_hz".into(), format!("{rate_hz} is not a positive rate")));
+            return Err(err(
+                "control.rate_hz".into(),
+                format!("{rate_hz} is not a positive rate"),
+            ));
         }
         let scale = overrides.velocity_scale.unwrap_or(1.0);
         if !(scale.is_finite() && scale > 0.0 && scale <= 1.0) {
             return Err(err(
                 "safety.velocity_scale".into(),
-                format!("{scale} must be in (0, 1]: overrides may only tighten the embodiment's limits"),
+                format!(
+                    "{scale} must be in (0, 1]: overrides may only tighten the embodiment's limits"
+                ),
             ));
         }
         // Work in state units (as the file and the overrides are written), convert at the end.
-        let mut state_limits: Vec<(f32, f32, f32)> =
-            embodiment.joints.iter().map(|j| (j.position_min, j.position_max, j.velocity_max * scale)).collect();
+        let mut state_limits: Vec<(f32, f32, f32)> = embodiment
+            .joints
+            .iter()
+            .map(|j| (j.position_min, j.position_max, j.velocity_max * scale))
+            .collect();
         for (i, o) in overrides.joints.iter().enumerate() {
             let at = |name: &str| format!("safety.joints[{i}].{name}");
             let Some(index) = embodiment.joints.iter().position(|j| j.name == o.name) else {
                 return Err(err(
                     at("name"),
-                    format!("no joint {:?} in embodiment {}; joints: {}", o.name, embodiment.name, embodiment.joint_names().join(", ")),
+                    format!(
+                        "no joint {:?} in embodiment {}; joints: {}",
+                        o.name,
+                        embodiment.name,
+                        embodiment.joint_names().join(", ")
+                    ),
                 ));
             };
             if overrides.joints[..i].iter().any(|p| p.name == o.name) {
-                return Err(err(at("name"), format!("joint {:?} is listed twice", o.name)));
+                return Err(err(
+                    at("name"),
+                    format!("joint {:?} is listed twice", o.name),
+                ));
             }
             let joint = &embodiment.joints[index];
             if let Some([lo, hi]) = o.position {
                 if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                    return Err(err(at("position"), format!("[{lo}, {hi}] is not a finite range with min < max")));
+                    return Err(err(
+                        at("position"),
+                        format!("[{lo}, {hi}] is not a finite range with min < max"),
+                    ));
                 }
                 if lo < joint.position_min || hi > joint.position_max {
                     return Err(err(
@@ -209,7 +241,12 @@ impl SafetyFilter {
             })
             .collect();
         let max_step = limits.iter().map(|l| l.velocity_max * dt_s).collect();
-        Ok(SafetyFilter { limits, max_step, dt_s, estop: None })
+        Ok(SafetyFilter {
+            limits,
+            max_step,
+            dt_s,
+            estop: None,
+        })
     }
 
     /// The limits in force, command units.
@@ -241,11 +278,18 @@ impl SafetyFilter {
     pub fn check_chunk(&self, chunk: &ActionChunk) -> Result<(), ChunkCheckError> {
         let dims = chunk.dims as usize;
         if dims != self.dims() {
-            return Err(ChunkCheckError::WrongDims { expected: self.dims(), got: dims });
+            return Err(ChunkCheckError::WrongDims {
+                expected: self.dims(),
+                got: dims,
+            });
         }
         let steps = chunk.steps as usize;
         if steps.checked_mul(dims) != Some(chunk.values.len()) || steps == 0 {
-            return Err(ChunkCheckError::WrongLength { steps, dims, values: chunk.values.len() });
+            return Err(ChunkCheckError::WrongLength {
+                steps,
+                dims,
+                values: chunk.values.len(),
+            });
         }
         match chunk.values.iter().position(|v| !v.is_finite()) {
             Some(index) => Err(ChunkCheckError::NonFinite {
@@ -293,7 +337,9 @@ impl SafetyFilter {
     /// `pose` made safe to command as a hold: each joint clamped into its range, non-finite or
     /// missing values replaced by home.
     pub fn clamp_pose(&self, pose: &[f32]) -> Vec<f32> {
-        (0..self.dims()).map(|i| self.sanitize(i, pose.get(i).copied())).collect()
+        (0..self.dims())
+            .map(|i| self.sanitize(i, pose.get(i).copied()))
+            .collect()
     }
 
     /// Filters one tick's target into `out`, appending what it changed to `interventions`.
@@ -320,7 +366,14 @@ impl SafetyFilter {
             let l = &self.limits[i];
             let prev = self.sanitize(i, previous.get(i).copied());
             let requested = target.get(i).copied().unwrap_or(f32::NAN);
-            let mut note = |kind, applied| interventions.push(Intervention { joint: i, kind, requested, applied });
+            let mut note = |kind, applied| {
+                interventions.push(Intervention {
+                    joint: i,
+                    kind,
+                    requested,
+                    applied,
+                })
+            };
             if !requested.is_finite() {
                 note(InterventionKind::NonFinite, prev);
                 out.push(prev);
@@ -362,18 +415,32 @@ mod tests {
         let e = aloha();
         let ok = SafetyOverrides {
             velocity_scale: Some(0.5),
-            joints: vec![JointOverride { name: "left_joint1".into(), position: Some([-1.0, 1.0]), velocity_max: Some(0.5) }],
+            joints: vec![JointOverride {
+                name: "left_joint1".into(),
+                position: Some([-1.0, 1.0]),
+                velocity_max: Some(0.5),
+            }],
         };
         let f = SafetyFilter::new(&e, &ok, 25.0).unwrap();
         assert_eq!((f.limits()[0].min, f.limits()[0].max), (-1.0, 1.0));
         assert!((f.max_step(0) - 0.5 / 25.0).abs() < 1e-6);
         assert!((f.max_step(1) - 0.75 / 25.0).abs() < 1e-6);
         let cases = [
-            (SafetyOverrides { velocity_scale: Some(1.5), joints: vec![] }, "safety.velocity_scale"),
+            (
+                SafetyOverrides {
+                    velocity_scale: Some(1.5),
+                    joints: vec![],
+                },
+                "safety.velocity_scale",
+            ),
             (
                 SafetyOverrides {
                     velocity_scale: None,
-                    joints: vec![JointOverride { name: "left_joint1".into(), position: Some([-3.0, 1.0]), velocity_max: None }],
+                    joints: vec![JointOverride {
+                        name: "left_joint1".into(),
+                        position: Some([-3.0, 1.0]),
+                        velocity_max: None,
+                    }],
                 },
                 "safety.joints[0].position",
             ),
@@ -381,8 +448,16 @@ mod tests {
                 SafetyOverrides {
                     velocity_scale: None,
                     joints: vec![
-                        JointOverride { name: "left_joint2".into(), position: None, velocity_max: Some(1.0) },
-                        JointOverride { name: "right_gripper".into(), position: None, velocity_max: Some(100.0) },
+                        JointOverride {
+                            name: "left_joint2".into(),
+                            position: None,
+                            velocity_max: Some(1.0),
+                        },
+                        JointOverride {
+                            name: "right_gripper".into(),
+                            position: None,
+                            velocity_max: Some(100.0),
+                        },
                     ],
                 },
                 "safety.joints[1].velocity_max",
@@ -390,7 +465,11 @@ mod tests {
             (
                 SafetyOverrides {
                     velocity_scale: None,
-                    joints: vec![JointOverride { name: "elbow".into(), position: None, velocity_max: None }],
+                    joints: vec![JointOverride {
+                        name: "elbow".into(),
+                        position: None,
+                        velocity_max: None,
+                    }],
                 },
                 "safety.joints[0].name",
             ),

@@ -39,19 +39,32 @@ impl Counters {
 
     /// Current value of `name` (0 if never counted).
     pub fn get(&self, name: &str) -> u64 {
-        self.map.lock().unwrap_or_else(|p| p.into_inner()).get(name).copied().unwrap_or(0)
+        self.map
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(name)
+            .copied()
+            .unwrap_or(0)
     }
 
     /// Sum of every counter whose name starts with `prefix`.
     pub fn sum_prefix(&self, prefix: &str) -> u64 {
         let map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        map.range(prefix.to_string()..).take_while(|(k, _)| k.starts_with(prefix)).map(|(_, v)| v).sum()
+        map.range(prefix.to_string()..)
+            .take_while(|(k, _)| k.starts_with(prefix))
+            .map(|(_, v)| v)
+            .sum()
     }
 
     /// All counters, sorted by name, as AgentStatus carries them.
     pub fn snapshot(&self) -> Vec<Counter> {
         let map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        map.iter().map(|(name, &value)| Counter { name: name.clone(), value }).collect()
+        map.iter()
+            .map(|(name, &value)| Counter {
+                name: name.clone(),
+                value,
+            })
+            .collect()
     }
 }
 
@@ -66,7 +79,11 @@ pub struct Window {
 impl Window {
     pub fn new(capacity: usize) -> Self {
         let capacity = capacity.max(1);
-        Window { samples: Vec::with_capacity(capacity), next: 0, capacity }
+        Window {
+            samples: Vec::with_capacity(capacity),
+            next: 0,
+            capacity,
+        }
     }
 
     /// Records a sample, replacing the oldest once full. Non-finite samples are ignored.
@@ -102,7 +119,8 @@ impl Window {
 
     /// Mean of the samples.
     pub fn mean(&self) -> Option<f64> {
-        (!self.samples.is_empty()).then(|| self.samples.iter().sum::<f64>() / self.samples.len() as f64)
+        (!self.samples.is_empty())
+            .then(|| self.samples.iter().sum::<f64>() / self.samples.len() as f64)
     }
 }
 

@@ -7,8 +7,8 @@ use schemas::codec;
 use schemas::embodiment::Embodiment;
 use schemas::keys;
 use schemas::messages::{
-    ActionChunk, AgentStatus, CommandSource, Control, ControlCommand, ErrorKind, ErrorReply, Event, EventKind,
-    HeaderSource, InferenceRequest, Instruction, JointCommand, JointState, Mode,
+    ActionChunk, AgentStatus, CommandSource, Control, ControlCommand, ErrorKind, ErrorReply, Event,
+    EventKind, HeaderSource, InferenceRequest, Instruction, JointCommand, JointState, Mode,
 };
 use schemas::transport::ZenohSettings;
 use std::collections::BTreeSet;
@@ -46,7 +46,9 @@ service = "test"
 }
 
 fn peer(port: u16) -> zenoh::Session {
-    zenoh::open(ZenohSettings::loopback(None, &[port]).to_config().unwrap()).wait().unwrap()
+    zenoh::open(ZenohSettings::loopback(None, &[port]).to_config().unwrap())
+        .wait()
+        .unwrap()
 }
 
 /// The sine every chunk samples: joint j's command at wall time `t_ns`.
@@ -78,7 +80,11 @@ fn responder(
     behaviour: impl Fn(u64) -> Behaviour + Send + Sync + 'static,
 ) -> (zenoh::query::Queryable<()>, Arc<Mutex<Seen>>) {
     let e = Embodiment::builtin("agilex_aloha").unwrap();
-    let home: Vec<f32> = e.joints.iter().map(|j| j.state_to_command(j.home)).collect();
+    let home: Vec<f32> = e
+        .joints
+        .iter()
+        .map(|j| j.state_to_command(j.home))
+        .collect();
     let seen = Arc::new(Mutex::new(Seen::default()));
     let s = seen.clone();
     let headers = Arc::new(HeaderSource::new(""));
@@ -114,7 +120,11 @@ fn responder(
             match behaviour(id) {
                 Behaviour::Answer => {
                     s.lock().unwrap().answered.insert(id);
-                    query.reply(query.key_expr().clone(), codec::encode(&chunk)).encoding(codec::encoding::<ActionChunk>()).wait().unwrap();
+                    query
+                        .reply(query.key_expr().clone(), codec::encode(&chunk))
+                        .encoding(codec::encoding::<ActionChunk>())
+                        .wait()
+                        .unwrap();
                 }
                 Behaviour::Refuse => {
                     let err = ErrorReply {
@@ -124,7 +134,11 @@ fn responder(
                         kind: ErrorKind::Overloaded as i32,
                         message: "busy".into(),
                     };
-                    query.reply_err(codec::encode(&err)).encoding(codec::encoding::<ErrorReply>()).wait().unwrap();
+                    query
+                        .reply_err(codec::encode(&err))
+                        .encoding(codec::encoding::<ErrorReply>())
+                        .wait()
+                        .unwrap();
                 }
                 Behaviour::AnswerLate(delay) => {
                     std::thread::spawn(move || {
@@ -152,7 +166,10 @@ struct Watched {
     frames: Vec<(String, Vec<u8>, u64)>,
 }
 
-fn watch(session: &zenoh::Session, robot: &str) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Watched>>) {
+fn watch(
+    session: &zenoh::Session,
+    robot: &str,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Watched>>) {
     let w = Arc::new(Mutex::new(Watched::default()));
     let ww = w.clone();
     let sub = session
@@ -175,8 +192,11 @@ fn watch(session: &zenoh::Session, robot: &str) -> (zenoh::pubsub::Subscriber<()
                     let _: ActionChunk = codec::decode(&bytes, enc).unwrap();
                 }
                 keys::Key::Camera { camera, .. } => {
-                    let img: foxglove::messages::CompressedImage = codec::decode(&bytes, enc).unwrap();
-                    let header = codec::decode_frame_attachment(&sample.attachment().unwrap().to_bytes()).unwrap();
+                    let img: foxglove::messages::CompressedImage =
+                        codec::decode(&bytes, enc).unwrap();
+                    let header =
+                        codec::decode_frame_attachment(&sample.attachment().unwrap().to_bytes())
+                            .unwrap();
                     assert_eq!(img.frame_id, camera);
                     assert_eq!(img.format, "jpeg");
                     w.frames.push((camera, img.data.to_vec(), header.seq));
@@ -191,11 +211,18 @@ fn watch(session: &zenoh::Session, robot: &str) -> (zenoh::pubsub::Subscriber<()
 }
 
 fn publish<M: schemas::WireMessage>(session: &zenoh::Session, key: String, msg: &M) {
-    session.put(key, codec::encode(msg)).encoding(codec::encoding::<M>()).wait().unwrap();
+    session
+        .put(key, codec::encode(msg))
+        .encoding(codec::encoding::<M>())
+        .wait()
+        .unwrap();
 }
 
 fn control(session: &zenoh::Session, robot: &str, command: ControlCommand) {
-    let msg = Control { header: Some(HeaderSource::new("console").next()), command: command as i32 };
+    let msg = Control {
+        header: Some(HeaderSource::new("console").next()),
+        command: command as i32,
+    };
     publish(session, keys::control(robot).unwrap(), &msg);
 }
 
@@ -208,7 +235,12 @@ fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
 }
 
 fn alive(session: &zenoh::Session, robot: &str) -> bool {
-    let replies = session.liveliness().get(keys::robot_alive(robot).unwrap()).timeout(Duration::from_millis(500)).wait().unwrap();
+    let replies = session
+        .liveliness()
+        .get(keys::robot_alive(robot).unwrap())
+        .timeout(Duration::from_millis(500))
+        .wait()
+        .unwrap();
     let mut n = 0;
     while let Ok(r) = replies.recv() {
         if r.result().is_ok() {
@@ -227,7 +259,9 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
     let far = peer(port);
     let (_sub, watched) = watch(&far, robot);
     let (_q, seen) = responder(&far, t0, |_| Behaviour::Answer);
-    wait_for("the agent's status", Duration::from_secs(10), || !watched.lock().unwrap().statuses.is_empty());
+    wait_for("the agent's status", Duration::from_secs(10), || {
+        !watched.lock().unwrap().statuses.is_empty()
+    });
     assert!(alive(&far, robot), "liveliness token");
 
     let instruction = Instruction {
@@ -240,19 +274,36 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
     control(&far, robot, ControlCommand::Start);
     let start = Instant::now();
     wait_for("chunk-driven commands", Duration::from_secs(10), || {
-        watched.lock().unwrap().commands.iter().filter(|c| c.source == CommandSource::Chunk as i32).count() > 60
+        watched
+            .lock()
+            .unwrap()
+            .commands
+            .iter()
+            .filter(|c| c.source == CommandSource::Chunk as i32)
+            .count()
+            > 60
     });
     let run_time = start.elapsed();
 
     // Undecodable control bytes are counted and reported, and the agent carries on.
-    far.put(keys::control(robot).unwrap(), vec![0xff, 0x01, 0x02]).encoding(codec::encoding::<Control>()).wait().unwrap();
-    far.put(keys::instruction(robot).unwrap(), b"text".to_vec()).wait().unwrap();
+    far.put(keys::control(robot).unwrap(), vec![0xff, 0x01, 0x02])
+        .encoding(codec::encoding::<Control>())
+        .wait()
+        .unwrap();
+    far.put(keys::instruction(robot).unwrap(), b"text".to_vec())
+        .wait()
+        .unwrap();
     wait_for("decode error counters", Duration::from_secs(5), || {
-        agent.counter("decode_error.control.malformed") == 1 && agent.counter("decode_error.instruction.wrong_type") == 1
+        agent.counter("decode_error.control.malformed") == 1
+            && agent.counter("decode_error.instruction.wrong_type") == 1
     });
 
     let e = Embodiment::builtin("agilex_aloha").unwrap();
-    let home: Vec<f32> = e.joints.iter().map(|j| j.state_to_command(j.home)).collect();
+    let home: Vec<f32> = e
+        .joints
+        .iter()
+        .map(|j| j.state_to_command(j.home))
+        .collect();
     {
         let w = watched.lock().unwrap();
         let s = seen.lock().unwrap();
@@ -266,62 +317,119 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
         assert_eq!(req.episode_id, 1);
         assert_eq!(req.images.len(), 6);
         for cam in ["exterior", "right_wrist", "left_wrist"] {
-            let mut idx: Vec<u32> = req.images.iter().filter(|i| i.camera == cam).map(|i| i.history_index).collect();
+            let mut idx: Vec<u32> = req
+                .images
+                .iter()
+                .filter(|i| i.camera == cam)
+                .map(|i| i.history_index)
+                .collect();
             idx.sort();
             assert_eq!(idx, [0, 1], "{cam}");
         }
-        let newest = req.images.iter().find(|i| i.history_index == 1 && !i.missing).unwrap();
+        let newest = req
+            .images
+            .iter()
+            .find(|i| i.history_index == 1 && !i.missing)
+            .unwrap();
         let mut dec = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(&newest.data));
         dec.decode().unwrap();
         assert_eq!(dec.dimensions(), Some((160, 120)));
 
         // Every key the agent owns was published.
-        for suffix in ["cam/exterior", "cam/right_wrist", "cam/left_wrist", "joint_state", "command", "chunk", "status", "events"] {
-            assert!(w.keys.contains(&format!("rdt/{robot}/{suffix}")), "missing {suffix}; saw {:?}", w.keys);
+        for suffix in [
+            "cam/exterior",
+            "cam/right_wrist",
+            "cam/left_wrist",
+            "joint_state",
+            "command",
+            "chunk",
+            "status",
+            "events",
+        ] {
+            assert!(
+                w.keys.contains(&format!("rdt/{robot}/{suffix}")),
+                "missing {suffix}; saw {:?}",
+                w.keys
+            );
         }
         assert!(w.states > 50);
         // Frames are real JPEGs with increasing sequence numbers per camera.
-        let ext: Vec<&(String, Vec<u8>, u64)> = w.frames.iter().filter(|f| f.0 == "exterior").collect();
+        let ext: Vec<&(String, Vec<u8>, u64)> =
+            w.frames.iter().filter(|f| f.0 == "exterior").collect();
         assert!(ext.len() >= 5, "{} frames", ext.len());
         assert!(ext.windows(2).all(|p| p[1].2 > p[0].2));
         let mut dec = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(&ext.last().unwrap().1));
         dec.decode().unwrap();
 
         // Executed commands come from answered requests and follow the policy's sine.
-        let chunk_cmds: Vec<&JointCommand> = w.commands.iter().filter(|c| c.source == CommandSource::Chunk as i32).collect();
+        let chunk_cmds: Vec<&JointCommand> = w
+            .commands
+            .iter()
+            .filter(|c| c.source == CommandSource::Chunk as i32)
+            .collect();
         for c in &chunk_cmds {
-            assert!(s.answered.contains(&c.request_id), "command from unanswered request {}", c.request_id);
+            assert!(
+                s.answered.contains(&c.request_id),
+                "command from unanswered request {}",
+                c.request_id
+            );
         }
         // Skip the first second: the crossfade from the held pose onto the sine.
         let first_stamp = chunk_cmds[0].header.as_ref().unwrap().stamp_ns;
         let mut checked = 0;
-        for c in chunk_cmds.iter().filter(|c| c.header.as_ref().unwrap().stamp_ns > first_stamp + 1_000_000_000) {
+        for c in chunk_cmds
+            .iter()
+            .filter(|c| c.header.as_ref().unwrap().stamp_ns > first_stamp + 1_000_000_000)
+        {
             let t = c.header.as_ref().unwrap().stamp_ns;
             for j in [0usize, 1, 7, 9] {
                 let expected = sine(&home, t0, t, j);
-                assert!((c.position[j] - expected).abs() < 0.02, "joint {j}: {} vs {expected}", c.position[j]);
+                assert!(
+                    (c.position[j] - expected).abs() < 0.02,
+                    "joint {j}: {} vs {expected}",
+                    c.position[j]
+                );
             }
             checked += 1;
         }
-        assert!(checked > 20, "only {checked} commands checked after {run_time:?}");
-        assert!(w.events.iter().any(|e| e.kind == EventKind::ModeChange as i32 && e.reason == "running"));
-        assert!(w.events.iter().any(|e| e.kind == EventKind::BadMessage as i32 && e.reason == "malformed"));
+        assert!(
+            checked > 20,
+            "only {checked} commands checked after {run_time:?}"
+        );
+        assert!(w
+            .events
+            .iter()
+            .any(|e| e.kind == EventKind::ModeChange as i32 && e.reason == "running"));
+        assert!(w
+            .events
+            .iter()
+            .any(|e| e.kind == EventKind::BadMessage as i32 && e.reason == "malformed"));
     }
     let status = agent.status();
     assert_eq!(status.mode, Mode::Running as i32);
     assert_eq!(status.instruction_id, 7);
     assert!(status.chunks_accepted >= 1);
     assert_eq!(status.requests_failed, 0);
-    assert!(status.loop_hz > 20.0 && status.loop_hz < 30.0, "{}", status.loop_hz);
+    assert!(
+        status.loop_hz > 20.0 && status.loop_hz < 30.0,
+        "{}",
+        status.loop_hz
+    );
 
     // E-stop: latched, holding the measured pose; start is refused until reset.
     control(&far, robot, ControlCommand::Estop);
-    wait_for("estop", Duration::from_secs(5), || agent.status().mode == Mode::Estop as i32);
+    wait_for("estop", Duration::from_secs(5), || {
+        agent.status().mode == Mode::Estop as i32
+    });
     let n = watched.lock().unwrap().commands.len();
-    wait_for("estop commands", Duration::from_secs(5), || watched.lock().unwrap().commands.len() > n + 5);
+    wait_for("estop commands", Duration::from_secs(5), || {
+        watched.lock().unwrap().commands.len() > n + 5
+    });
     assert!(watched.lock().unwrap().commands.last().unwrap().source == CommandSource::Estop as i32);
     control(&far, robot, ControlCommand::Start);
-    wait_for("refused start", Duration::from_secs(5), || agent.counter("control_refused.start") == 1);
+    wait_for("refused start", Duration::from_secs(5), || {
+        agent.counter("control_refused.start") == 1
+    });
     assert!(agent.status().estop_latched);
     control(&far, robot, ControlCommand::Reset);
     wait_for("idle after reset", Duration::from_secs(5), || {
@@ -330,7 +438,10 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
     });
 
     agent.stop();
-    assert!(!alive(&far, robot), "the liveliness token goes with the agent");
+    assert!(
+        !alive(&far, robot),
+        "the liveliness token goes with the agent"
+    );
 }
 
 #[test]
@@ -350,23 +461,48 @@ fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
         2 => Behaviour::AnswerLate(Duration::from_millis(700)),
         _ => Behaviour::Answer,
     });
-    wait_for("the agent's status", Duration::from_secs(10), || !watched.lock().unwrap().statuses.is_empty());
+    wait_for("the agent's status", Duration::from_secs(10), || {
+        !watched.lock().unwrap().statuses.is_empty()
+    });
     control(&far, robot, ControlCommand::Start);
-    wait_for("a chunk from a retry", Duration::from_secs(10), || agent.status().chunks_accepted >= 2);
+    wait_for("a chunk from a retry", Duration::from_secs(10), || {
+        agent.status().chunks_accepted >= 2
+    });
     // Let the late reply to request 2 arrive (700 ms after it was asked).
     std::thread::sleep(Duration::from_millis(800));
 
     assert_eq!(agent.counter("policy_error.overloaded"), 1);
     assert!(agent.counter("request_timed_out") >= 1);
     let status = agent.status();
-    assert!(status.requests_failed >= 1 && status.requests_timed_out >= 1, "{status:?}");
-    assert!(status.starved_ticks > 0, "the queue ran empty while the first requests failed");
+    assert!(
+        status.requests_failed >= 1 && status.requests_timed_out >= 1,
+        "{status:?}"
+    );
+    assert!(
+        status.starved_ticks > 0,
+        "the queue ran empty while the first requests failed"
+    );
     let w = watched.lock().unwrap();
-    assert!(w.commands.iter().all(|c| c.request_id != 2), "a reply to an abandoned request was executed");
-    assert!(w.commands.iter().any(|c| c.request_id >= 3 && c.source == CommandSource::Chunk as i32));
-    assert!(w.events.iter().any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "policy_error"));
-    assert!(w.events.iter().any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "timeout"));
-    assert!(w.events.iter().any(|e| e.kind == EventKind::Starvation as i32));
+    assert!(
+        w.commands.iter().all(|c| c.request_id != 2),
+        "a reply to an abandoned request was executed"
+    );
+    assert!(w
+        .commands
+        .iter()
+        .any(|c| c.request_id >= 3 && c.source == CommandSource::Chunk as i32));
+    assert!(w
+        .events
+        .iter()
+        .any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "policy_error"));
+    assert!(w
+        .events
+        .iter()
+        .any(|e| e.kind == EventKind::RequestFailed as i32 && e.reason == "timeout"));
+    assert!(w
+        .events
+        .iter()
+        .any(|e| e.kind == EventKind::Starvation as i32));
     assert!(seen.lock().unwrap().requests.len() >= 3);
     drop(w);
     agent.stop();

@@ -32,7 +32,9 @@ fn chunk(request_id: u64, stamp: u64, steps: usize, f: impl Fn(usize) -> f32) ->
         request_id,
         steps: steps as u32,
         dims: 14,
-        values: (0..steps).flat_map(|k| std::iter::repeat_n(f(k), 14)).collect(),
+        values: (0..steps)
+            .flat_map(|k| std::iter::repeat_n(f(k), 14))
+            .collect(),
         state_stamp_ns: stamp,
         control_hz: HZ as f32,
         ..Default::default()
@@ -41,7 +43,12 @@ fn chunk(request_id: u64, stamp: u64, steps: usize, f: impl Fn(usize) -> f32) ->
 
 fn act(tick: Tick) -> (Vec<f32>, u64, u64) {
     match tick {
-        Tick::Act { values, request_id, due_ns, .. } => (values, request_id, due_ns),
+        Tick::Act {
+            values,
+            request_id,
+            due_ns,
+            ..
+        } => (values, request_id, due_ns),
         other => panic!("expected an action, got {other:?}"),
     }
 }
@@ -58,14 +65,20 @@ fn replies_are_aligned_to_now_under_0_100_and_400_ms_latency() {
         let accepted = ex.accept(&c, clock.now_ns(), &[0.0; 14]).unwrap();
         // Slots that ended before the reply arrived are gone: step k's slot ends at k*40+20 ms.
         let expected_dropped = (0..64).take_while(|&k| k * 40 + 20 <= latency_ms).count();
-        assert_eq!(accepted.dropped_past, expected_dropped, "latency {latency_ms} ms");
+        assert_eq!(
+            accepted.dropped_past, expected_dropped,
+            "latency {latency_ms} ms"
+        );
         let mut previous: Option<f32> = None;
         for _ in 0..20 {
             let now = clock.now_ns();
             let (values, request_id, due) = act(ex.tick(now));
             assert_eq!(request_id, 1);
             // The action executed is the one due nearest to now.
-            assert!(due.abs_diff(now) <= PERIOD.as_nanos() as u64 / 2, "latency {latency_ms}: due {due} now {now}");
+            assert!(
+                due.abs_diff(now) <= PERIOD.as_nanos() as u64 / 2,
+                "latency {latency_ms}: due {due} now {now}"
+            );
             let step = values[0];
             assert_eq!((due - T0) as f64, (step as f64 * 1e9 / HZ).round());
             if let Some(p) = previous {
@@ -84,14 +97,17 @@ fn ticks_off_the_chunk_grid_still_pick_the_nearest_step() {
     let clock = FakeClock::new(T0 + 13_000_000);
     let mut ex = ChunkExecutor::new(config(Blend::Replace));
     ex.start_episode(0, clock.now_ns());
-    ex.accept(&chunk(1, T0, 64, |k| k as f32), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(&chunk(1, T0, 64, |k| k as f32), clock.now_ns(), &[0.0; 14])
+        .unwrap();
     let (v, _, _) = act(ex.tick(clock.now_ns()));
     assert_eq!(v[0], 0.0);
     // A late tick (loop overrun of 2.5 periods) skips the steps it missed, counted.
     clock.advance(Duration::from_millis(140));
     let t = ex.tick(clock.now_ns());
     match t {
-        Tick::Act { values, skipped, .. } => {
+        Tick::Act {
+            values, skipped, ..
+        } => {
             assert_eq!(values[0], 4.0);
             assert_eq!(skipped, 3);
         }
@@ -112,7 +128,9 @@ fn seam_run(blend: Blend, with_filter: bool) -> (Vec<f32>, f32) {
     // Joint 0 follows a slow ramp; the second chunk (a different "mode" of the policy) is
     // 0.25 rad away from the first everywhere: far more than one tick's allowed 0.06 rad.
     let mut first = chunk(1, T0, 64, |k| 0.002 * k as f32);
-    let mut second = chunk(2, T0 + 30 * 40_000_000, 64, |k| 0.002 * (k + 30) as f32 + 0.25);
+    let mut second = chunk(2, T0 + 30 * 40_000_000, 64, |k| {
+        0.002 * (k + 30) as f32 + 0.25
+    });
     for c in [&mut first, &mut second] {
         for (i, v) in c.values.iter_mut().enumerate() {
             if i % 14 != 0 {
@@ -147,22 +165,41 @@ fn seam_run(blend: Blend, with_filter: bool) -> (Vec<f32>, f32) {
 }
 
 fn largest_jump(trace: &[f32]) -> f32 {
-    trace.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f32::max)
+    trace
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
 fn no_jump_at_a_seam_exceeds_the_velocity_limit() {
     // Replace alone jumps 0.25 rad at the seam; the filter caps every tick at velocity * dt.
     let (raw, max_step) = seam_run(Blend::Replace, false);
-    assert!(largest_jump(&raw) > 0.2, "the test needs a real discontinuity: {}", largest_jump(&raw));
-    for blend in [Blend::Replace, Blend::Crossfade { steps: 8 }, Blend::Ensemble { m: 0.01 }] {
+    assert!(
+        largest_jump(&raw) > 0.2,
+        "the test needs a real discontinuity: {}",
+        largest_jump(&raw)
+    );
+    for blend in [
+        Blend::Replace,
+        Blend::Crossfade { steps: 8 },
+        Blend::Ensemble { m: 0.01 },
+    ] {
         let (filtered, _) = seam_run(blend, true);
-        assert!(largest_jump(&filtered) <= max_step * (1.0 + 1e-5), "{blend:?}: {}", largest_jump(&filtered));
+        assert!(
+            largest_jump(&filtered) <= max_step * (1.0 + 1e-5),
+            "{blend:?}: {}",
+            largest_jump(&filtered)
+        );
     }
     // A crossfade over 8 steps spreads the seam by itself, before any filtering: 0.25 / 9 per
     // step plus the ramp's own slope.
     let (crossfade, _) = seam_run(Blend::Crossfade { steps: 8 }, false);
-    assert!(largest_jump(&crossfade) < 0.035, "{}", largest_jump(&crossfade));
+    assert!(
+        largest_jump(&crossfade) < 0.035,
+        "{}",
+        largest_jump(&crossfade)
+    );
     assert!(largest_jump(&crossfade) <= max_step);
     // And the crossfade ends on the new chunk.
     let end = *crossfade.last().unwrap();
@@ -174,9 +211,12 @@ fn ensembling_weights_older_predictions_as_act_does() {
     let clock = FakeClock::new(T0);
     let mut ex = ChunkExecutor::new(config(Blend::Ensemble { m: 0.01 }));
     ex.start_episode(0, clock.now_ns());
-    ex.accept(&chunk(1, T0, 64, |_| 1.0), clock.now_ns(), &[0.0; 14]).unwrap();
-    ex.accept(&chunk(2, T0, 64, |_| 2.0), clock.now_ns(), &[0.0; 14]).unwrap();
-    ex.accept(&chunk(3, T0, 64, |_| 4.0), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(&chunk(1, T0, 64, |_| 1.0), clock.now_ns(), &[0.0; 14])
+        .unwrap();
+    ex.accept(&chunk(2, T0, 64, |_| 2.0), clock.now_ns(), &[0.0; 14])
+        .unwrap();
+    ex.accept(&chunk(3, T0, 64, |_| 4.0), clock.now_ns(), &[0.0; 14])
+        .unwrap();
     let (v, request_id, _) = act(ex.tick(clock.now_ns()));
     let w = |i: f32| (-0.01 * i).exp();
     let expected = (w(0.0) * 1.0 + w(1.0) * 2.0 + w(2.0) * 4.0) / (w(0.0) + w(1.0) + w(2.0));
@@ -190,30 +230,69 @@ fn stale_replies_are_rejected_and_counted() {
     let mut ex = ChunkExecutor::new(config(Blend::Replace));
     ex.start_episode(2, clock.now_ns());
     ex.set_instruction(5);
-    let ok = |c: ActionChunk| ActionChunk { episode_id: 2, instruction_id: 5, ..c };
+    let ok = |c: ActionChunk| ActionChunk {
+        episode_id: 2,
+        instruction_id: 5,
+        ..c
+    };
     clock.advance(Duration::from_millis(1600));
     let too_old = ok(chunk(1, T0, 64, |_| 0.0));
-    assert!(matches!(ex.accept(&too_old, clock.now_ns(), &[0.0; 14]), Err(Rejection::TooOld { .. })));
+    assert!(matches!(
+        ex.accept(&too_old, clock.now_ns(), &[0.0; 14]),
+        Err(Rejection::TooOld { .. })
+    ));
     let now = clock.now_ns();
-    let earlier_episode = ActionChunk { episode_id: 1, ..ok(chunk(2, now, 64, |_| 0.0)) };
+    let earlier_episode = ActionChunk {
+        episode_id: 1,
+        ..ok(chunk(2, now, 64, |_| 0.0))
+    };
     assert_eq!(
         ex.accept(&earlier_episode, now, &[0.0; 14]).unwrap_err(),
         Rejection::StaleEpisode { got: 1, current: 2 }
     );
-    let earlier_instruction = ActionChunk { instruction_id: 4, ..ok(chunk(3, now, 64, |_| 0.0)) };
-    assert_eq!(ex.accept(&earlier_instruction, now, &[0.0; 14]).unwrap_err().reason(), "stale_instruction");
-    let wrong_rate = ActionChunk { control_hz: 50.0, ..ok(chunk(4, now, 64, |_| 0.0)) };
-    assert_eq!(ex.accept(&wrong_rate, now, &[0.0; 14]).unwrap_err().reason(), "rate_mismatch");
+    let earlier_instruction = ActionChunk {
+        instruction_id: 4,
+        ..ok(chunk(3, now, 64, |_| 0.0))
+    };
+    assert_eq!(
+        ex.accept(&earlier_instruction, now, &[0.0; 14])
+            .unwrap_err()
+            .reason(),
+        "stale_instruction"
+    );
+    let wrong_rate = ActionChunk {
+        control_hz: 50.0,
+        ..ok(chunk(4, now, 64, |_| 0.0))
+    };
+    assert_eq!(
+        ex.accept(&wrong_rate, now, &[0.0; 14])
+            .unwrap_err()
+            .reason(),
+        "rate_mismatch"
+    );
     let all_past = ok(chunk(5, now - 1_000_000_000, 10, |_| 0.0));
-    assert_eq!(ex.accept(&all_past, now, &[0.0; 14]).unwrap_err().reason(), "all_past");
+    assert_eq!(
+        ex.accept(&all_past, now, &[0.0; 14]).unwrap_err().reason(),
+        "all_past"
+    );
     assert_eq!(ex.counters().rejected, 5);
     assert_eq!(ex.depth(), 0);
     // A fresh chunk for the current context is accepted; a new instruction keeps the queue.
-    ex.accept(&ok(chunk(6, now, 64, |_| 0.5)), now, &[0.0; 14]).unwrap();
+    ex.accept(&ok(chunk(6, now, 64, |_| 0.5)), now, &[0.0; 14])
+        .unwrap();
     ex.set_instruction(6);
     assert_eq!(ex.depth(), 64);
-    assert_eq!(ex.accept(&ok(chunk(7, now, 64, |_| 0.0)), now, &[0.0; 14]).unwrap_err().reason(), "stale_instruction");
-    assert_eq!(act(ex.tick(now)).1, 6, "the old chunk plays on while the new instruction propagates");
+    assert_eq!(
+        ex.accept(&ok(chunk(7, now, 64, |_| 0.0)), now, &[0.0; 14])
+            .unwrap_err()
+            .reason(),
+        "stale_instruction"
+    );
+    assert_eq!(
+        act(ex.tick(now)).1,
+        6,
+        "the old chunk plays on while the new instruction propagates"
+    );
 }
 
 #[test]
@@ -221,38 +300,77 @@ fn an_empty_queue_holds_and_counts_starved_ticks() {
     let clock = FakeClock::new(T0);
     let mut ex = ChunkExecutor::new(config(Blend::Replace));
     ex.start_episode(0, clock.now_ns());
-    ex.accept(&chunk(1, T0, 5, |k| k as f32), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(&chunk(1, T0, 5, |k| k as f32), clock.now_ns(), &[0.0; 14])
+        .unwrap();
     for _ in 0..5 {
         act(ex.tick(clock.now_ns()));
         clock.advance(PERIOD);
     }
-    assert_eq!(ex.tick(clock.now_ns()), Tick::Hold { reason: HoldReason::Starved, first: true });
+    assert_eq!(
+        ex.tick(clock.now_ns()),
+        Tick::Hold {
+            reason: HoldReason::Starved,
+            first: true
+        }
+    );
     clock.advance(PERIOD);
-    assert_eq!(ex.tick(clock.now_ns()), Tick::Hold { reason: HoldReason::Starved, first: false });
+    assert_eq!(
+        ex.tick(clock.now_ns()),
+        Tick::Hold {
+            reason: HoldReason::Starved,
+            first: false
+        }
+    );
     assert_eq!(ex.counters().starved_ticks, 2);
     assert_eq!(ex.remaining_ns(clock.now_ns()), 0);
     // A new chunk ends the starvation.
-    ex.accept(&chunk(2, clock.now_ns(), 5, |_| 9.0), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(
+        &chunk(2, clock.now_ns(), 5, |_| 9.0),
+        clock.now_ns(),
+        &[0.0; 14],
+    )
+    .unwrap();
     assert_eq!(act(ex.tick(clock.now_ns())).0[0], 9.0);
 }
 
 #[test]
 fn the_watchdog_holds_and_trips_once_until_a_chunk_arrives() {
     let clock = FakeClock::new(T0);
-    let mut ex = ChunkExecutor::new(ExecutorConfig { watchdog_ns: 1_000_000_000, ..config(Blend::Replace) });
+    let mut ex = ChunkExecutor::new(ExecutorConfig {
+        watchdog_ns: 1_000_000_000,
+        ..config(Blend::Replace)
+    });
     ex.start_episode(0, clock.now_ns());
     // A long chunk would still have actions after the watchdog limit.
-    ex.accept(&chunk(1, T0, 64, |k| k as f32), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(&chunk(1, T0, 64, |k| k as f32), clock.now_ns(), &[0.0; 14])
+        .unwrap();
     for _ in 0..25 {
         act(ex.tick(clock.now_ns()));
         clock.advance(PERIOD);
     }
     clock.advance(PERIOD);
-    assert_eq!(ex.tick(clock.now_ns()), Tick::Hold { reason: HoldReason::Watchdog, first: true });
+    assert_eq!(
+        ex.tick(clock.now_ns()),
+        Tick::Hold {
+            reason: HoldReason::Watchdog,
+            first: true
+        }
+    );
     assert_eq!(ex.depth(), 0, "the watchdog drops what was queued");
     clock.advance(PERIOD);
-    assert_eq!(ex.tick(clock.now_ns()), Tick::Hold { reason: HoldReason::Watchdog, first: false });
+    assert_eq!(
+        ex.tick(clock.now_ns()),
+        Tick::Hold {
+            reason: HoldReason::Watchdog,
+            first: false
+        }
+    );
     assert_eq!(ex.counters().watchdog_trips, 1);
-    ex.accept(&chunk(2, clock.now_ns(), 64, |_| 3.0), clock.now_ns(), &[0.0; 14]).unwrap();
+    ex.accept(
+        &chunk(2, clock.now_ns(), 64, |_| 3.0),
+        clock.now_ns(),
+        &[0.0; 14],
+    )
+    .unwrap();
     assert_eq!(act(ex.tick(clock.now_ns())).0[0], 3.0);
 }

@@ -30,16 +30,29 @@ fn filter(rate_hz: f64, overrides: &SafetyOverrides) -> SafetyFilter {
 
 /// A previous command inside the limits: a fraction of the way across each joint's range.
 fn previous_in_limits(f: &SafetyFilter, fractions: &[f32]) -> Vec<f32> {
-    f.limits().iter().zip(fractions).map(|(l, &t)| (l.min + t * (l.max - l.min)).clamp(l.min, l.max)).collect()
+    f.limits()
+        .iter()
+        .zip(fractions)
+        .map(|(l, &t)| (l.min + t * (l.max - l.min)).clamp(l.min, l.max))
+        .collect()
 }
 
 fn check(f: &SafetyFilter, previous: &[f32], out: &[f32]) -> Result<(), TestCaseError> {
     prop_assert_eq!(out.len(), f.dims());
     for (i, ((l, &o), &p)) in f.limits().iter().zip(out).zip(previous).enumerate() {
         prop_assert!(o.is_finite(), "joint {i}: {o}");
-        prop_assert!(o >= l.min && o <= l.max, "joint {i}: {o} outside [{}, {}]", l.min, l.max);
+        prop_assert!(
+            o >= l.min && o <= l.max,
+            "joint {i}: {o} outside [{}, {}]",
+            l.min,
+            l.max
+        );
         let step = (o - p).abs();
-        prop_assert!(step <= f.max_step(i) * (1.0 + 1e-5) + 1e-6, "joint {i}: moved {step} > {}", f.max_step(i));
+        prop_assert!(
+            step <= f.max_step(i) * (1.0 + 1e-5) + 1e-6,
+            "joint {i}: moved {step} > {}",
+            f.max_step(i)
+        );
     }
     Ok(())
 }
@@ -151,11 +164,29 @@ proptest! {
 #[test]
 fn wrong_shapes_are_rejected() {
     let f = filter(25.0, &SafetyOverrides::default());
-    let c = ActionChunk { steps: 2, dims: 7, values: vec![0.0; 14], control_hz: 25.0, ..Default::default() };
+    let c = ActionChunk {
+        steps: 2,
+        dims: 7,
+        values: vec![0.0; 14],
+        control_hz: 25.0,
+        ..Default::default()
+    };
     assert_eq!(f.check_chunk(&c).unwrap_err().reason(), "wrong_dims");
-    let c = ActionChunk { steps: 2, dims: 14, values: vec![0.0; 27], control_hz: 25.0, ..Default::default() };
+    let c = ActionChunk {
+        steps: 2,
+        dims: 14,
+        values: vec![0.0; 27],
+        control_hz: 25.0,
+        ..Default::default()
+    };
     assert_eq!(f.check_chunk(&c).unwrap_err().reason(), "wrong_length");
-    let c = ActionChunk { steps: 0, dims: 14, values: vec![], control_hz: 25.0, ..Default::default() };
+    let c = ActionChunk {
+        steps: 0,
+        dims: 14,
+        values: vec![],
+        control_hz: 25.0,
+        ..Default::default()
+    };
     assert!(f.check_chunk(&c).is_err());
 }
 
@@ -169,8 +200,21 @@ fn gripper_clamps_are_reported_as_gripper_range() {
     let (mut out, mut iv) = (Vec::new(), Vec::new());
     f.apply(&target, &previous, &previous, &mut out, &mut iv);
     let kinds: Vec<(usize, InterventionKind)> = iv.iter().map(|v| (v.joint, v.kind)).collect();
-    assert!(kinds.contains(&(6, InterventionKind::GripperRange)), "{kinds:?}");
-    assert!(kinds.contains(&(0, InterventionKind::PositionLimit)), "{kinds:?}");
-    assert!(kinds.contains(&(0, InterventionKind::VelocityLimit)), "{kinds:?}");
-    assert_eq!(out[6], previous[6].min(f.limits()[6].max), "the gripper is already at its maximum");
+    assert!(
+        kinds.contains(&(6, InterventionKind::GripperRange)),
+        "{kinds:?}"
+    );
+    assert!(
+        kinds.contains(&(0, InterventionKind::PositionLimit)),
+        "{kinds:?}"
+    );
+    assert!(
+        kinds.contains(&(0, InterventionKind::VelocityLimit)),
+        "{kinds:?}"
+    );
+    assert_eq!(
+        out[6],
+        previous[6].min(f.limits()[6].max),
+        "the gripper is already at its maximum"
+    );
 }
