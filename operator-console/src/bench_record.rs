@@ -7,7 +7,7 @@
 //! the recorder's (`dropped`) or the transport's (`lost`). CPU is the disk thread's own time
 //! and the whole process's (publisher included), as a share of one core.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use schemas::codec;
@@ -255,39 +255,46 @@ fn open_session(listen: Option<u16>, connect: &[u16]) -> Result<zenoh::Session, 
         .map_err(|e| BenchError::Zenoh(e.to_string()))
 }
 
-fn finish_row(
+/// One row being measured: wall time and process CPU from its start.
+struct Measurement {
     path: &'static str,
     load: u32,
-    offered: u64,
     started: Instant,
     cpu0: Duration,
-    recorder: RecorderHandle,
-    file: &Path,
-    keep: bool,
-) -> Result<BenchRow, BenchError> {
-    let summary = recorder.stop()?;
-    let seconds = started.elapsed().as_secs_f64();
-    let cpu = (process_cpu_time() - cpu0).as_secs_f64();
-    let s = summary.stats;
-    let row = BenchRow {
-        path,
-        load,
-        seconds,
-        offered,
-        recorded: s.messages,
-        dropped: s.dropped,
-        lost: offered.saturating_sub(s.received),
-        msgs_per_s: s.messages as f64 / seconds,
-        mb_per_s: s.bytes as f64 / 1e6 / seconds,
-        writer_cpu_pct: s.writer_cpu_s / seconds * 100.0,
-        process_cpu_pct: cpu / seconds * 100.0,
-        file_mb: s.bytes as f64 / 1e6,
-        chunks: summary.written.chunks,
-    };
-    if !keep {
-        let _ = std::fs::remove_file(file);
+}
+
+impl Measurement {
+    fn start(path: &'static str, load: u32) -> Self {
+        Measurement {
+            path,
+            load,
+            started: Instant::now(),
+            cpu0: process_cpu_time(),
+        }
     }
-    Ok(row)
+
+    /// Stops the recorder (its queue drained, the file closed) and takes the numbers.
+    fn finish(self, offered: u64, recorder: RecorderHandle) -> Result<BenchRow, BenchError> {
+        let summary = recorder.stop()?;
+        let seconds = self.started.elapsed().as_secs_f64();
+        let cpu = (process_cpu_time() - self.cpu0).as_secs_f64();
+        let s = summary.stats;
+        Ok(BenchRow {
+            path: self.path,
+            load: self.load,
+            seconds,
+            offered,
+            recorded: s.messages,
+            dropped: s.dropped,
+            lost: offered.saturating_sub(s.received),
+            msgs_per_s: s.messages as f64 / seconds,
+            mb_per_s: s.bytes as f64 / 1e6 / seconds,
+            writer_cpu_pct: s.writer_cpu_s / seconds * 100.0,
+            process_cpu_pct: cpu / seconds * 100.0,
+            file_mb: s.bytes as f64 / 1e6,
+            chunks: summary.written.chunks,
+        })
+    }
 }
 
 /// Runs every row and returns the table.
@@ -324,22 +331,16 @@ pub fn run(
         ));
         let _ = std::fs::remove_file(&file);
         let recorder = Recorder::start_detached(RecordOptions::new(ROBOT, &file))?;
-        let (started, cpu0) = (Instant::now(), process_cpu_time());
+        let measurement = Measurement::start("disk", multiplier);
         let offered = generate(&load, multiplier, options.seconds, |key, payload, att| {
             // A full queue is counted by the recorder; the generator goes on.
             let _ = recorder.record_sent(key, payload, att);
             Ok(())
         })?;
-        let row = finish_row(
-            "disk",
-            multiplier,
-            offered,
-            started,
-            cpu0,
-            recorder,
-            &file,
-            options.keep,
-        )?;
+        let row = measurement.finish(offered, recorder)?;
+        if !options.keep {
+            let _ = std::fs::remove_file(&file);
+        }
         on_row(&row);
         rows.push(row);
 
@@ -383,7 +384,7 @@ pub fn run(
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        let (started, cpu0) = (Instant::now(), process_cpu_time());
+        let measurement = Measurement::start("zenoh", multiplier);
         let offered = generate(&load, multiplier, options.seconds, |key, payload, att| {
             let p = &publishers[key];
             let mut put = p.put(payload.to_vec());
@@ -392,18 +393,16 @@ pub fn run(
             }
             put.wait().map_err(|e| BenchError::Zenoh(e.to_string()))
         })?;
-        // Let the last samples cross the loopback before stopping.
-        std::thread::sleep(Duration::from_millis(300));
-        let row = finish_row(
-            "zenoh",
-            multiplier,
-            offered,
-            started,
-            cpu0,
-            recorder,
-            &file,
-            options.keep,
-        )?;
+        // Let the last samples cross the loopback before stopping (the transport does not
+        // drop: the publishers block), giving up after a second.
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while recorder.stats().received < offered && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let row = measurement.finish(offered, recorder)?;
+        if !options.keep {
+            let _ = std::fs::remove_file(&file);
+        }
         drop(publishers);
         let _ = publisher_session.close().wait();
         let _ = recorder_session.close().wait();

@@ -330,20 +330,20 @@ pub fn line_chart(c: &mut Canvas, area: Rect, title: &str, x_label: &str, series
             prev = Some(p);
         }
     }
-    let mut ly = area.y + 2;
-    for s in series {
-        let lx = area.x + area.w - Canvas::text_width(s.label) - 24;
+    // Legend on the title row, right-aligned, so it never covers data.
+    let mut lx = area.x + area.w - 10;
+    for s in series.iter().rev() {
+        lx -= Canvas::text_width(s.label) + 20;
         c.fill_rect(
             Rect {
                 x: lx,
-                y: ly + 2,
+                y: area.y + 4,
                 w: 12,
                 h: 3,
             },
             s.color,
         );
-        c.text(lx + 16, ly, s.label, BLACK);
-        ly += GLYPH_H + 2;
+        c.text(lx + 16, area.y + 2, s.label, BLACK);
     }
 }
 

@@ -8,6 +8,7 @@
 //! publish time and the robot in the key). The schedule follows log times: message `i` is due
 //! at `start + (log_time_i - log_time_0) / rate`.
 
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -87,11 +88,11 @@ pub fn replay(
         let FileRecord::Message(m) = record else {
             continue;
         };
-        if !publishers.contains_key(&m.channel.id) {
-            let publisher = declare(session, &m.channel, &filters)?;
-            publishers.insert(m.channel.id, publisher);
-        }
-        let Some(Some(publisher)) = publishers.get(&m.channel.id) else {
+        let publisher = match publishers.entry(m.channel.id) {
+            Entry::Occupied(e) => e.into_mut(),
+            Entry::Vacant(e) => e.insert(declare(session, &m.channel, &filters)?),
+        };
+        let Some(publisher) = publisher else {
             // Filtered out by --topics, or a channel that is not one of our keys.
             if Key::parse(&m.channel.topic).is_ok() {
                 report.skipped += 1;
