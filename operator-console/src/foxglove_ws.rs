@@ -120,13 +120,9 @@ impl Forwarder {
     }
 }
 
-/// The wire convention of `schemas::codec`: `application/protobuf;<type>`.
-fn check_encoding(
-    key: &str,
-    type_name: Option<&str>,
-    got: &Encoding,
-) -> Result<(), ForwardError> {
-    let expected = Encoding::APPLICATION_PROTOBUF.with_schema(type_name.unwrap_or_default());
+/// Checks the sample against the wire convention the recorder checks too.
+fn check_encoding(key: &str, type_name: Option<&str>, got: &Encoding) -> Result<(), ForwardError> {
+    let expected = crate::record::ingest::expected_encoding(type_name.unwrap_or_default());
     if *got == expected {
         Ok(())
     } else {

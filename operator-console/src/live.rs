@@ -21,9 +21,15 @@ use zenoh::{Session, Wait};
 #[derive(Debug, Clone, PartialEq)]
 pub enum LiveUpdate {
     /// A robot's liveliness token appeared (`alive`) or went away.
-    RobotAlive { robot: String, alive: bool },
+    RobotAlive {
+        robot: String,
+        alive: bool,
+    },
     /// A policy service's liveliness token appeared or went away.
-    PolicyAlive { service: String, alive: bool },
+    PolicyAlive {
+        service: String,
+        alive: bool,
+    },
     Status {
         robot: String,
         status: Box<AgentStatus>,
@@ -82,18 +88,10 @@ impl LiveFeed {
     /// Starts discovery on `session`; every update goes to `sink`.
     pub fn start(session: &Session, sink: Sink) -> Result<Self, LiveError> {
         let (watch, watch_rx) = mpsc::channel();
-        let robots_alive = liveliness_subscriber(
-            session,
-            keys::ANY_ROBOT_ALIVE,
-            sink.clone(),
-            watch.clone(),
-        )?;
-        let policies_alive = liveliness_subscriber(
-            session,
-            keys::ANY_POLICY_ALIVE,
-            sink.clone(),
-            watch.clone(),
-        )?;
+        let robots_alive =
+            liveliness_subscriber(session, keys::ANY_ROBOT_ALIVE, sink.clone(), watch.clone())?;
+        let policies_alive =
+            liveliness_subscriber(session, keys::ANY_POLICY_ALIVE, sink.clone(), watch.clone())?;
         // Declaring subscribers from inside a Zenoh callback is avoided; a small thread does it.
         let session = session.clone();
         let manager = std::thread::Builder::new()
@@ -227,18 +225,24 @@ fn robot_subscribers(
                 event,
             }
         })?,
-        subscribe(session, keys::joint_state(robot)?, sink.clone(), move |state| {
-            LiveUpdate::Joints {
+        subscribe(
+            session,
+            keys::joint_state(robot)?,
+            sink.clone(),
+            move |state| LiveUpdate::Joints {
                 robot: r3.clone(),
                 state,
-            }
-        })?,
-        subscribe(session, keys::command(robot)?, sink.clone(), move |command| {
-            LiveUpdate::Command {
+            },
+        )?,
+        subscribe(
+            session,
+            keys::command(robot)?,
+            sink.clone(),
+            move |command| LiveUpdate::Command {
                 robot: r4.clone(),
                 command,
-            }
-        })?,
+            },
+        )?,
     ])
 }
 

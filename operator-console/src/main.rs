@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use operator_console::commands::{Commander, ControlVerb};
-use operator_console::foxglove_ws::{self, DEFAULT_ADDR};
+use operator_console::foxglove_ws::{self, FoxgloveLive, DEFAULT_ADDR};
 use operator_console::tui::{self, RecordTarget, TuiOptions};
 use operator_console::zenoh_config::ZenohArgs;
 use zenoh::Wait;
@@ -54,6 +54,8 @@ struct RecordArgs {
     meta: Vec<(String, String)>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    foxglove: FoxgloveArgs,
 }
 
 #[derive(Args)]
@@ -87,6 +89,8 @@ struct ReplayArgs {
     topics: Vec<String>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    foxglove: FoxgloveArgs,
 }
 
 #[derive(Args)]
@@ -114,6 +118,31 @@ fn parse_key_value(s: &str) -> Result<(String, String), String> {
         .ok_or_else(|| format!("{s:?} is not KEY=VALUE"))
 }
 
+/// `--foxglove-ws`, shared by the TUI, `record` and `replay`.
+#[derive(Args)]
+struct FoxgloveArgs {
+    /// Serve the live topics to the Foxglove app over WebSocket (default address 127.0.0.1:8765).
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_ADDR,
+          value_parser = foxglove_ws::parse_addr)]
+    foxglove_ws: Option<SocketAddr>,
+}
+
+impl FoxgloveArgs {
+    /// Starts the live view for `record`/`replay`, telling the operator where to point Foxglove.
+    fn start(
+        &self,
+        session: &zenoh::Session,
+        robot: Option<&str>,
+    ) -> anyhow::Result<Option<FoxgloveLive>> {
+        let Some(addr) = self.foxglove_ws else {
+            return Ok(None);
+        };
+        let live = FoxgloveLive::start(session, robot, addr)?;
+        eprintln!("foxglove live view on {}", live.stats().url);
+        Ok(Some(live))
+    }
+}
+
 /// The TUI (no subcommand).
 #[derive(Args)]
 struct TuiArgs {
@@ -128,10 +157,8 @@ struct TuiArgs {
     /// Do not record the session.
     #[arg(long)]
     no_record: bool,
-    /// Serve the live topics to the Foxglove app over WebSocket.
-    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_ADDR,
-          value_parser = foxglove_ws::parse_addr)]
-    foxglove_ws: Option<SocketAddr>,
+    #[command(flatten)]
+    foxglove: FoxgloveArgs,
     /// Write logs to this file (the screen belongs to the TUI).
     #[arg(long, value_name = "FILE")]
     log: Option<PathBuf>,
@@ -201,12 +228,15 @@ fn main() -> anyhow::Result<()> {
         Some(Command::Replay(args)) => {
             log_to_stderr();
             let session = args.zenoh.open()?;
+            // The view subscribes on the replaying session, so it sees what replay publishes.
+            let live = args.foxglove.start(&session, None)?;
             let options = operator_console::replay::ReplayOptions {
                 file: args.file,
                 rate: args.rate,
                 topics: args.topics,
             };
             let report = operator_console::replay::replay(&session, &options);
+            drop(live);
             let _ = session.close().wait();
             println!("{}", report?);
             Ok(())
@@ -249,6 +279,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     }
     options.metadata.extend(args.meta);
     let recorder = Recorder::start(&session, options)?;
+    let live = args.foxglove.start(&session, Some(&args.robot))?;
     let duration = args
         .duration
         .map(Duration::try_from_secs_f64)
@@ -285,6 +316,7 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(())
     })?;
+    drop(live);
     let summary = recorder.stop()?;
     let _ = session.close().wait();
     let s = summary.stats;
@@ -357,7 +389,7 @@ fn run_tui(args: TuiArgs) -> anyhow::Result<()> {
     let options = TuiOptions {
         robot: args.robot,
         record,
-        foxglove_ws: args.foxglove_ws,
+        foxglove_ws: args.foxglove.foxglove_ws,
         panic_after_first_frame: args.debug_panic,
         ..TuiOptions::default()
     };

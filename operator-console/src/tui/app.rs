@@ -206,7 +206,10 @@ impl App {
             AppEvent::Live(update) => self.apply_live(update),
             AppEvent::Sent(Ok(sent)) => {
                 let (severity, text) = if sent.matched {
-                    (Severity::Info, format!("sent {} to {}", sent.description, sent.robot))
+                    (
+                        Severity::Info,
+                        format!("sent {} to {}", sent.description, sent.robot),
+                    )
                 } else {
                     (
                         Severity::Warning,

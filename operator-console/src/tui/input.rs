@@ -31,7 +31,10 @@ pub const CONTROL_KEYS: &[(KeyCode, ControlVerb)] = &[
 
 /// Key labels and what they do, for the help screen.
 pub const HELP: &[(&str, &str)] = &[
-    ("Esc", "E-STOP the selected robot (every robot if none is selected)"),
+    (
+        "Esc",
+        "E-STOP the selected robot (every robot if none is selected)",
+    ),
     ("F2", "start"),
     ("F3", "pause"),
     ("F4", "resume"),
@@ -135,7 +138,10 @@ fn estop(app: &mut App) -> Vec<Action> {
 fn control(app: &mut App, verb: ControlVerb) -> Vec<Action> {
     match app.selected.clone() {
         Some(robot) => {
-            app.set_notice(Severity::Info, format!("sending {} to {robot}", verb.label()));
+            app.set_notice(
+                Severity::Info,
+                format!("sending {} to {robot}", verb.label()),
+            );
             vec![Action::Control { robot, verb }]
         }
         None => {

@@ -333,7 +333,10 @@ pub fn record_path(target: &RecordTarget, robot: &str, index: u32, now_ns: u64) 
     match target {
         RecordTarget::File(path) if index == 0 => path.clone(),
         RecordTarget::File(path) => {
-            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("session");
+            let stem = path
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("session");
             path.with_file_name(format!("{stem}-{robot}-{index}.mcap"))
         }
         RecordTarget::Auto(dir) => auto_name(dir, robot, now_ns),
@@ -386,7 +389,10 @@ mod tests {
     #[test]
     fn a_named_file_is_used_once_then_suffixed() {
         let target = RecordTarget::File("/tmp/run.mcap".into());
-        assert_eq!(record_path(&target, "a", 0, 0), PathBuf::from("/tmp/run.mcap"));
+        assert_eq!(
+            record_path(&target, "a", 0, 0),
+            PathBuf::from("/tmp/run.mcap")
+        );
         assert_eq!(
             record_path(&target, "b", 1, 0),
             PathBuf::from("/tmp/run-b-1.mcap")

@@ -146,8 +146,7 @@ fn draw_header(frame: &mut Frame, area: Rect, app: &App) {
 }
 
 fn draw_dashboard(frame: &mut Frame, area: Rect, app: &App) {
-    let [top, bottom] =
-        Layout::vertical([Constraint::Length(12), Constraint::Min(4)]).areas(area);
+    let [top, bottom] = Layout::vertical([Constraint::Length(12), Constraint::Min(4)]).areas(area);
     let [robot_area, chunk_area, policy_area] = Layout::horizontal([
         Constraint::Ratio(1, 3),
         Constraint::Ratio(1, 3),
@@ -158,7 +157,11 @@ fn draw_dashboard(frame: &mut Frame, area: Rect, app: &App) {
         Layout::horizontal([Constraint::Percentage(55), Constraint::Percentage(45)]).areas(bottom);
     let robot = app.robot();
     draw_robot(frame, robot_area, app, robot);
-    draw_chunks(frame, chunk_area, robot.and_then(|(_, r)| r.status.as_ref()));
+    draw_chunks(
+        frame,
+        chunk_area,
+        robot.and_then(|(_, r)| r.status.as_ref()),
+    );
     draw_policy(frame, policy_area, app);
     draw_joints(frame, joints_area, robot.map(|(_, r)| r));
     draw_events(frame, events_area, app, robot.map(|(_, r)| r));
@@ -230,9 +233,15 @@ fn draw_robot(frame: &mut Frame, area: Rect, app: &App, robot: Option<(&str, &Ro
     let block = titled(title);
     let Some(s) = &view.status else {
         let text = if view.alive {
-            "alive, waiting for its first status"
+            vec![
+                Line::from("alive,"),
+                Line::from("waiting for its first status"),
+            ]
         } else {
-            "not seen yet (no liveliness token)"
+            vec![
+                Line::from("not seen yet"),
+                Line::from("(no liveliness token)"),
+            ]
         };
         frame.render_widget(Paragraph::new(text).block(block), area);
         return;
@@ -388,13 +397,10 @@ fn counters(list: &[Counter]) -> String {
 
 fn draw_policy(frame: &mut Frame, area: Rect, app: &App) {
     let block = titled(vec![
-        format!(" Policy services ({}) ", app.policies.len()).bold(),
+        format!(" Policy services ({}) ", app.policies.len()).bold()
     ]);
     let Some((active, view)) = app.active_policy() else {
-        frame.render_widget(
-            Paragraph::new("no policy service seen").block(block),
-            area,
-        );
+        frame.render_widget(Paragraph::new("no policy service seen").block(block), area);
         return;
     };
     let mut lines = policy_detail(active, view, app.is_stale(view.status_at));
@@ -454,7 +460,11 @@ fn policy_detail(name: &str, view: &PolicyView, stale: bool) -> Vec<Line<'static
     ]));
     lines.push(Line::from(vec![
         label("Latency"),
-        format!("p50 {:.1} ms  p95 {:.1} ms", s.latency_p50_ms, s.latency_p95_ms).into(),
+        format!(
+            "p50 {:.1} ms  p95 {:.1} ms",
+            s.latency_p50_ms, s.latency_p95_ms
+        )
+        .into(),
     ]));
     let errors: u64 = s.errors.iter().map(|c| c.value).sum();
     lines.push(Line::from(vec![
@@ -467,7 +477,10 @@ fn policy_detail(name: &str, view: &PolicyView, stale: bool) -> Vec<Line<'static
         },
     ]));
     if !s.caches.is_empty() {
-        lines.push(Line::from(vec![label("Caches"), counters(&s.caches).into()]));
+        lines.push(Line::from(vec![
+            label("Caches"),
+            counters(&s.caches).into(),
+        ]));
     }
     lines
 }
@@ -519,7 +532,7 @@ pub fn joint_rows(
 
 /// A text gauge of the joint's range: `●` where it is, `┃` where it is commanded to be.
 pub fn gauge(row: &JointRow, width: usize) -> String {
-    let Some((lo, hi)) = row.limits.filter(|(lo, hi)| hi > lo) else {
+    let Some((lo, hi)) = row.limits.filter(|(lo, hi)| hi > lo && width > 0) else {
         return String::new();
     };
     let at = |v: f32| {
@@ -546,7 +559,9 @@ fn draw_joints(frame: &mut Frame, area: Rect, robot: Option<&RobotView>) {
         frame.render_widget(Paragraph::new("no joint state yet").block(block), area);
         return;
     }
-    let gauge_width = (area.width as usize).saturating_sub(2 + 14 + 9 * 3 + 4).clamp(0, 40);
+    let gauge_width = (area.width as usize)
+        .saturating_sub(2 + 14 + 9 * 3 + 4)
+        .clamp(0, 40);
     let fmt = |v: Option<f32>| v.map_or("-".to_string(), |v| format!("{v:+.3}"));
     let table_rows = rows.iter().map(|row| {
         let error = match (row.measured, row.commanded) {
@@ -668,7 +683,7 @@ fn draw_picker(frame: &mut Frame, area: Rect, app: &App) {
     )
     .header(Row::new(vec!["robot", "", "mode", "loop", "embodiment"]).dark_gray())
     .block(titled(vec![
-        " Robots: Up/Down, Enter selects, Tab back ".bold(),
+        " Robots: Up/Down, Enter selects, Tab back ".bold()
     ]));
     frame.render_widget(robots, robots_area);
     let lines: Vec<Line> = app
@@ -709,9 +724,8 @@ fn draw_help(frame: &mut Frame, area: Rect) {
         };
         Row::new(vec![Cell::from(*key).style(style), Cell::from(*what)])
     });
-    let table = Table::new(rows, [Constraint::Length(14), Constraint::Min(0)]).block(titled(vec![
-        " Keys (F1 or Enter closes) ".bold(),
-    ]));
+    let table = Table::new(rows, [Constraint::Length(14), Constraint::Min(0)])
+        .block(titled(vec![" Keys (F1 or Enter closes) ".bold()]));
     frame.render_widget(table, area);
 }
 
@@ -761,7 +775,11 @@ fn draw_input(frame: &mut Frame, area: Rect, app: &App) {
     let text = Line::from(vec![
         "> ".bold(),
         app.input.clone().into(),
-        if focused { "▏".slow_blink() } else { "".into() },
+        if focused {
+            "▏".slow_blink()
+        } else {
+            "".into()
+        },
     ]);
     let block = Block::bordered().title(title);
     let block = if focused {
