@@ -104,7 +104,10 @@ impl RgbImage {
         RgbImage { width: side, height: side, data }
     }
 
-    /// Pillow's `Image.resize((width, height), Image.BICUBIC)` on an RGB image, bit for bit.
+    /// Pillow's `Image.resize((width, height), Image.BICUBIC)` on an RGB image, bit for bit
+    /// (Pillow 13: the vertical pass runs first when the height shrinks by more than twice as
+    /// many pixels as the width; older Pillow always ran the horizontal pass first, which can
+    /// differ by one grey level on a few pixels).
     pub fn resize_bicubic(&self, width: usize, height: usize) -> Result<RgbImage, EncoderError> {
         if width == 0 || height == 0 {
             return Err(EncoderError::InvalidImage { width, height, reason: "resize target is empty".into() });
@@ -112,40 +115,56 @@ impl RgbImage {
         if (width, height) == (self.width, self.height) {
             return Ok(self.clone());
         }
+        let (need_h, need_v) = (width != self.width, height != self.height);
+        let shrink_h = self.height as i64 - height as i64;
+        let shrink_w = self.width as i64 - width as i64;
+        let horizontal_first = !(shrink_h > 0 && shrink_h > shrink_w * 2);
         let horiz = Coefficients::bicubic(self.width, width);
         let vert = Coefficients::bicubic(self.height, height);
-        // Like Pillow: the horizontal pass only runs over the source rows the vertical pass reads.
-        let (first_row, last_row) = vert.span();
-        let mut rows = if width != self.width {
-            let mut tmp = vec![0u8; width * (last_row - first_row) * 3];
-            for (ty, y) in (first_row..last_row).enumerate() {
-                let src = &self.data[y * self.width * 3..(y + 1) * self.width * 3];
-                let dst = &mut tmp[ty * width * 3..(ty + 1) * width * 3];
-                for (x, px) in dst.chunks_exact_mut(3).enumerate() {
-                    let (start, weights) = horiz.taps(x);
-                    let mut acc = [ROUND_HALF; 3];
-                    for (i, &k) in weights.iter().enumerate() {
-                        let s = &src[(start + i) * 3..(start + i) * 3 + 3];
-                        for c in 0..3 {
-                            acc[c] += i64::from(s[c]) * i64::from(k);
-                        }
-                    }
-                    for c in 0..3 {
-                        px[c] = clip8(acc[c]);
-                    }
+        Ok(if horizontal_first {
+            // The horizontal pass only covers the source rows the vertical pass reads.
+            let (first, last) = if need_v { vert.span() } else { (0, self.height) };
+            let tmp = if need_h { horizontal_pass(self, &horiz, first..last) } else { self.clone() };
+            let offset = if need_h { first } else { 0 };
+            if need_v {
+                vertical_pass(&tmp, &vert, offset, height)
+            } else {
+                tmp
+            }
+        } else {
+            let tmp = vertical_pass(self, &vert, 0, height);
+            if need_h {
+                horizontal_pass(&tmp, &horiz, 0..height)
+            } else {
+                tmp
+            }
+        })
+    }
+}
+
+/// Horizontal pass over source rows `rows` of `src`.
+fn horizontal_pass(src: &RgbImage, horiz: &Coefficients, rows: std::ops::Range<usize>) -> RgbImage {
+    let width = horiz.bounds.len();
+    let height = rows.len();
+    let mut out = vec![0u8; width * height * 3];
+    for (ty, y) in rows.enumerate() {
+        let line = &src.data[y * src.width * 3..(y + 1) * src.width * 3];
+        let dst = &mut out[ty * width * 3..(ty + 1) * width * 3];
+        for (x, px) in dst.chunks_exact_mut(3).enumerate() {
+            let (start, weights) = horiz.taps(x);
+            let mut acc = [ROUND_HALF; 3];
+            for (i, &k) in weights.iter().enumerate() {
+                let s = &line[(start + i) * 3..(start + i) * 3 + 3];
+                for c in 0..3 {
+                    acc[c] += i64::from(s[c]) * i64::from(k);
                 }
             }
-            RgbImage { width, height: last_row - first_row, data: tmp }
-        } else {
-            // Without a horizontal pass Pillow reads the source rows in place.
-            let rows = self.clone();
-            return Ok(if height != self.height { vertical_pass(&rows, &vert, 0, height) } else { rows });
-        };
-        if height != self.height {
-            rows = vertical_pass(&rows, &vert, first_row, height);
+            for c in 0..3 {
+                px[c] = clip8(acc[c]);
+            }
         }
-        Ok(rows)
     }
+    RgbImage { width, height, data: out }
 }
 
 /// Pillow's fixed-point weight precision for 8-bit images (`PRECISION_BITS = 32 - 8 - 2`).
@@ -293,7 +312,7 @@ impl ImagePreprocessor {
     pub fn preprocess(&self, image: &RgbImage) -> Result<PixelValues, EncoderError> {
         let square = image.expand_to_square(self.background);
         let resized = square.resize_bicubic(self.size, self.size)?;
-        Ok(self.normalize(&resized))
+        self.normalize(&resized)
     }
 
     /// Decodes JPEG bytes and preprocesses them.
@@ -303,12 +322,20 @@ impl ImagePreprocessor {
 
     /// What RDT feeds for a camera with no frame: a solid background image.
     pub fn missing(&self) -> Result<PixelValues, EncoderError> {
-        Ok(self.normalize(&RgbImage::filled(self.size, self.size, self.background)?))
+        self.normalize(&RgbImage::filled(self.size, self.size, self.background)?)
     }
 
-    /// `x * (1/255)` in f64 cast to f32, then `(x - mean) / std` in f32, as the HF processor
-    /// computes it; HWC bytes in, CHW floats out.
-    fn normalize(&self, image: &RgbImage) -> PixelValues {
+    /// The last step alone, for an image already `size x size`: `x * (1/255)` in f64 cast to
+    /// f32, then `(x - mean) / std` in f32, as the HF processor computes it; HWC bytes in, CHW
+    /// floats out.
+    pub fn normalize(&self, image: &RgbImage) -> Result<PixelValues, EncoderError> {
+        if (image.width, image.height) != (self.size, self.size) {
+            return Err(EncoderError::InvalidImage {
+                width: image.width,
+                height: image.height,
+                reason: format!("normalize wants a {0}x{0} image", self.size),
+            });
+        }
         let plane = image.width * image.height;
         let mut data = vec![0f32; 3 * plane];
         for (i, px) in image.data.chunks_exact(3).enumerate() {
@@ -317,7 +344,7 @@ impl ImagePreprocessor {
                 data[c * plane + i] = (scaled - self.mean[c]) / self.std[c];
             }
         }
-        PixelValues { size: image.width, data }
+        Ok(PixelValues { size: image.width, data })
     }
 }
 

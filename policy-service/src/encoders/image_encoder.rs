@@ -9,6 +9,7 @@ use super::error::{EncoderError, TensorContext};
 use super::image::{ImagePreprocessor, PixelValues, RgbImage};
 use super::siglip::SiglipVision;
 use candle_core::Tensor;
+use std::collections::HashMap;
 use std::hash::{DefaultHasher, Hash, Hasher};
 
 /// Identity of one camera frame, supplied by the caller (see [`FrameKey::of_jpeg`]).
@@ -125,6 +126,9 @@ impl ImageEncoder {
             Some(f) => f.key,
         };
         let mut features: Vec<Option<Tensor>> = vec![None; frames.len()];
+        // A frame that appears twice in one request (e.g. two missing cameras) is looked up and
+        // encoded once.
+        let mut found: HashMap<FrameKey, Tensor> = HashMap::new();
         // Frames to encode: (pixels, key, slots that receive the result).
         let mut todo: Vec<(PixelValues, Option<FrameKey>, Vec<usize>)> = Vec::new();
         for (slot, frame) in frames.iter().enumerate() {
@@ -134,7 +138,8 @@ impl ImageEncoder {
                     pending.2.push(slot);
                     continue;
                 }
-                if let Some(t) = self.cache.get(&k) {
+                if let Some(t) = found.get(&k).cloned().or_else(|| self.cache.get(&k)) {
+                    found.insert(k, t.clone());
                     features[slot] = Some(t);
                     continue;
                 }

@@ -38,11 +38,17 @@
 //!
 //! Both caches are [`LruCache`]s and report [`CacheStats`] (hits, misses, evictions).
 //!
+//! # Benchmark
+//!
+//! [`bench::bench_rows`] times RDT's preprocessing of a 640x480 frame and the so400m tower with
+//! random weights, for `policy-service bench` to print.
+//!
 //! # Parity
 //!
 //! [`golden::verify`] checks all of it against `golden/encoders.safetensors` (HF `transformers`
 //! outputs); `policy-service verify` dispatches kind `encoders` to it.
 
+pub mod bench;
 pub mod cache;
 pub mod error;
 pub mod golden;

@@ -46,8 +46,9 @@ fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
     if cfg.hidden_size % cfg.num_attention_heads != 0 {
         return cfg_err(format!("hidden_size {} not divisible by {} heads", cfg.hidden_size, cfg.num_attention_heads));
     }
-    if cfg.image_size == 0 || cfg.image_size % cfg.patch_size != 0 {
-        return cfg_err(format!("image_size {} is not a multiple of patch_size {}", cfg.image_size, cfg.patch_size));
+    // Like HF's stride-`patch` convolution, a remainder (384 = 27 * 14 + 6) is cut off.
+    if cfg.image_size < cfg.patch_size {
+        return cfg_err(format!("image_size {} is smaller than patch_size {}", cfg.image_size, cfg.patch_size));
     }
     Ok(())
 }
