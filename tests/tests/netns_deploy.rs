@@ -1,0 +1,890 @@
+//! Networked deployment across network namespaces (issue 7, item 3).
+//!
+//! Three hosts (robot, gpu, console), each a network namespace, joined by veth pairs to a
+//! bridge, with 20 ms +/- 5 ms one-way delay on every path (netem where the kernel has it,
+//! otherwise the `delay-relay` program). The real `policy-service`, `robot-agent` and
+//! `operator-console` binaries from `target/release` run in their hosts with the Zenoh
+//! configs from `deploy/zenoh/`:
+//!
+//! - `peer_tcp_over_delayed_links`: plain peers; the agent receives and executes chunks over
+//!   the delayed links, no link bypasses the delay, and (the control experiment for the next
+//!   tests) a rogue queryable with no credentials gets its chunks executed once it is the only
+//!   one, because nothing stops it without access control.
+//! - `peer_tls_access_control`: the same with mTLS and access control (`deploy/zenoh/peer-tls`);
+//!   certificates from another CA are refused, certificates with the wrong CN connect but can
+//!   neither change the agent's mode nor answer its inference queries, and the real console can.
+//! - `router_tls_access_control`: robot, policy and console as clients of a router
+//!   (`deploy/zenoh/router-tls`) that holds the access control; the same attacks.
+//!
+//! Where namespaces cannot be made (not root, no `ip`), each test prints `SKIPPED` with the
+//! reason and passes; every test prints `RAN` or `SKIPPED` so CI logs show which ran.
+//! Logs, configs and certificates of the last run are kept in
+//! `target/test-logs/netns_deploy/<test>/`.
+
+use integration_tests::netns::{DelayMethod, NetnsError, Topology, TopologySpec};
+use integration_tests::{release_bin, wait_until, HarnessError, Proc};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// The tests share two cores: run them one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const ROBOT: &str = "netbot";
+const PORT: u16 = 7447;
+const MODE_RUNNING: i64 = 2;
+const MODE_ESTOP: i64 = 5;
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+struct Bins {
+    agent: PathBuf,
+    policy: PathBuf,
+    console: PathBuf,
+    probe: PathBuf,
+    relay: PathBuf,
+    router: PathBuf,
+}
+
+fn bins() -> Result<Bins, HarnessError> {
+    Ok(Bins {
+        agent: release_bin("robot-agent", "robot-agent")?,
+        policy: release_bin("policy-service", "policy-service")?,
+        console: release_bin("operator-console", "operator-console")?,
+        probe: PathBuf::from(env!("CARGO_BIN_EXE_netprobe")),
+        relay: PathBuf::from(env!("CARGO_BIN_EXE_delay-relay")),
+        router: PathBuf::from(env!("CARGO_BIN_EXE_zenoh-router")),
+    })
+}
+
+fn skip(test: &str, why: &str) {
+    println!("netns_deploy::{test}: SKIPPED: {why}");
+}
+
+fn work_dir(test: &str) -> PathBuf {
+    let dir = integration_tests::workspace_root()
+        .join("target/test-logs/netns_deploy")
+        .join(test);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("creating the test's work dir");
+    dir
+}
+
+/// Builds robot/gpu/console with port 7447 exposed on robot and gpu, or `None` (skip).
+fn topology(test: &str, bins: &Bins, dir: &Path) -> Result<Option<Topology>, NetnsError> {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        skip(
+            test,
+            "not root, so no network namespaces (run as root to include this test)",
+        );
+        return Ok(None);
+    }
+    let spec = TopologySpec {
+        hosts: &["robot", "gpu", "console"],
+        exposed: &[("robot", PORT), ("gpu", PORT)],
+        delay_ms: 20.0,
+        jitter_ms: 5.0,
+        relay_program: &bins.relay,
+        log_dir: dir,
+    };
+    match Topology::create(&spec) {
+        Ok(t) => {
+            println!(
+                "netns_deploy::{test}: delay by {}",
+                match t.method {
+                    DelayMethod::Netem => "tc netem (20ms 5ms) on each host's veth",
+                    DelayMethod::Relay =>
+                        "delay-relay in the wan namespace (this kernel has no netem)",
+                }
+            );
+            Ok(Some(t))
+        }
+        Err(NetnsError::Unavailable(why)) => {
+            skip(test, &why);
+            Ok(None)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// Test certificates whose names include the hosts' public addresses.
+fn make_certs(topo: &Topology, dir: &Path) -> Result<PathBuf, Box<dyn std::error::Error>> {
+    let tls = dir.join("tls");
+    let script = integration_tests::workspace_root().join("deploy/tls/make-test-ca.sh");
+    let out = Command::new("bash")
+        .arg(&script)
+        .arg(&tls)
+        .env("SAN_robot", format!("IP:{}", topo.host("robot").public))
+        .env("SAN_gpu", format!("IP:{}", topo.host("gpu").public))
+        .env("SAN_router", format!("IP:{}", topo.host("gpu").public))
+        .output()?;
+    if !out.status.success() {
+        return Err(format!(
+            "make-test-ca.sh failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+        .into());
+    }
+    Ok(tls)
+}
+
+/// A deploy config with its certificate paths pointed at `tls`, and optionally another
+/// node's certificate swapped in (`("console", "rogue")` makes a console with the rogue's
+/// certificate). Written to `dir/<name>`.
+fn deploy_config(
+    variant: &str,
+    node: &str,
+    tls: Option<&Path>,
+    swap_cert: Option<(&str, &str)>,
+    dir: &Path,
+    name: &str,
+) -> Result<PathBuf, std::io::Error> {
+    let src = integration_tests::workspace_root()
+        .join("deploy/zenoh")
+        .join(variant)
+        .join(format!("{node}.json5"));
+    let mut text = std::fs::read_to_string(src)?;
+    if let Some(tls) = tls {
+        text = text.replace("/etc/rdt/tls/", &format!("{}/", tls.display()));
+    }
+    if let Some((from, to)) = swap_cert {
+        text = text
+            .replace(&format!("/{from}.pem"), &format!("/{to}.pem"))
+            .replace(&format!("/{from}.key"), &format!("/{to}.key"));
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, text)?;
+    Ok(path)
+}
+
+fn toml_list(items: &[String]) -> String {
+    let q: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
+    format!("[{}]", q.join(", "))
+}
+
+fn agent_toml(dir: &Path, zenoh_file: &Path, listen: &[String], connect: &[String]) -> PathBuf {
+    let text = format!(
+        r#"robot_id = "{ROBOT}"
+embodiment = "agilex_aloha"
+autostart = false
+
+[backend]
+kind = "sim"
+task = "lift_red_left"
+seed = 1
+width = 320
+height = 240
+
+[control]
+status_hz = 5.0
+
+[cameras]
+rate_hz = 10.0
+
+[executor]
+max_chunk_age_ms = 3000
+watchdog_ms = 4000
+
+[requester]
+service = "any"
+timeout_ms = 4000
+initial_rtt_ms = 800
+retry_backoff_ms = 200
+
+[zenoh]
+config_file = "{}"
+listen = {}
+connect = {}
+"#,
+        zenoh_file.display(),
+        toml_list(listen),
+        toml_list(connect)
+    );
+    let path = dir.join("agent.toml");
+    std::fs::write(&path, text).expect("writing agent.toml");
+    path
+}
+
+fn policy_toml(dir: &Path) -> PathBuf {
+    let text = r#"service_id = "netgpu"
+
+[model]
+config = "small"
+random_weights = true
+seed = 0
+device = "cpu"
+dtype = "f32"
+
+[batching]
+max_batch = 4
+max_wait_ms = 2.0
+queue_capacity = 16
+preprocess_workers = 1
+"#;
+    let path = dir.join("policy.toml");
+    std::fs::write(&path, text).expect("writing policy.toml");
+    path
+}
+
+/// One `status ...` line of `netprobe watch`.
+#[derive(Debug, Clone, Default)]
+struct Status {
+    mode: i64,
+    accepted: u64,
+    sent: u64,
+    last_service: String,
+    rtt_p50_ms: f64,
+    estop: bool,
+    starved: u64,
+}
+
+fn field<'a>(line: &'a str, key: &str) -> Option<&'a str> {
+    line.split_whitespace()
+        .find_map(|kv| kv.strip_prefix(key)?.strip_prefix('='))
+}
+
+fn parse_status(line: &str) -> Option<Status> {
+    let rest = line.strip_prefix("status ")?;
+    Some(Status {
+        mode: field(rest, "mode")?.parse().ok()?,
+        accepted: field(rest, "accepted")?.parse().ok()?,
+        sent: field(rest, "sent")?.parse().ok()?,
+        last_service: field(rest, "last_service")?.to_string(),
+        rtt_p50_ms: field(rest, "rtt_p50_ms")?.parse().ok()?,
+        estop: field(rest, "estop")? == "true",
+        starved: field(rest, "starved")?.parse().ok()?,
+    })
+}
+
+/// The console-side observer (`netprobe watch`).
+struct Watcher(Proc);
+
+impl Watcher {
+    fn statuses(&self) -> Vec<Status> {
+        self.0
+            .lines()
+            .iter()
+            .filter_map(|l| parse_status(l))
+            .collect()
+    }
+    fn line_count(&self) -> usize {
+        self.0.lines().len()
+    }
+    fn statuses_after(&self, mark: usize) -> Vec<Status> {
+        self.0.lines()[mark.min(self.line_count())..]
+            .iter()
+            .filter_map(|l| parse_status(l))
+            .collect()
+    }
+    fn chunks_from(&self, service: &str) -> usize {
+        self.0
+            .lines()
+            .iter()
+            .filter(|l| l.starts_with("chunk ") && field(l, "service") == Some(service))
+            .count()
+    }
+    fn last(&self) -> Option<Status> {
+        self.statuses().pop()
+    }
+    /// Waits until the agent has accepted `n` chunks from `service` (seen both as accepted
+    /// counts in AgentStatus and as chunks republished on rdt/<robot>/chunk).
+    fn wait_chunks(
+        &self,
+        service: &str,
+        n: usize,
+        timeout: Duration,
+    ) -> Result<Status, HarnessError> {
+        wait_until(
+            &format!("{n} chunks from {service} executed by the agent"),
+            timeout,
+            Duration::from_millis(100),
+            || {
+                let s = self.last()?;
+                (self.chunks_from(service) >= n && s.accepted >= n as u64).then_some(s)
+            },
+        )
+        .map_err(|e| self.0.with_log(e))
+    }
+    fn wait_mode(&self, mode: i64, timeout: Duration) -> Result<Status, HarnessError> {
+        wait_until(
+            &format!("agent mode {mode}"),
+            timeout,
+            Duration::from_millis(50),
+            || self.last().filter(|s| s.mode == mode),
+        )
+        .map_err(|e| self.0.with_log(e))
+    }
+}
+
+/// Whether `netprobe` ever reported a Zenoh peer or router.
+fn ever_connected(p: &Proc) -> bool {
+    p.lines()
+        .iter()
+        .any(|l| field(l, "n").is_some_and(|n| l.starts_with("peers ") && n != "0"))
+}
+
+/// Fails if any host holds an established TCP connection straight to another host's private
+/// address (which would bypass the delayed path).
+fn check_no_bypass(topo: &Topology) -> TestResult {
+    for host in ["robot", "gpu", "console"] {
+        let bypass = topo.bypass_addresses(host);
+        for (local, remote) in topo.established_tcp(host)? {
+            if bypass.contains(remote.ip()) {
+                return Err(
+                    format!("{host}: connection {local} -> {remote} bypasses the delay").into(),
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Mean delay the relay applied so far, from its last stats line (relay mode).
+fn relay_mean_delay_ms(topo: &Topology) -> Option<(u64, f64)> {
+    let relay = topo.relay()?;
+    let line = relay
+        .lines()
+        .into_iter()
+        .rev()
+        .find(|l| l.starts_with("stats "))?;
+    Some((
+        field(&line, "connections")?.parse().ok()?,
+        field(&line, "mean_delay_ms")?.parse().ok()?,
+    ))
+}
+
+struct Stack {
+    policy: Option<Proc>,
+    agent: Proc,
+    watcher: Watcher,
+}
+
+/// What differs between the variants: where each node's config comes from and whom it dials.
+struct Wiring {
+    variant: &'static str,
+    tls: Option<PathBuf>,
+    proto: &'static str,
+    /// Endpoints for (policy listen, policy connect, agent listen, agent connect, console connect).
+    policy_listen: Vec<String>,
+    policy_connect: Vec<String>,
+    agent_listen: Vec<String>,
+    agent_connect: Vec<String>,
+    console_connect: Vec<String>,
+}
+
+impl Wiring {
+    fn peer(topo: &Topology, variant: &'static str, tls: Option<PathBuf>) -> Wiring {
+        let proto = if tls.is_some() { "tls" } else { "tcp" };
+        Wiring {
+            variant,
+            tls,
+            proto,
+            policy_listen: vec![topo.listen_endpoint(proto, "gpu", PORT)],
+            policy_connect: vec![],
+            agent_listen: vec![topo.listen_endpoint(proto, "robot", PORT)],
+            agent_connect: vec![topo.endpoint(proto, "gpu", PORT)],
+            console_connect: vec![
+                topo.endpoint(proto, "robot", PORT),
+                topo.endpoint(proto, "gpu", PORT),
+            ],
+        }
+    }
+
+    fn router(topo: &Topology, tls: PathBuf) -> Wiring {
+        Wiring {
+            variant: "router-tls",
+            tls: Some(tls),
+            proto: "tls",
+            policy_listen: vec![],
+            // The policy service runs beside the router.
+            policy_connect: vec!["tls/127.0.0.1:7447".into()],
+            agent_listen: vec![],
+            agent_connect: vec![topo.endpoint("tls", "gpu", PORT)],
+            console_connect: vec![topo.endpoint("tls", "gpu", PORT)],
+        }
+    }
+
+    fn config(&self, node: &str, swap: Option<(&str, &str)>, dir: &Path, name: &str) -> PathBuf {
+        deploy_config(self.variant, node, self.tls.as_deref(), swap, dir, name)
+            .expect("writing a zenoh config")
+    }
+
+    fn zenoh_args(&self, cmd: &mut Command, config: &Path, connect: &[String], listen: &[String]) {
+        cmd.arg("--zenoh-config").arg(config);
+        for c in connect {
+            cmd.arg("--connect").arg(c);
+        }
+        for l in listen {
+            cmd.arg("--listen").arg(l);
+        }
+    }
+}
+
+fn start_policy(
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+) -> Result<Proc, HarnessError> {
+    let cfg = w.config("gpu", None, dir, "gpu.json5");
+    let mut cmd = topo.command("gpu", &bins.policy);
+    cmd.arg("serve").arg("--config").arg(policy_toml(dir));
+    w.zenoh_args(&mut cmd, &cfg, &w.policy_connect, &w.policy_listen);
+    Proc::spawn("policy-service", cmd, dir)
+}
+
+fn start_stack(
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+) -> Result<Stack, Box<dyn std::error::Error>> {
+    let policy = start_policy(topo, bins, w, dir)?;
+    let agent_cfg = w.config("robot", None, dir, "robot.json5");
+    let toml = agent_toml(dir, &agent_cfg, &w.agent_listen, &w.agent_connect);
+    let mut cmd = topo.command("robot", &bins.agent);
+    cmd.arg("--config").arg(&toml);
+    let agent = Proc::spawn("robot-agent", cmd, dir)?;
+
+    let console_cfg = w.config("console", None, dir, "console.json5");
+    let mut cmd = topo.command("console", &bins.probe);
+    w.zenoh_args(&mut cmd, &console_cfg, &w.console_connect, &[]);
+    cmd.args(["watch", "--robot", ROBOT]);
+    let watcher = Watcher(Proc::spawn("watcher", cmd, dir)?);
+    watcher
+        .0
+        .wait_for_lines(|l| l == "ready", 1, Duration::from_secs(15))?;
+    // The agent starts idle; the first status says it is up and reachable.
+    wait_until(
+        "the agent's first status at the console",
+        Duration::from_secs(30),
+        Duration::from_millis(100),
+        || watcher.last(),
+    )
+    .map_err(|e| agent.with_log(watcher.0.with_log(e)))?;
+    Ok(Stack {
+        policy: Some(policy),
+        agent,
+        watcher,
+    })
+}
+
+/// Starts `operator-console control --robot R <verb>` in the console namespace.
+#[allow(clippy::too_many_arguments)]
+fn spawn_console_control(
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+    verb: &str,
+    swap: Option<(&str, &str)>,
+    label: &str,
+    timeout_s: f64,
+) -> Result<Proc, HarnessError> {
+    let cfg = w.config("console", swap, dir, &format!("console-{label}.json5"));
+    let mut cmd = topo.command("console", &bins.console);
+    cmd.args([
+        "control",
+        "--robot",
+        ROBOT,
+        verb,
+        "--timeout",
+        &timeout_s.to_string(),
+    ]);
+    w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+    Proc::spawn(&format!("console-{label}-{verb}"), cmd, dir)
+}
+
+/// Waits for a console command to end; returns whether it reported success, and the line
+/// that says what happened (`sent ...` or its `Error: ...`).
+fn console_result(p: &mut Proc, timeout_s: f64) -> Result<(bool, String), HarnessError> {
+    // Generous: a client-mode console may first spend 10 s failing to reach its router.
+    let status = p.wait_exit(Duration::from_secs_f64(timeout_s + 20.0))?;
+    let log = p.log_tail(60);
+    let outcome = log
+        .lines()
+        .find(|l| l.contains("Error:") || l.starts_with("[stdout] sent"))
+        .unwrap_or("")
+        .trim_start_matches("[stdout] ");
+    let outcome: String = outcome.chars().take(110).collect();
+    Ok((status.success(), outcome))
+}
+
+fn console_control(
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+    verb: &str,
+    label: &str,
+) -> Result<(bool, String), HarnessError> {
+    let mut p = spawn_console_control(topo, bins, w, dir, verb, None, label, 10.0)?;
+    console_result(&mut p, 10.0)
+}
+
+/// Runs every attack against a running, legitimately started stack; see the module docs.
+fn attack_suite(
+    test: &str,
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+    stack: &mut Stack,
+) -> TestResult {
+    let running = stack
+        .watcher
+        .wait_mode(MODE_RUNNING, Duration::from_secs(5))?;
+    assert!(!running.estop);
+
+    // 1. Control: the real console and raw puts, with a certificate of another CA, one of the
+    //    right CA with an unknown CN, and a policy service's certificate.
+    let mark = stack.watcher.line_count();
+    let attackers = [
+        ("intruder", "intruder"),
+        ("rogue", "rogue"),
+        ("gpu", "as-gpu"),
+    ];
+    let mut probes = Vec::new();
+    for (cert, label) in attackers {
+        let cfg = w.config(
+            "console",
+            Some(("console", cert)),
+            dir,
+            &format!("put-{label}.json5"),
+        );
+        let mut cmd = topo.command("console", &bins.probe);
+        w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+        cmd.args([
+            "put-control",
+            "--robot",
+            ROBOT,
+            "--command",
+            "estop",
+            "--count",
+            "20",
+        ]);
+        probes.push((
+            label,
+            Proc::spawn(&format!("put-control-{label}"), cmd, dir)?,
+        ));
+    }
+    let mut consoles = Vec::new();
+    for (cert, label) in attackers {
+        let p = spawn_console_control(
+            topo,
+            bins,
+            w,
+            dir,
+            "estop",
+            Some(("console", cert)),
+            label,
+            3.0,
+        )?;
+        consoles.push((label, p));
+    }
+    let mut console_results = Vec::new();
+    for (label, p) in &mut consoles {
+        let (ok, tail) = console_result(p, 3.0)?;
+        console_results.push((*label, ok, tail));
+    }
+    for (label, p) in &mut probes {
+        p.wait_exit(Duration::from_secs(30))?;
+        let finished = p.lines().iter().any(|l| l == "done");
+        // A client whose router refuses its certificate cannot open a session at all.
+        let refused = !finished && p.log_tail(40).contains("opening the zenoh session");
+        assert!(
+            finished || (*label == "intruder" && refused),
+            "{label} prober failed:\n{}",
+            p.log_tail(20)
+        );
+    }
+    // Give anything that did get through time to cross the delayed links and show in status.
+    std::thread::sleep(Duration::from_millis(1500));
+    let after = stack.watcher.statuses_after(mark);
+    assert!(
+        after.len() >= 5,
+        "too few statuses during the attack: {after:?}"
+    );
+    for s in &after {
+        assert_eq!(
+            s.mode, MODE_RUNNING,
+            "an attacker changed the agent's mode: {s:?}"
+        );
+        assert!(!s.estop, "an attacker latched the e-stop: {s:?}");
+    }
+    // Without the console's CN the agent's control subscriber is never announced to them, so
+    // the console finds no listener. (A router may announce it to a policy service, whose
+    // console then sends, and the router's ingress rule drops the put: the mode checks above
+    // are what count.)
+    for (label, ok, outcome) in &console_results {
+        if *label != "as-gpu" {
+            assert!(
+                !ok,
+                "operator-console with the {label} certificate reported success: {outcome}"
+            );
+        }
+    }
+    let intruder_connected = ever_connected(&probes[0].1);
+    let rogue_connected = ever_connected(&probes[1].1);
+    let gpu_connected = ever_connected(&probes[2].1);
+    assert!(
+        !intruder_connected,
+        "a certificate of another CA got a Zenoh session"
+    );
+    assert!(rogue_connected, "the rogue certificate (right CA) should get a TLS session, so that the ACL is what stops it");
+    assert!(gpu_connected, "the gpu certificate should get a session");
+    println!(
+        "netns_deploy::{test}: control attacks refused ({} statuses all RUNNING): intruder (other CA): no session; \
+         rogue (CN rogue): session, {} puts, no effect; gpu cert: session, no effect; \
+         operator-console with each: {}",
+        after.len(),
+        probes[1].1.lines().iter().filter(|l| l.starts_with("put ")).count(),
+        console_results
+            .iter()
+            .map(|(l, _, outcome)| format!("{l}: {outcome:?}"))
+            .collect::<Vec<_>>()
+            .join("; ")
+    );
+    drop(probes);
+
+    // 2. Inference: with the real service gone, impostors are the only queryables in sight.
+    if let Some(mut p) = stack.policy.take() {
+        p.stop(Duration::from_secs(3));
+    }
+    let before = stack.watcher.last().unwrap_or_default();
+    let mut evil = Vec::new();
+    for (cert, label) in [("rogue", "evil-rogue"), ("console", "evil-console")] {
+        let cfg = w.config(
+            "console",
+            Some(("console", cert)),
+            dir,
+            &format!("{label}.json5"),
+        );
+        let mut cmd = topo.command("console", &bins.probe);
+        w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+        cmd.args(["evil-policy", "--service", label]);
+        let p = Proc::spawn(label, cmd, dir)?;
+        p.wait_for_lines(|l| l == "ready", 1, Duration::from_secs(10))?;
+        evil.push((label, p));
+    }
+    let window = Instant::now();
+    // The agent keeps asking (each request now fails); wait until it has asked several times.
+    let during = wait_until(
+        "the agent to send requests while only impostors serve",
+        Duration::from_secs(20),
+        Duration::from_millis(200),
+        || {
+            let s = stack.watcher.last()?;
+            (s.sent >= before.sent + 3 && window.elapsed() >= Duration::from_secs(4)).then_some(s)
+        },
+    )
+    .map_err(|e| stack.agent.with_log(e))?;
+    for (label, p) in &evil {
+        assert!(
+            ever_connected(p),
+            "{label} never got a session (the test would prove nothing)"
+        );
+        let queries = p.lines().iter().filter(|l| l.starts_with("query ")).count();
+        assert_eq!(queries, 0, "{label} received inference queries");
+        assert_eq!(
+            stack.watcher.chunks_from(label),
+            0,
+            "the agent executed a chunk from {label}"
+        );
+    }
+    for s in stack.watcher.statuses() {
+        assert!(
+            !s.last_service.starts_with("evil"),
+            "agent status names an impostor: {s:?}"
+        );
+    }
+    assert_eq!(
+        during.accepted, before.accepted,
+        "chunks were accepted with no legitimate service"
+    );
+    println!(
+        "netns_deploy::{test}: inference impostors refused: {} requests sent while only impostors \
+         (CN rogue, CN console) served; they got 0 queries, 0 chunks executed",
+        during.sent - before.sent
+    );
+    drop(evil);
+
+    // 3. The legitimate console can.
+    let (ok, tail) = console_control(topo, bins, w, dir, "estop", "legit")?;
+    assert!(ok, "the legitimate console's estop failed: {tail}");
+    let s = stack
+        .watcher
+        .wait_mode(MODE_ESTOP, Duration::from_secs(5))?;
+    assert!(s.estop);
+    println!("netns_deploy::{test}: the legitimate console's e-stop latched the agent");
+    Ok(())
+}
+
+#[test]
+fn peer_tcp_over_delayed_links() -> TestResult {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let test = "peer_tcp_over_delayed_links";
+    let bins = bins()?;
+    let dir = work_dir(test);
+    let Some(topo) = topology(test, &bins, &dir)? else {
+        return Ok(());
+    };
+    let started = Instant::now();
+    let w = Wiring::peer(&topo, "peer", None);
+    let mut stack = start_stack(&topo, &bins, &w, &dir)?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    assert!(ok, "console start failed: {tail}");
+    let s = stack
+        .watcher
+        .wait_chunks("netgpu", 6, Duration::from_secs(45))?;
+    assert_eq!(s.mode, MODE_RUNNING);
+    assert_eq!(s.last_service, "netgpu");
+    // A round trip crosses the delayed path twice (>= 2 x 15 ms) plus inference.
+    assert!(
+        s.rtt_p50_ms >= 30.0,
+        "round trip {} ms is too short for 2 x 20 ms links",
+        s.rtt_p50_ms
+    );
+    check_no_bypass(&topo)?;
+    let relay_note = match relay_mean_delay_ms(&topo) {
+        Some((conns, mean)) => {
+            assert!(
+                conns >= 3,
+                "only {conns} connections went through the relay"
+            );
+            assert!((15.0..=25.0).contains(&mean), "relay mean delay {mean} ms");
+            format!(", relay carried {conns} connections at {mean:.1} ms mean one-way delay")
+        }
+        None => String::new(),
+    };
+    println!(
+        "netns_deploy::{test}: agent executed {} chunks over the delayed links, round trip p50 {:.0} ms, \
+         {} starved ticks (first chunk included){relay_note}",
+        s.accepted, s.rtt_p50_ms, s.starved
+    );
+
+    // Control experiment: without access control an impostor's chunks are executed once it
+    // is the only service (what the TLS tests must prevent).
+    if let Some(mut p) = stack.policy.take() {
+        p.stop(Duration::from_secs(3));
+    }
+    let cfg = w.config("console", None, &dir, "evil.json5");
+    let mut cmd = topo.command("console", &bins.probe);
+    w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+    cmd.args(["evil-policy", "--service", "evil-open"]);
+    let evil = Proc::spawn("evil-open", cmd, &dir)?;
+    stack
+        .watcher
+        .wait_chunks("evil-open", 1, Duration::from_secs(20))?;
+    println!(
+        "netns_deploy::{test}: control experiment: with no access control an impostor's chunk was executed \
+         ({} queries answered)",
+        evil.lines().iter().filter(|l| l.starts_with("replied")).count()
+    );
+    drop(evil);
+    println!(
+        "netns_deploy::{test}: RAN ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[test]
+fn peer_tls_access_control() -> TestResult {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let test = "peer_tls_access_control";
+    let bins = bins()?;
+    let dir = work_dir(test);
+    let Some(topo) = topology(test, &bins, &dir)? else {
+        return Ok(());
+    };
+    let started = Instant::now();
+    let tls = make_certs(&topo, &dir)?;
+    let w = Wiring::peer(&topo, "peer-tls", Some(tls));
+    assert_eq!(w.proto, "tls");
+    let mut stack = start_stack(&topo, &bins, &w, &dir)?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    assert!(ok, "the legitimate console's start failed: {tail}");
+    let s = stack
+        .watcher
+        .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
+    assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
+    check_no_bypass(&topo)?;
+    println!(
+        "netns_deploy::{test}: over mTLS + ACL the agent executed {} chunks, round trip p50 {:.0} ms",
+        s.accepted, s.rtt_p50_ms
+    );
+    attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
+    println!(
+        "netns_deploy::{test}: RAN ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[test]
+fn router_tls_access_control() -> TestResult {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let test = "router_tls_access_control";
+    let bins = bins()?;
+    let dir = work_dir(test);
+    let Some(topo) = topology(test, &bins, &dir)? else {
+        return Ok(());
+    };
+    let started = Instant::now();
+    let tls = make_certs(&topo, &dir)?;
+    let w = Wiring::router(&topo, tls);
+    let router_cfg = w.config("router", None, &dir, "router.json5");
+    let mut cmd = topo.command("gpu", &bins.router);
+    cmd.arg("--config").arg(&router_cfg);
+    cmd.args([
+        "--listen",
+        &topo.listen_endpoint("tls", "gpu", PORT),
+        "--listen",
+        "tls/127.0.0.1:7447",
+    ]);
+    let router = Proc::spawn("zenoh-router", cmd, &dir)?;
+    router.wait_for_lines(|l| l.starts_with("router zid="), 1, Duration::from_secs(10))?;
+    let mut stack = start_stack(&topo, &bins, &w, &dir)?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    assert!(ok, "the legitimate console's start failed: {tail}");
+    let s = stack
+        .watcher
+        .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
+    assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
+    check_no_bypass(&topo)?;
+    println!(
+        "netns_deploy::{test}: through the router the agent executed {} chunks, round trip p50 {:.0} ms",
+        s.accepted, s.rtt_p50_ms
+    );
+    attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
+    drop(stack);
+    drop(router);
+    println!(
+        "netns_deploy::{test}: RAN ({:.0} s)",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Every shipped Zenoh config parses (no namespaces needed).
+#[test]
+fn deploy_configs_parse() {
+    let root = integration_tests::workspace_root().join("deploy/zenoh");
+    let mut n = 0;
+    for variant in std::fs::read_dir(&root).expect("deploy/zenoh exists") {
+        let variant = variant.unwrap().path();
+        for file in std::fs::read_dir(&variant).unwrap() {
+            let path = file.unwrap().path();
+            if path.extension().is_some_and(|e| e == "json5") {
+                zenoh::Config::from_file(&path)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                n += 1;
+            }
+        }
+    }
+    assert!(n >= 10, "only {n} configs found");
+    println!("netns_deploy::deploy_configs_parse: RAN ({n} configs)");
+}
