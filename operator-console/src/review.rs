@@ -1,12 +1,17 @@
 //! `operator-console review FILE`: what happened in a recorded session, from the file alone.
 //!
-//! Round trip of a chunk: the agent republishes every accepted chunk on `rdt/<robot>/chunk`
-//! with its own header, stamped when the reply arrived; `state_stamp_ns` is the time of the
-//! state the request was built from. Both are on the robot's clock, so
-//! `header.stamp_ns - state_stamp_ns` is the observation-to-accepted-chunk round trip measured
-//! on one clock. The service's own `timings.total_ns` splits it into service time and the rest
-//! (network, queueing, decoding). Chunks whose stamps do not order that way are counted, not
-//! used. The agent's rolling `rtt_p50_ms`/`rtt_p95_ms` from its last status are shown beside.
+//! Round trip of a chunk, always on the robot's clock (never across two hosts' clocks):
+//! - when the republished chunk on `rdt/<robot>/chunk` carries the agent's own header
+//!   (`robot_id` set), it was stamped at acceptance: round trip = `header.stamp_ns -
+//!   state_stamp_ns` (the state the request was built from);
+//! - when it carries the policy service's header (`robot_id` empty, the service's clock), the
+//!   round trip ends at the first JointCommand that executes the chunk (same `request_id`,
+//!   source CHUNK): observation to first action, at most one control period more than the
+//!   reply's arrival.
+//!
+//! The service's `timings.total_ns` splits the round trip into service time and the rest
+//! (network, queueing, decoding, waiting for the tick). The agent's rolling
+//! `rtt_p50_ms`/`rtt_p95_ms` from its last status are shown beside.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -14,8 +19,8 @@ use std::path::{Path, PathBuf};
 
 use schemas::codec::decode_bytes;
 use schemas::messages::{
-    ActionChunk, AgentStatus, Control, ControlCommand, Event, EventKind, Instruction, JointCommand,
-    JointState, Severity,
+    ActionChunk, AgentStatus, CommandSource, Control, ControlCommand, Event, EventKind,
+    Instruction, JointCommand, JointState, Severity,
 };
 use serde::Serialize;
 
@@ -97,6 +102,9 @@ pub struct ChunkReview {
     pub transport_ms: Option<Spread>,
     /// Chunks whose stamps gave no usable round trip.
     pub without_round_trip: u64,
+    /// How the round trips were measured: `agent_header`, `first_command` or both (see the
+    /// module docs).
+    pub round_trip_source: Vec<String>,
     /// The agent's own rolling figures from its last status.
     pub agent_rtt_p50_ms: Option<f32>,
     pub agent_rtt_p95_ms: Option<f32>,
@@ -178,6 +186,25 @@ struct TopicAcc {
     decode_errors: u64,
 }
 
+/// What a round trip needs from a recorded chunk.
+struct ChunkSeen {
+    request_id: u64,
+    state_stamp_ns: u64,
+    /// The header's stamp when the agent wrote the header (robot clock), else `None`.
+    agent_stamp_ns: Option<u64>,
+    service_ns: Option<u64>,
+}
+
+/// Round trips of the recorded chunks (see the module docs).
+#[derive(Default)]
+struct RoundTrips {
+    rtt_ms: Vec<f64>,
+    service_ms: Vec<f64>,
+    transport_ms: Vec<f64>,
+    missing: u64,
+    sources: std::collections::BTreeSet<&'static str>,
+}
+
 /// Per-joint time series for the plots.
 #[derive(Default)]
 struct JointSeries {
@@ -195,10 +222,9 @@ struct Acc {
     instructions: Vec<(u64, String, String)>,
     controls: Vec<(u64, String)>,
     chunk_count: u64,
-    rtt_ms: Vec<f64>,
-    service_ms: Vec<f64>,
-    transport_ms: Vec<f64>,
-    no_rtt: u64,
+    chunks: Vec<ChunkSeen>,
+    /// First CHUNK-sourced command stamp per request id (robot clock).
+    first_command: HashMap<u64, u64>,
     last_status: Option<AgentStatus>,
     ticks: Counter,
     starved: Counter,
@@ -308,6 +334,11 @@ impl Acc {
             "rdt.JointCommand" => decode_bytes::<JointCommand>(data)
                 .map(|jc| {
                     self.clamped += u64::from(jc.clamped);
+                    let stamp = jc.header.as_ref().map(|h| h.stamp_ns).unwrap_or(0);
+                    if jc.source == CommandSource::Chunk as i32 && jc.request_id != 0 && stamp > 0 {
+                        let first = self.first_command.entry(jc.request_id).or_insert(stamp);
+                        *first = (*first).min(stamp);
+                    }
                     if self.keep_series {
                         for (name, &p) in jc.names.iter().zip(&jc.position) {
                             self.joint(name).commanded.push((t as f64, p as f64));
@@ -325,18 +356,43 @@ impl Acc {
 
     fn chunk(&mut self, c: &ActionChunk) {
         self.chunk_count += 1;
-        let stamp = c.header.as_ref().map(|h| h.stamp_ns).unwrap_or(0);
-        if stamp > c.state_stamp_ns && c.state_stamp_ns > 0 {
-            let rtt = (stamp - c.state_stamp_ns) as f64 * 1e-6;
-            self.rtt_ms.push(rtt);
-            if let Some(total) = c.timings.as_ref().map(|t| t.total_ns).filter(|&n| n > 0) {
+        let agent_stamp_ns = c
+            .header
+            .as_ref()
+            .filter(|h| !h.robot_id.is_empty())
+            .map(|h| h.stamp_ns);
+        self.chunks.push(ChunkSeen {
+            request_id: c.request_id,
+            state_stamp_ns: c.state_stamp_ns,
+            agent_stamp_ns,
+            service_ns: c.timings.as_ref().map(|t| t.total_ns).filter(|&n| n > 0),
+        });
+    }
+
+    fn round_trips(&self) -> RoundTrips {
+        let mut out = RoundTrips::default();
+        for c in &self.chunks {
+            let (end, source) = match c.agent_stamp_ns {
+                Some(t) => (Some(t), "agent_header"),
+                None => (
+                    self.first_command.get(&c.request_id).copied(),
+                    "first_command",
+                ),
+            };
+            let Some(end) = end.filter(|&e| c.state_stamp_ns > 0 && e > c.state_stamp_ns) else {
+                out.missing += 1;
+                continue;
+            };
+            out.sources.insert(source);
+            let rtt = (end - c.state_stamp_ns) as f64 * 1e-6;
+            out.rtt_ms.push(rtt);
+            if let Some(total) = c.service_ns {
                 let service = total as f64 * 1e-6;
-                self.service_ms.push(service);
-                self.transport_ms.push((rtt - service).max(0.0));
+                out.service_ms.push(service);
+                out.transport_ms.push((rtt - service).max(0.0));
             }
-        } else {
-            self.no_rtt += 1;
         }
+        out
     }
 
     fn status(&mut self, t: u64, s: AgentStatus) {
@@ -441,6 +497,7 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
             .collect()
     };
     let last = acc.last_status.as_ref();
+    let trips = acc.round_trips();
     let mut out = Review {
         file: path.to_path_buf(),
         complete,
@@ -463,10 +520,11 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
             .collect(),
         chunks: ChunkReview {
             count: acc.chunk_count,
-            round_trip_ms: Spread::of(&acc.rtt_ms),
-            service_ms: Spread::of(&acc.service_ms),
-            transport_ms: Spread::of(&acc.transport_ms),
-            without_round_trip: acc.no_rtt,
+            round_trip_ms: Spread::of(&trips.rtt_ms),
+            service_ms: Spread::of(&trips.service_ms),
+            transport_ms: Spread::of(&trips.transport_ms),
+            without_round_trip: trips.missing,
+            round_trip_source: trips.sources.iter().map(|s| s.to_string()).collect(),
             agent_rtt_p50_ms: last.map(|s| s.rtt_p50_ms),
             agent_rtt_p95_ms: last.map(|s| s.rtt_p95_ms),
             agent_chunks_accepted: acc.accepted.total,
@@ -484,7 +542,7 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
         plots: Vec::new(),
     };
     if let Some(dir) = plot_dir {
-        out.plots = write_plots(&acc, start, dir)?;
+        out.plots = write_plots(&acc, &trips.rtt_ms, start, dir)?;
     }
     Ok(out)
 }
@@ -494,7 +552,12 @@ pub const JOINTS_PNG: &str = "joints.png";
 pub const ROUND_TRIP_PNG: &str = "round_trip.png";
 pub const QUEUE_DEPTH_PNG: &str = "queue_depth.png";
 
-fn write_plots(acc: &Acc, start: u64, dir: &Path) -> Result<Vec<PathBuf>, ReviewError> {
+fn write_plots(
+    acc: &Acc,
+    rtt_ms: &[f64],
+    start: u64,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, ReviewError> {
     std::fs::create_dir_all(dir).map_err(|source| ReviewError::PlotDir {
         path: dir.to_path_buf(),
         source,
@@ -566,9 +629,9 @@ fn write_plots(acc: &Acc, start: u64, dir: &Path) -> Result<Vec<PathBuf>, Review
             w: 640,
             h: 360,
         },
-        &format!("CHUNK ROUND TRIP ({} CHUNKS)", acc.rtt_ms.len()),
+        &format!("CHUNK ROUND TRIP ({} CHUNKS)", rtt_ms.len()),
         "MS",
-        &acc.rtt_ms,
+        rtt_ms,
         30,
     );
     let p = dir.join(ROUND_TRIP_PNG);
@@ -673,7 +736,16 @@ impl fmt::Display for Review {
             "chunks    {} recorded ({} accepted, {} rejected by the agent)",
             c.count, c.agent_chunks_accepted, c.agent_chunks_rejected
         )?;
-        writeln!(f, "  round trip  {}", spread(&c.round_trip_ms))?;
+        writeln!(
+            f,
+            "  round trip  {}{}",
+            spread(&c.round_trip_ms),
+            if c.round_trip_source.is_empty() {
+                String::new()
+            } else {
+                format!(" [{}]", c.round_trip_source.join(", "))
+            }
+        )?;
         writeln!(f, "  service     {}", spread(&c.service_ms))?;
         writeln!(f, "  transport   {}", spread(&c.transport_ms))?;
         if c.without_round_trip > 0 {

@@ -205,6 +205,7 @@ fn review_of_a_known_file() {
     let transport = c.transport_ms.unwrap();
     assert_eq!((transport.p50, transport.max), (250.0, 450.0));
     assert_eq!(c.without_round_trip, 0);
+    assert_eq!(c.round_trip_source, ["agent_header"]);
     assert_eq!(c.agent_rtt_p95_ms, Some(480.0));
     assert_eq!(c.agent_chunks_accepted, 4);
 
@@ -260,6 +261,84 @@ fn review_of_a_known_file() {
     assert_eq!(joints.width, 1120, "two joints side by side");
     assert!(decode_png(&plots.join(ROUND_TRIP_PNG)).has(plot::BLUE));
     assert!(decode_png(&plots.join(QUEUE_DEPTH_PNG)).has(plot::GREEN));
+}
+
+/// Chunks republished with the policy service's header (robot id empty, the service's clock):
+/// the round trip ends at the first command that executes each chunk, on the robot's clock.
+#[test]
+fn round_trip_from_first_command_when_the_chunk_has_the_services_header() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("service-headers.mcap");
+    let mut k = Known {
+        w: SessionWriter::create(&file, ChunkPolicy::default()).unwrap(),
+    };
+    let service_clock = T0 - 3_600_000 * MS;
+    let mut cmd_seq = 0;
+    for r in 1..=4u64 {
+        let state = T0 + r * 1_000 * MS;
+        let t = state + 100 * MS;
+        k.put(
+            &keys::chunk(R).unwrap(),
+            r,
+            t,
+            &ActionChunk {
+                header: Some(Header {
+                    protocol_version: schemas::PROTOCOL_VERSION,
+                    robot_id: String::new(),
+                    seq: r,
+                    stamp_ns: service_clock + r * MS,
+                }),
+                request_id: r,
+                service_id: "gpu-0".into(),
+                steps: 1,
+                dims: 1,
+                values: vec![0.0],
+                state_stamp_ns: state,
+                control_hz: 25.0,
+                timings: Some(StageTimings {
+                    total_ns: 100 * MS,
+                    ..Default::default()
+                }),
+                ..Default::default()
+            },
+        );
+        // Chunk 4 is never executed; a hold command in between carries no request.
+        let commands: &[(u64, CommandSource, u64)] = if r < 4 {
+            &[
+                (0, CommandSource::Hold, 120),
+                (r, CommandSource::Chunk, 150 + 50 * r),
+                (r, CommandSource::Chunk, 190 + 50 * r),
+            ]
+        } else {
+            &[(0, CommandSource::Hold, 120)]
+        };
+        for &(request_id, source, after_ms) in commands {
+            cmd_seq += 1;
+            let at = state + after_ms * MS;
+            k.put(
+                &keys::command(R).unwrap(),
+                cmd_seq,
+                at,
+                &JointCommand {
+                    header: header(cmd_seq, at),
+                    names: vec!["j".into()],
+                    position: vec![0.0],
+                    source: source as i32,
+                    request_id,
+                    clamped: false,
+                },
+            );
+        }
+    }
+    k.w.finish().unwrap();
+    let c = review(&file, None).unwrap().chunks;
+    assert_eq!(c.count, 4);
+    assert_eq!(c.round_trip_source, ["first_command"]);
+    assert_eq!(c.without_round_trip, 1, "chunk 4 was never executed");
+    let rtt = c.round_trip_ms.unwrap();
+    assert_eq!((rtt.n, rtt.p50, rtt.max), (3, 250.0, 300.0));
+    let transport = c.transport_ms.unwrap();
+    assert_eq!((transport.p50, transport.max), (150.0, 200.0));
 }
 
 #[test]
