@@ -215,6 +215,7 @@ impl Agent {
                 rate_hz: v.rate_hz,
                 status_every_ticks: v.status_every_ticks,
                 homing_speed: config.control.homing_speed,
+                realtime_priority: config.control.realtime_priority,
                 autostart: config.autostart,
                 instruction,
             },

@@ -30,11 +30,14 @@ pub struct BenchOptions {
     pub width: u32,
     pub height: u32,
     pub camera_hz: f64,
+    /// The control thread's SCHED_FIFO priority (0 = normal scheduling).
+    pub realtime_priority: i32,
 }
 
 impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
+            realtime_priority: 10,
             frames: 100,
             seconds: 10.0,
             rates: vec![25.0, 50.0],
@@ -147,6 +150,7 @@ width = {w}
 height = {h}
 [control]
 rate_hz = {rate}
+realtime_priority = {rt}
 [cameras]
 rate_hz = {cam}
 [requester]
@@ -155,6 +159,7 @@ service = "bench"
         w = opts.width,
         h = opts.height,
         cam = opts.camera_hz,
+        rt = opts.realtime_priority,
     );
     let mut config = AgentConfig::from_toml(&toml, "<bench>", Path::new("."))
         .map_err(|e| BenchRunError::Agent(AgentError::Config(e)))?;
@@ -185,6 +190,12 @@ service = "bench"
     let agent = Agent::start(config)?;
     std::thread::sleep(Duration::from_secs_f64(opts.seconds));
     let report = agent.loop_report();
+    // The priority the control thread actually got (0 when it was refused).
+    let realtime = if agent.counter("control_realtime_failed") == 0 {
+        opts.realtime_priority
+    } else {
+        0
+    };
     let status = agent.status();
     let dropped: u64 = agent
         .counters()
@@ -198,8 +209,15 @@ service = "bench"
     Ok(Row {
         bench: "control_loop",
         label: format!(
-            "{rate} Hz, 3 cams {}x{} @ {} Hz",
-            opts.width, opts.height, opts.camera_hz
+            "{rate} Hz, 3 cams {}x{} @ {} Hz, {}",
+            opts.width,
+            opts.height,
+            opts.camera_hz,
+            if realtime > 0 {
+                format!("SCHED_FIFO {realtime}")
+            } else {
+                "normal sched".into()
+            }
         ),
         values: vec![
             ("ticks", report.ticks as f64),
@@ -274,27 +292,42 @@ pub fn declare_hold_responder(
         .wait()
 }
 
-/// Prints rows as an aligned table.
+/// Prints rows as an aligned table, one block per benchmark.
 pub fn print_table(rows: &[Row]) {
-    let mut last_bench = "";
-    for row in rows {
-        if row.bench != last_bench {
-            println!();
-            let header: Vec<String> = row.values.iter().map(|(k, _)| format!("{k:>15}")).collect();
-            println!("{:<44}{}", row.bench, header.join(""));
-            last_bench = row.bench;
-        }
-        let cells: Vec<String> = row
+    let mut i = 0;
+    while i < rows.len() {
+        let bench = rows[i].bench;
+        let block: Vec<&Row> = rows[i..].iter().take_while(|r| r.bench == bench).collect();
+        i += block.len();
+        let label_w = block
+            .iter()
+            .map(|r| r.label.len())
+            .max()
+            .unwrap_or(0)
+            .max(bench.len())
+            + 2;
+        let widths: Vec<usize> = block[0]
             .values
             .iter()
-            .map(|(_, v)| {
-                if v.fract() == 0.0 {
-                    format!("{v:>15}")
-                } else {
-                    format!("{v:>15.3}")
-                }
-            })
+            .map(|(k, _)| k.len().max(8) + 2)
             .collect();
-        println!("{:<44}{}", row.label, cells.join(""));
+        println!();
+        let mut line = format!("{bench:<label_w$}");
+        for ((k, _), w) in block[0].values.iter().zip(&widths) {
+            line.push_str(&format!("{k:>w$}"));
+        }
+        println!("{line}");
+        for row in block {
+            let mut line = format!("{:<label_w$}", row.label);
+            for ((_, v), w) in row.values.iter().zip(&widths) {
+                let cell = if v.fract() == 0.0 {
+                    format!("{v}")
+                } else {
+                    format!("{v:.3}")
+                };
+                line.push_str(&format!("{cell:>w$}"));
+            }
+            println!("{line}");
+        }
     }
 }

@@ -5,6 +5,7 @@
 //! Capture and encoding happen here, never on the control thread. The threads lower their own
 //! scheduling priority (`nice`) so that on a small machine the control thread wins the CPU.
 
+use crate::priority::lower_thread_priority;
 use crate::publish::EventSink;
 use crate::robot::{CameraFrame, Robot};
 use crate::stats::Counters;
@@ -63,27 +64,6 @@ impl FrameStore {
             slot.lock().unwrap_or_else(|p| p.into_inner()).clone()
         })
     }
-}
-
-/// Lowers the calling thread's priority by `nice` (Linux: per-thread niceness). Raising
-/// niceness needs no privileges; failure is reported, not fatal.
-pub fn lower_thread_priority(nice: i32) -> Result<(), std::io::Error> {
-    if nice == 0 {
-        return Ok(());
-    }
-    #[cfg(target_os = "linux")]
-    {
-        // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
-        let rc = unsafe {
-            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-            let current = libc::getpriority(libc::PRIO_PROCESS, tid);
-            libc::setpriority(libc::PRIO_PROCESS, tid, (current + nice).min(19))
-        };
-        if rc != 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-    }
-    Ok(())
 }
 
 /// Everything a camera thread needs.

@@ -28,6 +28,9 @@ pub const REFERENCE: &str = r#"CONFIG FILE (TOML; unknown keys are errors; paths
   status_hz = 4.0                 AgentStatus rate, 2..=5 Hz recommended
   homing_speed = 0.5              fraction of each joint's velocity limit used to go home
   publish_queue = 256             messages buffered for the publisher thread before drops
+  realtime_priority = 10          SCHED_FIFO priority of the control thread (0 = normal
+                                  scheduling); needs CAP_SYS_NICE or an rtprio limit, else
+                                  the agent runs without it and counts control_realtime_failed
 
   [cameras]
   rate_hz = 25.0                  capture + publish rate per camera
@@ -164,6 +167,7 @@ pub struct ControlSection {
     pub status_hz: f64,
     pub homing_speed: f32,
     pub publish_queue: usize,
+    pub realtime_priority: i32,
 }
 
 impl Default for ControlSection {
@@ -173,6 +177,7 @@ impl Default for ControlSection {
             status_hz: 4.0,
             homing_speed: 0.5,
             publish_queue: 256,
+            realtime_priority: 10,
         }
     }
 }
@@ -373,6 +378,15 @@ impl AgentConfig {
             return Err(self.field(
                 "control.homing_speed",
                 format!("{} must be in (0, 1]", c.homing_speed),
+            ));
+        }
+        if !(0..=99).contains(&c.realtime_priority) {
+            return Err(self.field(
+                "control.realtime_priority",
+                format!(
+                    "{} must be in 0..=99 (0 = normal scheduling)",
+                    c.realtime_priority
+                ),
             ));
         }
         if !(8..=65536).contains(&c.publish_queue) {

@@ -118,6 +118,7 @@ pub struct LoopSettings {
     pub rate_hz: f64,
     pub status_every_ticks: u64,
     pub homing_speed: f32,
+    pub realtime_priority: i32,
     pub autostart: bool,
     pub instruction: Option<String>,
 }
@@ -255,6 +256,10 @@ impl ControlLoop {
 
     /// Runs until `stop` is set.
     pub fn run(mut self) {
+        if let Err(e) = crate::priority::set_realtime(self.settings.realtime_priority) {
+            self.links.counters.incr("control_realtime_failed");
+            tracing::warn!("control thread runs without real-time priority: {e}");
+        }
         self.read_state();
         self.hold_measured();
         if self.settings.autostart {

@@ -13,6 +13,7 @@ pub mod config;
 pub mod control;
 pub mod executor;
 pub mod mode;
+pub mod priority;
 pub mod publish;
 pub mod requester;
 pub mod safety;

@@ -44,6 +44,9 @@ enum Command {
         /// Camera capture rate while the loop runs, Hz.
         #[arg(long, default_value_t = 25.0)]
         camera_hz: f64,
+        /// SCHED_FIFO priority of the control thread (0 = normal scheduling).
+        #[arg(long, default_value_t = 10)]
+        realtime_priority: i32,
     },
 }
 
@@ -63,12 +66,14 @@ fn main() -> anyhow::Result<()> {
             frames,
             rates,
             camera_hz,
+            realtime_priority,
         }) => {
             let opts = BenchOptions {
                 frames,
                 seconds,
                 rates,
                 camera_hz,
+                realtime_priority,
                 ..BenchOptions::default()
             };
             let mut rows = Vec::new();
