@@ -292,3 +292,46 @@ fn every_size_draws_and_small_ones_keep_the_estop_hint() {
         ],
     );
 }
+
+#[test]
+fn event_lines_do_not_repeat_joint_or_reason() {
+    let mut app = sample_app(true);
+    let mut e = event(
+        "left_joint3: position_limit: requested -3.2",
+        schemas::messages::Severity::Warning,
+    );
+    e.joint = "left_joint3".into();
+    e.reason = "position_limit".into();
+    app.apply(AppEvent::Live(LiveUpdate::Event {
+        robot: ROBOT.into(),
+        event: e,
+    }));
+    let line = app.robots[ROBOT].events.back().unwrap();
+    assert_eq!(line.text, "left_joint3: position_limit: requested -3.2");
+    // The sample event lacks the joint (added) but says "velocity" already (not added).
+    let first = &app.robots[ROBOT].events[0];
+    assert_eq!(first.text, "left_joint2: clamped to velocity limit");
+}
+
+#[test]
+fn a_full_frame_is_cheap_to_draw() {
+    let mut app = sample_app(false);
+    for i in 0..500 {
+        app.apply(AppEvent::Live(LiveUpdate::Event {
+            robot: ROBOT.into(),
+            event: event(&format!("event {i}"), schemas::messages::Severity::Info),
+        }));
+    }
+    let mut terminal = ratatui::Terminal::new(ratatui::backend::TestBackend::new(200, 60)).unwrap();
+    let frames = 200;
+    let started = std::time::Instant::now();
+    for _ in 0..frames {
+        terminal
+            .draw(|frame| operator_console::tui::ui::draw(frame, &app))
+            .unwrap();
+    }
+    let per_frame = started.elapsed() / frames;
+    eprintln!("draw 200x60 with 500 events: {per_frame:?} per frame");
+    // A 20 frames/s loop leaves 50 ms; drawing must be a small part of it even on a busy box.
+    assert!(per_frame < Duration::from_millis(10), "{per_frame:?}");
+}

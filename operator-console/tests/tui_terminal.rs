@@ -256,14 +256,28 @@ fn live_status_estop_instruction_and_resize_end_to_end() {
     pty.wait_for("PAUSED", 0, Duration::from_secs(20));
     pty.wait_for("49.5", 0, Duration::from_secs(5));
 
-    pty.write(b"\x1b"); // Esc: e-stop
-    let sample = controls
-        .recv_timeout(Duration::from_secs(5))
-        .unwrap()
-        .expect("e-stop delivered");
-    let control: Control = codec::decode(&sample.payload().to_bytes(), sample.encoding()).unwrap();
-    assert_eq!(control.command(), ControlCommand::Estop);
-    std::thread::sleep(Duration::from_millis(200));
+    // Esc: e-stop, timed from the key press to the agent's subscriber (one clock).
+    let mut latencies = Vec::new();
+    for _ in 0..10 {
+        let pressed = Instant::now();
+        pty.write(b"\x1b");
+        let sample = controls
+            .recv_timeout(Duration::from_secs(5))
+            .unwrap()
+            .expect("e-stop delivered");
+        latencies.push(pressed.elapsed());
+        let control: Control =
+            codec::decode(&sample.payload().to_bytes(), sample.encoding()).unwrap();
+        assert_eq!(control.command(), ControlCommand::Estop);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    latencies.sort();
+    eprintln!(
+        "e-stop key -> agent: p50 {:?}, max {:?} (n=10)",
+        latencies[5], latencies[9]
+    );
+    assert!(latencies[9] < Duration::from_secs(1), "{latencies:?}");
+    std::thread::sleep(Duration::from_millis(100));
 
     pty.write(b"hello robot");
     std::thread::sleep(Duration::from_millis(100));

@@ -208,19 +208,19 @@ impl App {
                 let (severity, text) = if sent.matched {
                     (
                         Severity::Info,
-                        format!("sent {} to {}", sent.description, sent.robot),
+                        format!("{} to {}", sent.description, sent.robot),
                     )
                 } else {
                     (
                         Severity::Warning,
                         format!(
-                            "sent {} to {}, but no agent is listening on {}",
+                            "{} to {}, but no agent is listening on {}",
                             sent.description, sent.robot, sent.key
                         ),
                     )
                 };
                 self.console_line(&sent.robot, severity, "sent", &text);
-                self.set_notice(severity, text);
+                self.set_notice(severity, format!("sent {text}"));
             }
             AppEvent::Sent(Err(failure)) => {
                 let text = format!(
@@ -302,11 +302,12 @@ fn agent_line(event: &Event) -> EventLine {
         .strip_prefix("EVENT_KIND_")
         .unwrap_or(kind)
         .to_ascii_lowercase();
+    // Agents often name the joint and reason in the message already; add them only if not.
     let mut text = event.message.clone();
-    if !event.joint.is_empty() {
+    if !event.joint.is_empty() && !text.contains(&event.joint) {
         text = format!("{}: {text}", event.joint);
     }
-    if !event.reason.is_empty() {
+    if !event.reason.is_empty() && !text.contains(&event.reason) {
         text = format!("{text} ({})", event.reason);
     }
     EventLine {

@@ -146,7 +146,10 @@ fn draw_header(frame: &mut Frame, area: Rect, app: &App) {
 }
 
 fn draw_dashboard(frame: &mut Frame, area: Rect, app: &App) {
-    let [top, bottom] = Layout::vertical([Constraint::Length(12), Constraint::Min(4)]).areas(area);
+    // The status panels want 12 rows; on short terminals they yield so joints and events show.
+    let top_height = 12.min(area.height.saturating_sub(5)).max(3);
+    let [top, bottom] =
+        Layout::vertical([Constraint::Length(top_height), Constraint::Min(0)]).areas(area);
     let [robot_area, chunk_area, policy_area] = Layout::horizontal([
         Constraint::Ratio(1, 3),
         Constraint::Ratio(1, 3),
