@@ -38,15 +38,26 @@ fn rgb(t: &Tensor) -> RgbImage {
 }
 
 fn golden_jpeg(i: usize) -> Vec<u8> {
-    load(&golden_path())[&format!("preprocess.{i}.jpeg")].to_vec1::<u8>().unwrap()
+    load(&golden_path())[&format!("preprocess.{i}.jpeg")]
+        .to_vec1::<u8>()
+        .unwrap()
 }
 
 fn values(t: &Tensor) -> Vec<f32> {
-    t.to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    t.to_dtype(DType::F32)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    values(a).iter().zip(values(b)).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    values(a)
+        .iter()
+        .zip(values(b))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 // ---- preprocessing -------------------------------------------------------------------------
@@ -56,12 +67,22 @@ fn bicubic_resize_is_pillow_bit_for_bit_on_odd_sizes() {
     let cases = load(&fixture("pillow_resize.safetensors"));
     let mut n = 0;
     for i in 0.. {
-        let Some(input) = cases.get(&format!("case{i}.input")) else { break };
+        let Some(input) = cases.get(&format!("case{i}.input")) else {
+            break;
+        };
         let input = rgb(input);
-        for (key, img) in [("resized", input.clone()), ("square_resized", input.expand_to_square(RDT_BACKGROUND))] {
+        for (key, img) in [
+            ("resized", input.clone()),
+            ("square_resized", input.expand_to_square(RDT_BACKGROUND)),
+        ] {
             let want = rgb(&cases[&format!("case{i}.{key}")]);
             let ours = img.resize_bicubic(want.width(), want.height()).unwrap();
-            let differing = ours.data().iter().zip(want.data()).filter(|(a, b)| a != b).count();
+            let differing = ours
+                .data()
+                .iter()
+                .zip(want.data())
+                .filter(|(a, b)| a != b)
+                .count();
             assert_eq!(
                 differing,
                 0,
@@ -89,7 +110,9 @@ fn expand_to_square_centres_on_the_long_side() {
     assert!(row(2).chunks(3).all(|p| p == [200, 10, 20]));
     assert!(row(3).chunks(3).all(|p| p == RDT_BACKGROUND));
     // h > w: pasted at ((h - w) // 2, 0); 3 wide in 6 -> columns 1..4.
-    let tall = RgbImage::filled(3, 6, [1, 2, 3]).unwrap().expand_to_square(RDT_BACKGROUND);
+    let tall = RgbImage::filled(3, 6, [1, 2, 3])
+        .unwrap()
+        .expand_to_square(RDT_BACKGROUND);
     let px = |x: usize, y: usize| &tall.data()[(y * 6 + x) * 3..(y * 6 + x) * 3 + 3];
     assert_eq!(px(0, 2), RDT_BACKGROUND);
     assert_eq!(px(1, 2), [1, 2, 3]);
@@ -104,7 +127,10 @@ fn missing_camera_is_a_solid_grey_image() {
     assert_eq!(grey.size(), 56);
     assert_eq!(grey.data().len(), 3 * 56 * 56);
     let want = (127.0f32 / 255.0 - 0.5) / 0.5;
-    assert!(grey.data().iter().all(|&v| (v - want).abs() < 1e-7), "grey value {want}");
+    assert!(
+        grey.data().iter().all(|&v| (v - want).abs() < 1e-7),
+        "grey value {want}"
+    );
     // The same as preprocessing a grey frame of any size.
     let frame = RgbImage::filled(64, 48, RDT_BACKGROUND).unwrap();
     assert_eq!(pre.preprocess(&frame).unwrap(), grey);
@@ -117,13 +143,27 @@ fn golden_tolerances_catch_padding_and_background_mistakes() {
     let img = rgb(&g["preprocess.0.decoded_rgb"]);
     let want = values(&g["preprocess.0.pixel_values"]);
     let mean_err = |ours: &PixelValues| {
-        ours.data().iter().zip(&want).map(|(a, b)| (a - b).abs()).sum::<f32>() / want.len() as f32
+        ours.data()
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / want.len() as f32
     };
     let pre = ImagePreprocessor::rdt(384);
     assert!(mean_err(&pre.preprocess(&img).unwrap()) < 1e-6);
-    let unpadded = pre.normalize(&img.resize_bicubic(384, 384).unwrap()).unwrap();
-    assert!(mean_err(&unpadded) > 0.01, "no padding should be far off: {}", mean_err(&unpadded));
-    let black = ImagePreprocessor { background: [0, 0, 0], ..pre.clone() };
+    let unpadded = pre
+        .normalize(&img.resize_bicubic(384, 384).unwrap())
+        .unwrap();
+    assert!(
+        mean_err(&unpadded) > 0.01,
+        "no padding should be far off: {}",
+        mean_err(&unpadded)
+    );
+    let black = ImagePreprocessor {
+        background: [0, 0, 0],
+        ..pre.clone()
+    };
     assert!(mean_err(&black.preprocess(&img).unwrap()) > 0.01);
 }
 
@@ -146,10 +186,19 @@ fn bad_jpeg_bytes_are_a_typed_error() {
 
 #[test]
 fn bad_image_buffers_are_typed_errors() {
-    assert!(matches!(RgbImage::new(2, 2, vec![0; 11]), Err(EncoderError::InvalidImage { .. })));
-    assert!(matches!(RgbImage::new(0, 5, vec![]), Err(EncoderError::InvalidImage { .. })));
+    assert!(matches!(
+        RgbImage::new(2, 2, vec![0; 11]),
+        Err(EncoderError::InvalidImage { .. })
+    ));
+    assert!(matches!(
+        RgbImage::new(0, 5, vec![]),
+        Err(EncoderError::InvalidImage { .. })
+    ));
     let img = RgbImage::filled(3, 3, [1, 2, 3]).unwrap();
-    assert!(matches!(img.resize_bicubic(0, 4), Err(EncoderError::InvalidImage { .. })));
+    assert!(matches!(
+        img.resize_bicubic(0, 4),
+        Err(EncoderError::InvalidImage { .. })
+    ));
 }
 
 // ---- SigLIP --------------------------------------------------------------------------------
@@ -158,7 +207,9 @@ fn tiny_siglip_config() -> candle_transformers::models::siglip::VisionConfig {
     siglip::parse_vision_config(&golden_meta("siglip_config")).unwrap()
 }
 
-fn load_siglip(cfg: &candle_transformers::models::siglip::VisionConfig) -> Result<SiglipVision, EncoderError> {
+fn load_siglip(
+    cfg: &candle_transformers::models::siglip::VisionConfig,
+) -> Result<SiglipVision, EncoderError> {
     let w = WeightFiles::open(&[golden_path()]).unwrap();
     SiglipVision::load(cfg, w, "siglip.weights.", &Device::Cpu, DType::F32)
 }
@@ -169,8 +220,16 @@ fn siglip_weights_load_strictly() {
     let mut deeper = tiny_siglip_config();
     deeper.num_hidden_layers = 3;
     match load_siglip(&deeper) {
-        Err(EncoderError::Weights { missing, unexpected, mismatched, .. }) => {
-            assert!(missing.iter().all(|n| n.contains("layers.2.")) && missing.len() == 16, "{missing:?}");
+        Err(EncoderError::Weights {
+            missing,
+            unexpected,
+            mismatched,
+            ..
+        }) => {
+            assert!(
+                missing.iter().all(|n| n.contains("layers.2.")) && missing.len() == 16,
+                "{missing:?}"
+            );
             assert!(unexpected.is_empty() && mismatched.is_empty());
         }
         other => panic!("expected missing layer 2, got {:?}", other.err()),
@@ -188,7 +247,11 @@ fn siglip_weights_load_strictly() {
     wider.intermediate_size = 128;
     match load_siglip(&wider) {
         Err(EncoderError::Weights { mismatched, .. }) => {
-            assert!(mismatched.iter().any(|(n, want, got)| n.ends_with("mlp.fc1.weight") && want == &[128, 64] && got == &[160, 64]))
+            assert!(mismatched
+                .iter()
+                .any(|(n, want, got)| n.ends_with("mlp.fc1.weight")
+                    && want == &[128, 64]
+                    && got == &[160, 64]))
         }
         other => panic!("expected shape mismatch, got {:?}", other.err()),
     }
@@ -197,9 +260,17 @@ fn siglip_weights_load_strictly() {
 #[test]
 fn siglip_rejects_wrong_input_shapes() {
     let tower = load_siglip(&tiny_siglip_config()).unwrap();
-    for dims in [vec![1, 3, 48, 48], vec![1, 1, 56, 56], vec![3, 56, 56], vec![0, 3, 56, 56]] {
+    for dims in [
+        vec![1, 3, 48, 48],
+        vec![1, 1, 56, 56],
+        vec![3, 56, 56],
+        vec![0, 3, 56, 56],
+    ] {
         let x = Tensor::zeros(dims.as_slice(), DType::F32, &Device::Cpu).unwrap();
-        assert!(matches!(tower.forward(&x), Err(EncoderError::BadInput { .. })), "{dims:?}");
+        assert!(
+            matches!(tower.forward(&x), Err(EncoderError::BadInput { .. })),
+            "{dims:?}"
+        );
     }
     let x = Tensor::zeros((2, 3, 56, 56), DType::F32, &Device::Cpu).unwrap();
     assert_eq!(tower.forward(&x).unwrap().dims(), &[2, 16, 64]);
@@ -208,13 +279,19 @@ fn siglip_rejects_wrong_input_shapes() {
 #[test]
 fn so400m_config_gives_729_tokens_of_1152() {
     let cfg = siglip::so400m_patch14_384();
-    assert_eq!((cfg.num_patches(), cfg.hidden_size, cfg.num_hidden_layers), (729, 1152, 27));
+    assert_eq!(
+        (cfg.num_patches(), cfg.hidden_size, cfg.num_hidden_layers),
+        (729, 1152, 27)
+    );
     // An HF SiglipConfig JSON with a nested vision_config parses to the same tower.
     let json = r#"{"model_type": "siglip", "text_config": {"hidden_size": 1152},
         "vision_config": {"hidden_size": 1152, "image_size": 384, "intermediate_size": 4304,
         "model_type": "siglip_vision_model", "num_attention_heads": 16, "num_hidden_layers": 27, "patch_size": 14}}"#;
     let parsed = siglip::parse_vision_config(json).unwrap();
-    assert_eq!(siglip::expected_weights(&parsed), siglip::expected_weights(&cfg));
+    assert_eq!(
+        siglip::expected_weights(&parsed),
+        siglip::expected_weights(&cfg)
+    );
     assert!(matches!(
         siglip::parse_vision_config(r#"{"hidden_size": 100, "num_attention_heads": 16}"#),
         Err(EncoderError::Config { .. })
@@ -225,14 +302,25 @@ fn so400m_config_gives_729_tokens_of_1152() {
 
 fn golden_t5() -> T5Encoder {
     let cfg = T5Config::from_json(&golden_meta("t5_config")).unwrap();
-    T5Encoder::load(&cfg, WeightFiles::open(&[golden_path()]).unwrap(), "t5.weights.", &Device::Cpu, DType::F32).unwrap()
+    T5Encoder::load(
+        &cfg,
+        WeightFiles::open(&[golden_path()]).unwrap(),
+        "t5.weights.",
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap()
 }
 
 fn rows<T: TryFrom<i64>>(t: &Tensor) -> Vec<Vec<T>>
 where
     T::Error: std::fmt::Debug,
 {
-    t.to_vec2::<i64>().unwrap().into_iter().map(|r| r.into_iter().map(|v| T::try_from(v).unwrap()).collect()).collect()
+    t.to_vec2::<i64>()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.into_iter().map(|v| T::try_from(v).unwrap()).collect())
+        .collect()
 }
 
 #[test]
@@ -254,25 +342,36 @@ fn t5_attention_mask_hides_padding() {
 #[test]
 fn t5_rejects_bad_token_batches() {
     let t5 = golden_t5();
-    let bad = |ids: &[Vec<u32>], mask: Option<&[Vec<u8>]>| matches!(t5.forward(ids, mask), Err(EncoderError::BadInput { .. }));
+    let bad = |ids: &[Vec<u32>], mask: Option<&[Vec<u8>]>| {
+        matches!(t5.forward(ids, mask), Err(EncoderError::BadInput { .. }))
+    };
     assert!(bad(&[vec![5, 100]], None), "id == vocab size");
     assert!(bad(&[], None));
     assert!(bad(&[vec![]], None));
     assert!(bad(&[vec![1, 2], vec![1]], None));
     assert!(bad(&[vec![1, 2]], Some(&[vec![1]])));
     assert!(bad(&[vec![1, 2]], Some(&[vec![0, 0]])), "fully masked row");
-    assert_eq!(t5.forward(&[vec![1, 2, 3]], None).unwrap().dims(), &[1, 3, 32]);
+    assert_eq!(
+        t5.forward(&[vec![1, 2, 3]], None).unwrap().dims(),
+        &[1, 3, 32]
+    );
 }
 
 #[test]
 fn t5_config_reads_hf_json() {
     let cfg = T5Config::from_json(&golden_meta("t5_config")).unwrap();
-    assert_eq!((cfg.d_model, cfg.num_layers, cfg.feed_forward_proj.as_str()), (32, 2, "gated-gelu"));
+    assert_eq!(
+        (cfg.d_model, cfg.num_layers, cfg.feed_forward_proj.as_str()),
+        (32, 2, "gated-gelu")
+    );
     let xxl = T5Config::t5_v1_1_xxl();
     assert_eq!(t5::expected_weights(&xxl).len(), 1 + 24 * 9 + 1 + 1);
     let json = r#"{"vocab_size": 10, "d_model": 8, "d_kv": 2, "d_ff": 16, "num_layers": 1, "num_heads": 4,
         "feed_forward_proj": "gated-swish"}"#;
-    assert!(matches!(T5Config::from_json(json), Err(EncoderError::Config { .. })));
+    assert!(matches!(
+        T5Config::from_json(json),
+        Err(EncoderError::Config { .. })
+    ));
 }
 
 // ---- tokenizer -----------------------------------------------------------------------------
@@ -280,29 +379,68 @@ fn t5_config_reads_hf_json() {
 #[test]
 fn tokenizer_matches_transformers_t5_tokenizer_fast() {
     let cases: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture("t5_tokenizer_cases.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(fixture("t5_tokenizer_cases.json")).unwrap())
+            .unwrap();
     let tok = T5Tokenizer::from_file(&fixture("t5_tokenizer.json"), RDT_MAX_TOKENS).unwrap();
-    let ids = |v: &serde_json::Value| -> Vec<u32> { v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u32).collect() };
+    let ids = |v: &serde_json::Value| -> Vec<u32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_u64().unwrap() as u32)
+            .collect()
+    };
     for case in cases["cases"].as_array().unwrap() {
         let text = case["text"].as_str().unwrap();
         assert_eq!(tok.encode(text).unwrap(), ids(&case["ids"]), "{text:?}");
     }
-    let texts: Vec<&str> = cases["batch_texts"].as_array().unwrap().iter().map(|t| t.as_str().unwrap()).collect();
+    let texts: Vec<&str> = cases["batch_texts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap())
+        .collect();
     let (batch, mask) = tok.encode_batch(&texts).unwrap();
-    let want: Vec<Vec<u32>> = cases["batch_ids"].as_array().unwrap().iter().map(ids).collect();
-    let want_mask: Vec<Vec<u8>> =
-        cases["batch_mask"].as_array().unwrap().iter().map(|r| ids(r).into_iter().map(|v| v as u8).collect()).collect();
+    let want: Vec<Vec<u32>> = cases["batch_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(ids)
+        .collect();
+    let want_mask: Vec<Vec<u8>> = cases["batch_mask"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| ids(r).into_iter().map(|v| v as u8).collect())
+        .collect();
     assert_eq!(batch, want);
     assert_eq!(mask, want_mask);
-    let short = T5Tokenizer::from_file(&fixture("t5_tokenizer.json"), cases["truncate_max"].as_u64().unwrap() as usize).unwrap();
-    assert_eq!(short.encode(cases["truncate_text"].as_str().unwrap()).unwrap(), ids(&cases["truncate_ids"]));
-    assert_eq!(tok.vocab_size() as u64, cases["vocab_size"].as_u64().unwrap());
+    let short = T5Tokenizer::from_file(
+        &fixture("t5_tokenizer.json"),
+        cases["truncate_max"].as_u64().unwrap() as usize,
+    )
+    .unwrap();
+    assert_eq!(
+        short
+            .encode(cases["truncate_text"].as_str().unwrap())
+            .unwrap(),
+        ids(&cases["truncate_ids"])
+    );
+    assert_eq!(
+        tok.vocab_size() as u64,
+        cases["vocab_size"].as_u64().unwrap()
+    );
 }
 
 #[test]
 fn tokenizer_file_errors_are_typed() {
-    assert!(matches!(T5Tokenizer::from_file(&fixture("missing.json"), 8), Err(EncoderError::File { .. })));
-    assert!(matches!(T5Tokenizer::from_bytes(b"{\"not\": 1}", 8), Err(EncoderError::Tokenizer(_))));
+    assert!(matches!(
+        T5Tokenizer::from_file(&fixture("missing.json"), 8),
+        Err(EncoderError::File { .. })
+    ));
+    assert!(matches!(
+        T5Tokenizer::from_bytes(b"{\"not\": 1}", 8),
+        Err(EncoderError::Tokenizer(_))
+    ));
 }
 
 // ---- instruction embeddings ----------------------------------------------------------------
@@ -334,27 +472,48 @@ fn pt_bare_tensor_view_of_encode_lang_batch() {
 fn pt_errors_are_typed() {
     // A real torch.save file, but a state dict rather than an embedding.
     let state_dict = dir().join("golden/rdt_tiny_runner_bf16.bin");
-    assert!(matches!(read_pt_embedding(&state_dict), Err(EncoderError::File { .. })));
+    assert!(matches!(
+        read_pt_embedding(&state_dict),
+        Err(EncoderError::File { .. })
+    ));
     let tmp = std::env::temp_dir().join(format!("enc-bad-{}.pt", std::process::id()));
     let bytes = std::fs::read(fixture("instruction_dict.pt")).unwrap();
     for cut in [0, 10, bytes.len() / 2, bytes.len() - 30] {
         std::fs::write(&tmp, &bytes[..cut]).unwrap();
-        assert!(matches!(read_pt_embedding(&tmp), Err(EncoderError::File { .. })), "cut at {cut}");
+        assert!(
+            matches!(read_pt_embedding(&tmp), Err(EncoderError::File { .. })),
+            "cut at {cut}"
+        );
     }
     std::fs::remove_file(&tmp).ok();
-    assert!(matches!(read_pt_embedding(&fixture("nope.pt")), Err(EncoderError::File { .. })));
+    assert!(matches!(
+        read_pt_embedding(&fixture("nope.pt")),
+        Err(EncoderError::File { .. })
+    ));
 }
 
 #[test]
 fn precomputed_table_from_pt_and_safetensors() {
     let dev = Device::Cpu;
     let mut table = PrecomputedEmbeddings::new(&dev, DType::F32);
-    assert_eq!(table.load_pt(&fixture("instruction_dict.pt")).unwrap(), "pour water into the cup");
-    assert_eq!(table.load_pt(&fixture("instruction_view.pt")).unwrap(), "instruction_view");
+    assert_eq!(
+        table.load_pt(&fixture("instruction_dict.pt")).unwrap(),
+        "pour water into the cup"
+    );
+    assert_eq!(
+        table.load_pt(&fixture("instruction_view.pt")).unwrap(),
+        "instruction_view"
+    );
     let tmp = std::env::temp_dir().join(format!("enc-table-{}.safetensors", std::process::id()));
     let extra: HashMap<String, Tensor> = [
-        ("open the drawer".to_string(), Tensor::ones((4, 8), DType::F32, &dev).unwrap()),
-        ("close it".to_string(), Tensor::zeros((1, 2, 8), DType::BF16, &dev).unwrap()),
+        (
+            "open the drawer".to_string(),
+            Tensor::ones((4, 8), DType::F32, &dev).unwrap(),
+        ),
+        (
+            "close it".to_string(),
+            Tensor::zeros((1, 2, 8), DType::BF16, &dev).unwrap(),
+        ),
     ]
     .into();
     candle_core::safetensors::save(&extra, &tmp).unwrap();
@@ -365,10 +524,16 @@ fn precomputed_table_from_pt_and_safetensors() {
     let enc = CachedInstructionEncoder::new(InstructionEncoder::Precomputed(table), 8);
     let e = enc.encode("pour water into the cup").unwrap();
     assert_eq!((e.dims(), e.dtype()), (&[1, 5, 8][..], DType::F32));
-    assert_eq!(enc.encode("  open the drawer ").unwrap().dims(), &[1, 4, 8], "keys are trimmed");
+    assert_eq!(
+        enc.encode("  open the drawer ").unwrap().dims(),
+        &[1, 4, 8],
+        "keys are trimmed"
+    );
     enc.encode("pour water into the cup").unwrap();
     match enc.encode("dance") {
-        Err(EncoderError::UnknownInstruction { text, known }) => assert_eq!((text.as_str(), known), ("dance", 4)),
+        Err(EncoderError::UnknownInstruction { text, known }) => {
+            assert_eq!((text.as_str(), known), ("dance", 4))
+        }
         other => panic!("{other:?}"),
     }
     let s = enc.cache_stats();
@@ -379,12 +544,31 @@ fn precomputed_table_from_pt_and_safetensors() {
 fn precomputed_table_rejects_bad_embeddings() {
     let dev = Device::Cpu;
     let mut table = PrecomputedEmbeddings::new(&dev, DType::F32);
-    table.insert("a", &Tensor::zeros((2, 8), DType::F32, &dev).unwrap()).unwrap();
-    let bad = |t: Tensor, table: &mut PrecomputedEmbeddings| matches!(table.insert("b", &t), Err(EncoderError::BadInput { .. }));
-    assert!(bad(Tensor::zeros((2, 4), DType::F32, &dev).unwrap(), &mut table), "other width");
-    assert!(bad(Tensor::zeros((2, 2, 8), DType::F32, &dev).unwrap(), &mut table), "batch of 2");
-    assert!(bad(Tensor::zeros((0, 8), DType::F32, &dev).unwrap(), &mut table), "empty");
-    assert!(bad(Tensor::new(&[[f32::NAN; 8]], &dev).unwrap(), &mut table), "NaN");
+    table
+        .insert("a", &Tensor::zeros((2, 8), DType::F32, &dev).unwrap())
+        .unwrap();
+    let bad = |t: Tensor, table: &mut PrecomputedEmbeddings| {
+        matches!(table.insert("b", &t), Err(EncoderError::BadInput { .. }))
+    };
+    assert!(
+        bad(Tensor::zeros((2, 4), DType::F32, &dev).unwrap(), &mut table),
+        "other width"
+    );
+    assert!(
+        bad(
+            Tensor::zeros((2, 2, 8), DType::F32, &dev).unwrap(),
+            &mut table
+        ),
+        "batch of 2"
+    );
+    assert!(
+        bad(Tensor::zeros((0, 8), DType::F32, &dev).unwrap(), &mut table),
+        "empty"
+    );
+    assert!(
+        bad(Tensor::new(&[[f32::NAN; 8]], &dev).unwrap(), &mut table),
+        "NaN"
+    );
     assert_eq!(table.len(), 1);
 }
 
@@ -397,7 +581,13 @@ fn t5_instruction_encoder_tokenizes_encodes_and_caches() {
     let text = "pour water into the cup until one-third full";
     let ids = tok.encode(text).unwrap();
     let direct = model.forward(&[ids.clone()], None).unwrap();
-    let enc = CachedInstructionEncoder::new(InstructionEncoder::T5 { model: Box::new(model), tokenizer: tok }, 4);
+    let enc = CachedInstructionEncoder::new(
+        InstructionEncoder::T5 {
+            model: Box::new(model),
+            tokenizer: tok,
+        },
+        4,
+    );
     let a = enc.encode(text).unwrap();
     let b = enc.encode(text).unwrap();
     assert_eq!(a.dims(), &[1, ids.len(), 32]);
@@ -419,7 +609,10 @@ fn lru_cache_evicts_least_recently_used() {
     assert_eq!(c.get(&1), Some("a"));
     assert_eq!(c.get(&3), Some("c"));
     let s = c.stats();
-    assert_eq!((s.hits, s.misses, s.evictions, s.len, s.capacity), (3, 1, 1, 2, 2));
+    assert_eq!(
+        (s.hits, s.misses, s.evictions, s.len, s.capacity),
+        (3, 1, 1, 2, 2)
+    );
     let off: LruCache<u32, u32> = LruCache::new(0);
     off.insert(1, 1);
     assert_eq!(off.get(&1), None);
@@ -428,7 +621,8 @@ fn lru_cache_evicts_least_recently_used() {
 #[test]
 fn image_cache_skips_the_previous_requests_frames() {
     let tower = SiglipVision::random(&tiny_siglip_config(), 11, &Device::Cpu, DType::F32).unwrap();
-    let reference = SiglipVision::random(&tiny_siglip_config(), 11, &Device::Cpu, DType::F32).unwrap();
+    let reference =
+        SiglipVision::random(&tiny_siglip_config(), 11, &Device::Cpu, DType::F32).unwrap();
     let enc = ImageEncoder::new(tower, 16);
     let (j0, j1, j2) = (golden_jpeg(0), golden_jpeg(1), golden_jpeg(2));
     let (j0, j1, j2) = (j0.as_slice(), j1.as_slice(), j2.as_slice());
@@ -450,15 +644,36 @@ fn image_cache_skips_the_previous_requests_frames() {
     let second_now = cams(j1, j2);
     let out2 = enc.encode_observation(&first_now, &second_now).unwrap();
     let s = enc.cache_stats();
-    assert_eq!((s.hits, s.misses), (3, 7), "t-1 frames and the grey image come from the cache");
+    assert_eq!(
+        (s.hits, s.misses),
+        (3, 7),
+        "t-1 frames and the grey image come from the cache"
+    );
 
     // Same tokens as encoding all six images in RDT's order without any cache.
     let pre = reference.preprocessor();
     let grey = pre.missing().unwrap();
-    let imgs = [j2, j0].iter().map(|b| pre.preprocess_jpeg(b).unwrap()).collect::<Vec<_>>();
-    let now = [j1, j2].iter().map(|b| pre.preprocess_jpeg(b).unwrap()).collect::<Vec<_>>();
-    let order = vec![imgs[0].clone(), imgs[1].clone(), grey.clone(), now[0].clone(), now[1].clone(), grey];
-    let want = reference.encode(&order).unwrap().reshape((1, 96, 64)).unwrap();
+    let imgs = [j2, j0]
+        .iter()
+        .map(|b| pre.preprocess_jpeg(b).unwrap())
+        .collect::<Vec<_>>();
+    let now = [j1, j2]
+        .iter()
+        .map(|b| pre.preprocess_jpeg(b).unwrap())
+        .collect::<Vec<_>>();
+    let order = vec![
+        imgs[0].clone(),
+        imgs[1].clone(),
+        grey.clone(),
+        now[0].clone(),
+        now[1].clone(),
+        grey,
+    ];
+    let want = reference
+        .encode(&order)
+        .unwrap()
+        .reshape((1, 96, 64))
+        .unwrap();
     assert!(max_diff(&out2, &want) < 1e-5, "{}", max_diff(&out2, &want));
 }
 
@@ -467,25 +682,53 @@ fn image_cache_is_bounded_and_unkeyed_frames_bypass_it() {
     let tower = SiglipVision::random(&tiny_siglip_config(), 5, &Device::Cpu, DType::F32).unwrap();
     let enc = ImageEncoder::new(tower, 2);
     let img = RgbImage::filled(30, 20, [10, 200, 30]).unwrap();
-    let unkeyed = Frame { key: None, source: FrameSource::Rgb(&img) };
-    let keyed = |k: u128| Some(Frame { key: Some(FrameKey(k)), source: FrameSource::Rgb(&img) });
-    let out = enc.encode_frames(&[Some(unkeyed), keyed(7), keyed(8), keyed(9), None]).unwrap();
+    let unkeyed = Frame {
+        key: None,
+        source: FrameSource::Rgb(&img),
+    };
+    let keyed = |k: u128| {
+        Some(Frame {
+            key: Some(FrameKey(k)),
+            source: FrameSource::Rgb(&img),
+        })
+    };
+    let out = enc
+        .encode_frames(&[Some(unkeyed), keyed(7), keyed(8), keyed(9), None])
+        .unwrap();
     assert_eq!(out.dims(), &[5, 16, 64]);
     // Identical pixels give identical features whatever the key.
     assert_eq!(max_diff(&out.get(0).unwrap(), &out.get(3).unwrap()), 0.0);
     let s = enc.cache_stats();
     assert_eq!((s.misses, s.len, s.evictions), (4, 2, 2));
-    assert!(matches!(enc.encode_frames(&[]), Err(EncoderError::BadInput { .. })));
-    let broken = Frame { key: Some(FrameKey(1)), source: FrameSource::Jpeg(b"nope") };
-    assert!(matches!(enc.encode_frames(&[Some(broken)]), Err(EncoderError::Jpeg { .. })));
+    assert!(matches!(
+        enc.encode_frames(&[]),
+        Err(EncoderError::BadInput { .. })
+    ));
+    let broken = Frame {
+        key: Some(FrameKey(1)),
+        source: FrameSource::Jpeg(b"nope"),
+    };
+    assert!(matches!(
+        enc.encode_frames(&[Some(broken)]),
+        Err(EncoderError::Jpeg { .. })
+    ));
 }
 
 #[test]
 fn frame_keys_depend_on_camera_and_content() {
     let a = golden_jpeg(0);
-    assert_eq!(FrameKey::of_jpeg("cam_high", &a), FrameKey::of_jpeg("cam_high", &a.clone()));
-    assert_ne!(FrameKey::of_jpeg("cam_high", &a), FrameKey::of_jpeg("cam_left_wrist", &a));
+    assert_eq!(
+        FrameKey::of_jpeg("cam_high", &a),
+        FrameKey::of_jpeg("cam_high", &a.clone())
+    );
+    assert_ne!(
+        FrameKey::of_jpeg("cam_high", &a),
+        FrameKey::of_jpeg("cam_left_wrist", &a)
+    );
     let mut b = a.clone();
     b[1000] ^= 1;
-    assert_ne!(FrameKey::of_jpeg("cam_high", &a), FrameKey::of_jpeg("cam_high", &b));
+    assert_ne!(
+        FrameKey::of_jpeg("cam_high", &a),
+        FrameKey::of_jpeg("cam_high", &b)
+    );
 }

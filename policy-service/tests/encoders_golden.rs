@@ -20,6 +20,13 @@ fn encoders_match_golden() {
             if c.passed { "ok" } else { "FAIL" }
         );
     }
-    assert!(checks.len() >= 9, "expected 6 preprocessing, 1 SigLIP and 2 T5 checks, got {}", checks.len());
-    assert!(checks.iter().all(|c| c.passed), "some encoder checks failed");
+    assert!(
+        checks.len() >= 9,
+        "expected 6 preprocessing, 1 SigLIP and 2 T5 checks, got {}",
+        checks.len()
+    );
+    assert!(
+        checks.iter().all(|c| c.passed),
+        "some encoder checks failed"
+    );
 }

@@ -24,9 +24,17 @@ pub struct EncoderBenchRow {
 
 /// Measures preprocessing of a 640x480 frame and a SigLIP so400m forward on `images` 384x384
 /// images (median of `repeats` runs each), with weights drawn from `seed`.
-pub fn bench_rows(images: usize, repeats: usize, seed: u64, dtype: DType) -> Result<Vec<EncoderBenchRow>, EncoderError> {
+pub fn bench_rows(
+    images: usize,
+    repeats: usize,
+    seed: u64,
+    dtype: DType,
+) -> Result<Vec<EncoderBenchRow>, EncoderError> {
     if images == 0 || repeats == 0 {
-        return Err(EncoderError::BadInput { what: "encoder bench", reason: "images and repeats must be positive".into() });
+        return Err(EncoderError::BadInput {
+            what: "encoder bench",
+            reason: "images and repeats must be positive".into(),
+        });
     }
     let dtype_name = format!("{dtype:?}").to_lowercase();
     let row = |model: &str, op: String, seconds: f64| EncoderBenchRow {
@@ -40,19 +48,37 @@ pub fn bench_rows(images: usize, repeats: usize, seed: u64, dtype: DType) -> Res
     let frame = camera_like_frame(640, 480)?;
     let pre = ImagePreprocessor::rdt(384);
     let secs = median(repeats, || pre.preprocess(&frame).map(|_| ()))?;
-    rows.push(row("rdt-preprocess", "preprocess 640x480 -> 384".into(), secs));
+    rows.push(row(
+        "rdt-preprocess",
+        "preprocess 640x480 -> 384".into(),
+        secs,
+    ));
 
     let t0 = Instant::now();
     let tower = SiglipVision::random(&so400m_patch14_384(), seed, &Device::Cpu, dtype)?;
-    rows.push(row("siglip-so400m-patch14-384", "load random weights".into(), t0.elapsed().as_secs_f64()));
-    let pixels = pre.preprocess(&frame)?.to_tensor(&Device::Cpu).ctx("bench input")?;
+    rows.push(row(
+        "siglip-so400m-patch14-384",
+        "load random weights".into(),
+        t0.elapsed().as_secs_f64(),
+    ));
+    let pixels = pre
+        .preprocess(&frame)?
+        .to_tensor(&Device::Cpu)
+        .ctx("bench input")?;
     let batch = Tensor::stack(&vec![pixels; images], 0).ctx("bench input")?;
     let secs = median(repeats, || tower.forward(&batch).map(|_| ()))?;
-    rows.push(row("siglip-so400m-patch14-384", format!("forward x{images}"), secs));
+    rows.push(row(
+        "siglip-so400m-patch14-384",
+        format!("forward x{images}"),
+        secs,
+    ));
     Ok(rows)
 }
 
-fn median(repeats: usize, mut f: impl FnMut() -> Result<(), EncoderError>) -> Result<f64, EncoderError> {
+fn median(
+    repeats: usize,
+    mut f: impl FnMut() -> Result<(), EncoderError>,
+) -> Result<f64, EncoderError> {
     let mut times = Vec::with_capacity(repeats);
     for _ in 0..repeats {
         let t0 = Instant::now();

@@ -42,7 +42,10 @@ impl<K: Hash + Eq + Clone, V: Clone> LruCache<K, V> {
     /// An empty cache holding at most `capacity` entries.
     pub fn new(capacity: usize) -> Self {
         Self {
-            inner: Mutex::new(Inner { map: HashMap::new(), clock: 0 }),
+            inner: Mutex::new(Inner {
+                map: HashMap::new(),
+                clock: 0,
+            }),
             capacity,
             hits: AtomicU64::new(0),
             misses: AtomicU64::new(0),
@@ -88,7 +91,11 @@ impl<K: Hash + Eq + Clone, V: Clone> LruCache<K, V> {
         inner.clock += 1;
         let now = inner.clock;
         if !inner.map.contains_key(&key) && inner.map.len() >= self.capacity {
-            let oldest = inner.map.iter().min_by_key(|(_, (_, used))| *used).map(|(k, _)| k.clone());
+            let oldest = inner
+                .map
+                .iter()
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| k.clone());
             if let Some(oldest) = oldest {
                 inner.map.remove(&oldest);
                 self.evictions.fetch_add(1, Ordering::Relaxed);

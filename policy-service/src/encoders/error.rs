@@ -103,8 +103,10 @@ fn describe_mismatch(
         parts.push(format!("unexpected [{}]", unexpected.join(", ")));
     }
     if !mismatched.is_empty() {
-        let m: Vec<String> =
-            mismatched.iter().map(|(n, want, got)| format!("{n}: want {want:?}, found {got:?}")).collect();
+        let m: Vec<String> = mismatched
+            .iter()
+            .map(|(n, want, got)| format!("{n}: want {want:?}, found {got:?}"))
+            .collect();
         parts.push(format!("wrong shape [{}]", m.join(", ")));
     }
     parts.join("; ")

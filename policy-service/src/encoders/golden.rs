@@ -30,25 +30,47 @@ struct Golden {
 
 impl Golden {
     fn open(path: &Path) -> Result<Self, EncoderError> {
-        let bytes = std::fs::read(path).map_err(|e| EncoderError::File { path: path.to_path_buf(), reason: e.to_string() })?;
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| EncoderError::File { path: path.to_path_buf(), reason: format!("not a safetensors file: {e}") })?;
+        let bytes = std::fs::read(path).map_err(|e| EncoderError::File {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| EncoderError::File {
+                path: path.to_path_buf(),
+                reason: format!("not a safetensors file: {e}"),
+            })?;
         let metadata = meta.metadata().clone().unwrap_or_default();
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-            .map_err(|e| EncoderError::File { path: path.to_path_buf(), reason: format!("cannot load tensors: {e}") })?;
-        Ok(Self { path: path.to_path_buf(), metadata, tensors })
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
+            EncoderError::File {
+                path: path.to_path_buf(),
+                reason: format!("cannot load tensors: {e}"),
+            }
+        })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            metadata,
+            tensors,
+        })
     }
 
     fn err(&self, reason: String) -> EncoderError {
-        EncoderError::Golden { path: self.path.clone(), reason }
+        EncoderError::Golden {
+            path: self.path.clone(),
+            reason,
+        }
     }
 
     fn meta(&self, key: &str) -> Result<&str, EncoderError> {
-        self.metadata.get(key).map(String::as_str).ok_or_else(|| self.err(format!("no metadata entry {key:?}")))
+        self.metadata
+            .get(key)
+            .map(String::as_str)
+            .ok_or_else(|| self.err(format!("no metadata entry {key:?}")))
     }
 
     fn tensor(&self, name: &str) -> Result<&Tensor, EncoderError> {
-        self.tensors.get(name).ok_or_else(|| self.err(format!("no tensor {name:?}")))
+        self.tensors
+            .get(name)
+            .ok_or_else(|| self.err(format!("no tensor {name:?}")))
     }
 
     fn f32s(&self, name: &str) -> Result<Vec<f32>, EncoderError> {
@@ -57,7 +79,10 @@ impl Golden {
 }
 
 fn flat_f32(t: &Tensor) -> Result<Vec<f32>, EncoderError> {
-    t.to_dtype(DType::F32).and_then(|t| t.flatten_all()).and_then(|t| t.to_vec1::<f32>()).ctx("reading tensor")
+    t.to_dtype(DType::F32)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1::<f32>())
+        .ctx("reading tensor")
 }
 
 /// Runs every encoder check the file holds.
@@ -77,11 +102,20 @@ pub fn verify(path: &Path) -> Result<Vec<Check>, EncoderError> {
 fn preprocessor(golden: &Golden) -> Result<ImagePreprocessor, EncoderError> {
     let v: serde_json::Value = serde_json::from_str(golden.meta("preprocess")?)
         .map_err(|e| golden.err(format!("preprocess metadata is not JSON: {e}")))?;
-    let size = v["image_size"].as_u64().ok_or_else(|| golden.err("preprocess.image_size missing".into()))? as usize;
-    let bg = v["background"].as_array().filter(|a| a.len() == 3).ok_or_else(|| golden.err("preprocess.background missing".into()))?;
+    let size = v["image_size"]
+        .as_u64()
+        .ok_or_else(|| golden.err("preprocess.image_size missing".into()))? as usize;
+    let bg = v["background"]
+        .as_array()
+        .filter(|a| a.len() == 3)
+        .ok_or_else(|| golden.err("preprocess.background missing".into()))?;
     let mut background = [0u8; 3];
     for (dst, b) in background.iter_mut().zip(bg) {
-        *dst = b.as_u64().filter(|&b| b <= 255).ok_or_else(|| golden.err("preprocess.background not bytes".into()))? as u8;
+        *dst = b
+            .as_u64()
+            .filter(|&b| b <= 255)
+            .ok_or_else(|| golden.err("preprocess.background not bytes".into()))?
+            as u8;
     }
     let channel = |key: &str| -> Result<[f32; 3], EncoderError> {
         match &v[key] {
@@ -89,14 +123,22 @@ fn preprocessor(golden: &Golden) -> Result<ImagePreprocessor, EncoderError> {
             serde_json::Value::Array(a) if a.len() == 3 => {
                 let mut out = [0f32; 3];
                 for (o, x) in out.iter_mut().zip(a) {
-                    *o = x.as_f64().ok_or_else(|| golden.err(format!("preprocess.{key} not numeric")))? as f32;
+                    *o = x
+                        .as_f64()
+                        .ok_or_else(|| golden.err(format!("preprocess.{key} not numeric")))?
+                        as f32;
                 }
                 Ok(out)
             }
             _ => Err(golden.err(format!("preprocess.{key} missing"))),
         }
     };
-    Ok(ImagePreprocessor { size, background, mean: channel("mean")?, std: channel("std")? })
+    Ok(ImagePreprocessor {
+        size,
+        background,
+        mean: channel("mean")?,
+        std: channel("std")?,
+    })
 }
 
 fn verify_preprocess(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
@@ -113,7 +155,10 @@ fn verify_preprocess(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
         if c != 3 {
             return Err(golden.err(format!("{base}.decoded_rgb has {c} channels")));
         }
-        let pixels = rgb.flatten_all().and_then(|t| t.to_vec1::<u8>()).ctx("decoded_rgb")?;
+        let pixels = rgb
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<u8>())
+            .ctx("decoded_rgb")?;
         let from_rgb = pre.preprocess(&RgbImage::new(w, h, pixels)?)?;
         checks.push(Check::compare_mean(
             format!("{base}.pixel_values (from decoded_rgb)"),
@@ -122,7 +167,10 @@ fn verify_preprocess(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
             PREPROCESS_MEAN_ATOL,
             PREPROCESS_MAX_ATOL,
         ));
-        let jpeg = golden.tensor(&format!("{base}.jpeg"))?.to_vec1::<u8>().ctx("jpeg bytes")?;
+        let jpeg = golden
+            .tensor(&format!("{base}.jpeg"))?
+            .to_vec1::<u8>()
+            .ctx("jpeg bytes")?;
         let from_jpeg = pre.preprocess_jpeg(&jpeg)?;
         checks.push(Check::compare_mean(
             format!("{base}.pixel_values (from jpeg)"),
@@ -145,7 +193,13 @@ fn verify_siglip(golden: &Golden) -> Result<Check, EncoderError> {
     let out = tower.forward(golden.tensor("siglip.inputs.pixel_values")?)?;
     let name = "siglip.outputs.last_hidden_state";
     same_shape(golden, name, &out)?;
-    Ok(Check::compare(name, &flat_f32(&out)?, &golden.f32s(name)?, MODEL_TOL, MODEL_TOL))
+    Ok(Check::compare(
+        name,
+        &flat_f32(&out)?,
+        &golden.f32s(name)?,
+        MODEL_TOL,
+        MODEL_TOL,
+    ))
 }
 
 fn verify_t5(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
@@ -155,32 +209,55 @@ fn verify_t5(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
     let ids = rows_of(golden, "t5.inputs.input_ids")?;
     let ids: Vec<Vec<u32>> = ids
         .into_iter()
-        .map(|r| r.into_iter().map(|v| u32::try_from(v).map_err(|_| golden.err(format!("token id {v}")))).collect())
+        .map(|r| {
+            r.into_iter()
+                .map(|v| u32::try_from(v).map_err(|_| golden.err(format!("token id {v}"))))
+                .collect()
+        })
         .collect::<Result<_, _>>()?;
-    let mask: Vec<Vec<u8>> =
-        rows_of(golden, "t5.inputs.attention_mask")?.into_iter().map(|r| r.into_iter().map(|v| u8::from(v != 0)).collect()).collect();
+    let mask: Vec<Vec<u8>> = rows_of(golden, "t5.inputs.attention_mask")?
+        .into_iter()
+        .map(|r| r.into_iter().map(|v| u8::from(v != 0)).collect())
+        .collect();
     let mut checks = Vec::new();
     let batch = t5.forward(&ids, Some(&mask))?;
     let name = "t5.outputs.last_hidden_state";
     same_shape(golden, name, &batch)?;
-    checks.push(Check::compare(name, &flat_f32(&batch)?, &golden.f32s(name)?, MODEL_TOL, MODEL_TOL));
+    checks.push(Check::compare(
+        name,
+        &flat_f32(&batch)?,
+        &golden.f32s(name)?,
+        MODEL_TOL,
+        MODEL_TOL,
+    ));
     let row0 = t5.forward(&ids[..1], None)?;
     let name = "t5.outputs.row0_unmasked";
     same_shape(golden, name, &row0)?;
-    checks.push(Check::compare(name, &flat_f32(&row0)?, &golden.f32s(name)?, MODEL_TOL, MODEL_TOL));
+    checks.push(Check::compare(
+        name,
+        &flat_f32(&row0)?,
+        &golden.f32s(name)?,
+        MODEL_TOL,
+        MODEL_TOL,
+    ));
     Ok(checks)
 }
 
 /// A 2-D integer tensor as rows.
 fn rows_of(golden: &Golden, name: &str) -> Result<Vec<Vec<i64>>, EncoderError> {
     let t = golden.tensor(name)?;
-    t.to_dtype(DType::I64).and_then(|t| t.to_vec2::<i64>()).map_err(|e| golden.err(format!("{name}: {e}")))
+    t.to_dtype(DType::I64)
+        .and_then(|t| t.to_vec2::<i64>())
+        .map_err(|e| golden.err(format!("{name}: {e}")))
 }
 
 fn same_shape(golden: &Golden, name: &str, ours: &Tensor) -> Result<(), EncoderError> {
     let want = golden.tensor(name)?.dims();
     if want != ours.dims() {
-        return Err(golden.err(format!("{name}: ours has shape {:?}, golden {want:?}", ours.dims())));
+        return Err(golden.err(format!(
+            "{name}: ours has shape {:?}, golden {want:?}",
+            ours.dims()
+        )));
     }
     Ok(())
 }

@@ -28,7 +28,11 @@ impl RgbImage {
     /// Wraps an interleaved RGB buffer; its length must be `width * height * 3`.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self, EncoderError> {
         if width == 0 || height == 0 {
-            return Err(EncoderError::InvalidImage { width, height, reason: "zero-sized image".into() });
+            return Err(EncoderError::InvalidImage {
+                width,
+                height,
+                reason: "zero-sized image".into(),
+            });
         }
         let want = width.checked_mul(height).and_then(|n| n.checked_mul(3));
         if want != Some(data.len()) {
@@ -38,16 +42,22 @@ impl RgbImage {
                 reason: format!("buffer has {} bytes, want width*height*3", data.len()),
             });
         }
-        Ok(Self { width, height, data })
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
     }
 
     /// A solid image, e.g. the stand-in for a missing camera.
     pub fn filled(width: usize, height: usize, rgb: [u8; 3]) -> Result<Self, EncoderError> {
-        let n = width.checked_mul(height).ok_or_else(|| EncoderError::InvalidImage {
-            width,
-            height,
-            reason: "size overflows".into(),
-        })?;
+        let n = width
+            .checked_mul(height)
+            .ok_or_else(|| EncoderError::InvalidImage {
+                width,
+                height,
+                reason: "size overflows".into(),
+            })?;
         let mut data = Vec::with_capacity(n * 3);
         for _ in 0..n {
             data.extend_from_slice(&rgb);
@@ -57,16 +67,25 @@ impl RgbImage {
 
     /// Decodes a baseline or progressive JPEG to RGB (greyscale JPEGs are expanded to RGB).
     pub fn from_jpeg(bytes: &[u8]) -> Result<Self, EncoderError> {
-        let jpeg_err = |reason: String| EncoderError::Jpeg { len: bytes.len(), reason };
+        let jpeg_err = |reason: String| EncoderError::Jpeg {
+            len: bytes.len(),
+            reason,
+        };
         let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
         let mut decoder = JpegDecoder::new_with_options(ZCursor::new(bytes), options);
         let pixels = decoder.decode().map_err(|e| jpeg_err(format!("{e:?}")))?;
-        let info = decoder.info().ok_or_else(|| jpeg_err("no image header".into()))?;
+        let info = decoder
+            .info()
+            .ok_or_else(|| jpeg_err("no image header".into()))?;
         let (width, height) = (usize::from(info.width), usize::from(info.height));
         let data = match decoder.output_colorspace() {
             Some(ColorSpace::RGB) => pixels,
             Some(ColorSpace::Luma) => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
-            other => return Err(jpeg_err(format!("decoder produced colour space {other:?}, not RGB"))),
+            other => {
+                return Err(jpeg_err(format!(
+                    "decoder produced colour space {other:?}, not RGB"
+                )))
+            }
         };
         Self::new(width, height, data)
     }
@@ -94,14 +113,22 @@ impl RgbImage {
             return self.clone();
         }
         let side = w.max(h);
-        let (x0, y0) = if w > h { (0, (w - h) / 2) } else { ((h - w) / 2, 0) };
+        let (x0, y0) = if w > h {
+            (0, (w - h) / 2)
+        } else {
+            ((h - w) / 2, 0)
+        };
         let mut data = background.repeat(side * side);
         for y in 0..h {
             let src = &self.data[y * w * 3..(y + 1) * w * 3];
             let start = ((y + y0) * side + x0) * 3;
             data[start..start + w * 3].copy_from_slice(src);
         }
-        RgbImage { width: side, height: side, data }
+        RgbImage {
+            width: side,
+            height: side,
+            data,
+        }
     }
 
     /// Pillow's `Image.resize((width, height), Image.BICUBIC)` on an RGB image, bit for bit
@@ -110,7 +137,11 @@ impl RgbImage {
     /// differ by one grey level on a few pixels).
     pub fn resize_bicubic(&self, width: usize, height: usize) -> Result<RgbImage, EncoderError> {
         if width == 0 || height == 0 {
-            return Err(EncoderError::InvalidImage { width, height, reason: "resize target is empty".into() });
+            return Err(EncoderError::InvalidImage {
+                width,
+                height,
+                reason: "resize target is empty".into(),
+            });
         }
         if (width, height) == (self.width, self.height) {
             return Ok(self.clone());
@@ -123,8 +154,16 @@ impl RgbImage {
         let vert = Coefficients::bicubic(self.height, height);
         Ok(if horizontal_first {
             // The horizontal pass only covers the source rows the vertical pass reads.
-            let (first, last) = if need_v { vert.span() } else { (0, self.height) };
-            let tmp = if need_h { horizontal_pass(self, &horiz, first..last) } else { self.clone() };
+            let (first, last) = if need_v {
+                vert.span()
+            } else {
+                (0, self.height)
+            };
+            let tmp = if need_h {
+                horizontal_pass(self, &horiz, first..last)
+            } else {
+                self.clone()
+            };
             let offset = if need_h { first } else { 0 };
             if need_v {
                 vertical_pass(&tmp, &vert, offset, height)
@@ -164,7 +203,11 @@ fn horizontal_pass(src: &RgbImage, horiz: &Coefficients, rows: std::ops::Range<u
             }
         }
     }
-    RgbImage { width, height, data: out }
+    RgbImage {
+        width,
+        height,
+        data: out,
+    }
 }
 
 /// Pillow's fixed-point weight precision for 8-bit images (`PRECISION_BITS = 32 - 8 - 2`).
@@ -178,7 +221,12 @@ fn clip8(acc: i64) -> u8 {
 }
 
 /// Vertical pass over `src`, whose first row is source row `row_offset`.
-fn vertical_pass(src: &RgbImage, vert: &Coefficients, row_offset: usize, height: usize) -> RgbImage {
+fn vertical_pass(
+    src: &RgbImage,
+    vert: &Coefficients,
+    row_offset: usize,
+    height: usize,
+) -> RgbImage {
     let w = src.width;
     let mut out = vec![0u8; w * height * 3];
     for y in 0..height {
@@ -193,7 +241,11 @@ fn vertical_pass(src: &RgbImage, vert: &Coefficients, row_offset: usize, height:
             *d = clip8(acc);
         }
     }
-    RgbImage { width: w, height, data: out }
+    RgbImage {
+        width: w,
+        height,
+        data: out,
+    }
 }
 
 /// Pillow's `bicubic_filter` with `a = -0.5`, support 2.
@@ -244,16 +296,27 @@ impl Coefficients {
             for (dst, &kx) in row.iter_mut().zip(&k) {
                 let kx = if ww != 0.0 { kx / ww } else { kx };
                 let fixed = kx * f64::from(1u32 << PRECISION_BITS);
-                *dst = if kx < 0.0 { (fixed - 0.5) as i32 } else { (fixed + 0.5) as i32 };
+                *dst = if kx < 0.0 {
+                    (fixed - 0.5) as i32
+                } else {
+                    (fixed + 0.5) as i32
+                };
             }
             bounds.push((xmin, count));
         }
-        Self { bounds, ksize, weights }
+        Self {
+            bounds,
+            ksize,
+            weights,
+        }
     }
 
     fn taps(&self, out: usize) -> (usize, &[i32]) {
         let (start, count) = self.bounds[out];
-        (start, &self.weights[out * self.ksize..out * self.ksize + count])
+        (
+            start,
+            &self.weights[out * self.ksize..out * self.ksize + count],
+        )
     }
 
     /// The half-open range of source indices any output reads.
@@ -283,7 +346,10 @@ impl PixelValues {
     }
 
     /// As a `(3, size, size)` tensor.
-    pub fn to_tensor(&self, device: &candle_core::Device) -> candle_core::Result<candle_core::Tensor> {
+    pub fn to_tensor(
+        &self,
+        device: &candle_core::Device,
+    ) -> candle_core::Result<candle_core::Tensor> {
         candle_core::Tensor::from_slice(&self.data, (3, self.size, self.size), device)
     }
 }
@@ -305,7 +371,12 @@ impl ImagePreprocessor {
     /// RDT's settings for a SigLIP tower of the given image size: grey 127 padding,
     /// mean = std = 0.5.
     pub fn rdt(size: usize) -> Self {
-        Self { size, background: RDT_BACKGROUND, mean: [0.5; 3], std: [0.5; 3] }
+        Self {
+            size,
+            background: RDT_BACKGROUND,
+            mean: [0.5; 3],
+            std: [0.5; 3],
+        }
     }
 
     /// Pads, resizes and normalises a decoded image.
@@ -344,7 +415,10 @@ impl ImagePreprocessor {
                 data[c * plane + i] = (scaled - self.mean[c]) / self.std[c];
             }
         }
-        Ok(PixelValues { size: image.width, data })
+        Ok(PixelValues {
+            size: image.width,
+            data,
+        })
     }
 }
 

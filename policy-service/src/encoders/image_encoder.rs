@@ -56,7 +56,10 @@ pub struct Frame<'a> {
 impl<'a> Frame<'a> {
     /// A JPEG frame keyed by its content and camera name.
     pub fn jpeg(camera: &str, bytes: &'a [u8]) -> Self {
-        Self { key: Some(FrameKey::of_jpeg(camera, bytes)), source: FrameSource::Jpeg(bytes) }
+        Self {
+            key: Some(FrameKey::of_jpeg(camera, bytes)),
+            source: FrameSource::Jpeg(bytes),
+        }
     }
 }
 
@@ -79,7 +82,10 @@ impl<'a> CameraFrames<'a> {
 }
 
 /// RDT's image order for one request: `[ext, right, left]` of `t-1`, then of `t`.
-pub fn rdt_image_order<'a>(previous: &CameraFrames<'a>, current: &CameraFrames<'a>) -> [Option<Frame<'a>>; 6] {
+pub fn rdt_image_order<'a>(
+    previous: &CameraFrames<'a>,
+    current: &CameraFrames<'a>,
+) -> [Option<Frame<'a>>; 6] {
     let [a, b, c] = previous.ordered();
     let [d, e, f] = current.ordered();
     [a, b, c, d, e, f]
@@ -97,7 +103,11 @@ impl ImageEncoder {
     /// worth (`2 * 2 * cameras * replicas`) is enough for the t-1 reuse.
     pub fn new(vision: SiglipVision, cache_frames: usize) -> Self {
         let preprocessor = vision.preprocessor();
-        Self { vision, preprocessor, cache: LruCache::new(cache_frames) }
+        Self {
+            vision,
+            preprocessor,
+            cache: LruCache::new(cache_frames),
+        }
     }
 
     /// The tower.
@@ -119,7 +129,10 @@ impl ImageEncoder {
     /// the cache are preprocessed and run through the tower as one batch; keyed ones are cached.
     pub fn encode_frames(&self, frames: &[Option<Frame<'_>>]) -> Result<Tensor, EncoderError> {
         if frames.is_empty() {
-            return Err(EncoderError::BadInput { what: "image encoder", reason: "no frames".into() });
+            return Err(EncoderError::BadInput {
+                what: "image encoder",
+                reason: "no frames".into(),
+            });
         }
         let key_of = |f: &Option<Frame<'_>>| match f {
             None => Some(FrameKey::MISSING),
@@ -146,8 +159,14 @@ impl ImageEncoder {
             }
             let pixels = match frame {
                 None => self.preprocessor.missing()?,
-                Some(Frame { source: FrameSource::Jpeg(b), .. }) => self.preprocessor.preprocess_jpeg(b)?,
-                Some(Frame { source: FrameSource::Rgb(img), .. }) => self.preprocessor.preprocess(img)?,
+                Some(Frame {
+                    source: FrameSource::Jpeg(b),
+                    ..
+                }) => self.preprocessor.preprocess_jpeg(b)?,
+                Some(Frame {
+                    source: FrameSource::Rgb(img),
+                    ..
+                }) => self.preprocessor.preprocess(img)?,
             };
             todo.push((pixels, key, vec![slot]));
         }
@@ -178,6 +197,8 @@ impl ImageEncoder {
     ) -> Result<Tensor, EncoderError> {
         let feats = self.encode_frames(&rdt_image_order(previous, current))?;
         let (n, t, h) = feats.dims3().ctx("image features")?;
-        feats.reshape((1, n * t, h)).ctx("flattening image features")
+        feats
+            .reshape((1, n * t, h))
+            .ctx("flattening image features")
     }
 }

@@ -21,21 +21,35 @@ pub struct PrecomputedEmbeddings {
 impl PrecomputedEmbeddings {
     /// An empty table whose embeddings are kept on `device` in `dtype`.
     pub fn new(device: &Device, dtype: DType) -> Self {
-        Self { map: HashMap::new(), dim: None, device: device.clone(), dtype }
+        Self {
+            map: HashMap::new(),
+            dim: None,
+            device: device.clone(),
+            dtype,
+        }
     }
 
     /// Adds one embedding of shape `(L, D)` or `(1, L, D)`; all entries must share `D`.
     pub fn insert(&mut self, text: &str, embedding: &Tensor) -> Result<(), EncoderError> {
-        let bad = |reason: String| EncoderError::BadInput { what: "precomputed embeddings", reason };
+        let bad = |reason: String| EncoderError::BadInput {
+            what: "precomputed embeddings",
+            reason,
+        };
         let (l, d) = match embedding.dims() {
             &[l, d] | &[1, l, d] => (l, d),
-            dims => return Err(bad(format!("embedding for {text:?} has shape {dims:?}, want (L, D) or (1, L, D)"))),
+            dims => {
+                return Err(bad(format!(
+                    "embedding for {text:?} has shape {dims:?}, want (L, D) or (1, L, D)"
+                )))
+            }
         };
         if l == 0 || d == 0 {
             return Err(bad(format!("embedding for {text:?} is empty ({l}x{d})")));
         }
         if let Some(known) = self.dim.filter(|&known| known != d) {
-            return Err(bad(format!("embedding for {text:?} has width {d}, the table has {known}")));
+            return Err(bad(format!(
+                "embedding for {text:?} has width {d}, the table has {known}"
+            )));
         }
         let t = embedding
             .reshape((1, l, d))
@@ -63,7 +77,10 @@ impl PrecomputedEmbeddings {
         let pt = read_pt_embedding(path)?;
         let key = match pt.instruction {
             Some(text) => text,
-            None => path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+            None => path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
         };
         self.insert(&key, &pt.embeddings)?;
         Ok(key)
@@ -72,8 +89,11 @@ impl PrecomputedEmbeddings {
     /// Loads a safetensors file in which every tensor's name is its instruction text.
     /// Returns how many were added.
     pub fn load_safetensors(&mut self, path: &Path) -> Result<usize, EncoderError> {
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| EncoderError::File { path: path.to_path_buf(), reason: format!("not a safetensors file: {e}") })?;
+        let tensors =
+            candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| EncoderError::File {
+                path: path.to_path_buf(),
+                reason: format!("not a safetensors file: {e}"),
+            })?;
         let n = tensors.len();
         for (text, t) in tensors {
             self.insert(&text, &t)?;
@@ -95,12 +115,18 @@ impl PrecomputedEmbeddings {
 
     /// Loads every `.safetensors`/`.pt` file in a directory (not recursive).
     pub fn load_dir(&mut self, dir: &Path) -> Result<usize, EncoderError> {
-        let rd = std::fs::read_dir(dir).map_err(|e| EncoderError::File { path: dir.to_path_buf(), reason: e.to_string() })?;
+        let rd = std::fs::read_dir(dir).map_err(|e| EncoderError::File {
+            path: dir.to_path_buf(),
+            reason: e.to_string(),
+        })?;
         let mut paths: Vec<_> = rd.filter_map(|e| e.ok().map(|e| e.path())).collect();
         paths.sort();
         let mut n = 0;
         for p in paths {
-            if matches!(p.extension().and_then(|e| e.to_str()), Some("safetensors" | "pt" | "pth")) {
+            if matches!(
+                p.extension().and_then(|e| e.to_str()),
+                Some("safetensors" | "pt" | "pth")
+            ) {
                 n += self.load_file(&p)?;
             }
         }
@@ -154,10 +180,15 @@ impl InstructionEncoder {
                 let ids = tokenizer.encode(text)?;
                 model.forward(&[ids], None)
             }
-            Self::Precomputed(table) => table
-                .get(text)
-                .cloned()
-                .ok_or_else(|| EncoderError::UnknownInstruction { text: text.to_string(), known: table.len() }),
+            Self::Precomputed(table) => {
+                table
+                    .get(text)
+                    .cloned()
+                    .ok_or_else(|| EncoderError::UnknownInstruction {
+                        text: text.to_string(),
+                        known: table.len(),
+                    })
+            }
         }
     }
 }
@@ -171,7 +202,10 @@ pub struct CachedInstructionEncoder {
 impl CachedInstructionEncoder {
     /// Caches up to `capacity` instructions (0 disables the cache).
     pub fn new(encoder: InstructionEncoder, capacity: usize) -> Self {
-        Self { encoder, cache: LruCache::new(capacity) }
+        Self {
+            encoder,
+            cache: LruCache::new(capacity),
+        }
     }
 
     /// The `(1, L, D)` embedding of `text`, computed at most once while it stays cached.

@@ -64,10 +64,12 @@ pub mod weights;
 pub use cache::{CacheStats, LruCache};
 pub use error::EncoderError;
 pub use image::{preprocess_jpeg, ImagePreprocessor, PixelValues, RgbImage, RDT_BACKGROUND};
-pub use image_encoder::{rdt_image_order, CameraFrames, Frame, FrameKey, FrameSource, ImageEncoder};
+pub use image_encoder::{
+    rdt_image_order, CameraFrames, Frame, FrameKey, FrameSource, ImageEncoder,
+};
 pub use instruction::{CachedInstructionEncoder, InstructionEncoder, PrecomputedEmbeddings};
 pub use siglip::SiglipVision;
 pub use t5::{T5Config, T5Encoder};
-pub use tokenizer::{T5Tokenizer, RDT_MAX_TOKENS};
+pub use tokenizer::{T5Tokenizer, TokenBatch, RDT_MAX_TOKENS};
 pub use torch_pt::{read_pt_embedding, PtEmbedding};
 pub use weights::WeightFiles;

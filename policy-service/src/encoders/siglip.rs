@@ -18,11 +18,15 @@ use std::path::Path;
 /// `SiglipConfig` (as in `google/siglip-so400m-patch14-384/config.json`), whose
 /// `vision_config` is used. Missing fields take HF's defaults.
 pub fn parse_vision_config(json: &str) -> Result<VisionConfig, EncoderError> {
-    let cfg_err = |reason: String| EncoderError::Config { what: "siglip", reason };
-    let value: serde_json::Value = serde_json::from_str(json).map_err(|e| cfg_err(format!("not JSON: {e}")))?;
+    let cfg_err = |reason: String| EncoderError::Config {
+        what: "siglip",
+        reason,
+    };
+    let value: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| cfg_err(format!("not JSON: {e}")))?;
     let vision = value.get("vision_config").cloned().unwrap_or(value);
-    let mut cfg: VisionConfig =
-        serde_json::from_value(vision.clone()).map_err(|e| cfg_err(format!("not a SigLIP vision config: {e}")))?;
+    let mut cfg: VisionConfig = serde_json::from_value(vision.clone())
+        .map_err(|e| cfg_err(format!("not a SigLIP vision config: {e}")))?;
     // candle's serde default for `patch_size` is HF's 16 only by coincidence; be explicit.
     if vision.get("patch_size").is_none() {
         cfg.patch_size = 16;
@@ -39,28 +43,57 @@ pub fn so400m_patch14_384() -> VisionConfig {
 }
 
 fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
-    let cfg_err = |reason: String| Err(EncoderError::Config { what: "siglip", reason });
-    if cfg.hidden_size == 0 || cfg.num_attention_heads == 0 || cfg.patch_size == 0 || cfg.num_channels == 0 {
+    let cfg_err = |reason: String| {
+        Err(EncoderError::Config {
+            what: "siglip",
+            reason,
+        })
+    };
+    if cfg.hidden_size == 0
+        || cfg.num_attention_heads == 0
+        || cfg.patch_size == 0
+        || cfg.num_channels == 0
+    {
         return cfg_err(format!("zero-sized dimension in {cfg:?}"));
     }
-    if cfg.hidden_size % cfg.num_attention_heads != 0 {
-        return cfg_err(format!("hidden_size {} not divisible by {} heads", cfg.hidden_size, cfg.num_attention_heads));
+    if !cfg.hidden_size.is_multiple_of(cfg.num_attention_heads) {
+        return cfg_err(format!(
+            "hidden_size {} not divisible by {} heads",
+            cfg.hidden_size, cfg.num_attention_heads
+        ));
     }
     // Like HF's stride-`patch` convolution, a remainder (384 = 27 * 14 + 6) is cut off.
     if cfg.image_size < cfg.patch_size {
-        return cfg_err(format!("image_size {} is smaller than patch_size {}", cfg.image_size, cfg.patch_size));
+        return cfg_err(format!(
+            "image_size {} is smaller than patch_size {}",
+            cfg.image_size, cfg.patch_size
+        ));
     }
     Ok(())
 }
 
 /// Every tensor of the vision tower, with its shape, named as in the HF checkpoint.
 pub fn expected_weights(cfg: &VisionConfig) -> Vec<(String, Vec<usize>)> {
-    let (h, m, p, c) = (cfg.hidden_size, cfg.intermediate_size, cfg.patch_size, cfg.num_channels);
+    let (h, m, p, c) = (
+        cfg.hidden_size,
+        cfg.intermediate_size,
+        cfg.patch_size,
+        cfg.num_channels,
+    );
     let n = cfg.num_patches();
     let mut w = vec![
-        ("vision_model.embeddings.patch_embedding.weight".to_string(), vec![h, c, p, p]),
-        ("vision_model.embeddings.patch_embedding.bias".to_string(), vec![h]),
-        ("vision_model.embeddings.position_embedding.weight".to_string(), vec![n, h]),
+        (
+            "vision_model.embeddings.patch_embedding.weight".to_string(),
+            vec![h, c, p, p],
+        ),
+        (
+            "vision_model.embeddings.patch_embedding.bias".to_string(),
+            vec![h],
+        ),
+        (
+            "vision_model.embeddings.position_embedding.weight".to_string(),
+            vec![n, h],
+        ),
     ];
     for i in 0..cfg.num_hidden_layers {
         let l = format!("vision_model.encoder.layers.{i}");
@@ -107,8 +140,18 @@ impl SiglipVision {
         dtype: DType,
     ) -> Result<Self, EncoderError> {
         validate(config)?;
-        check_strict("siglip vision tower", &weights.shapes(prefix), &expected_weights(config), in_scope)?;
-        Self::build(config, weights.var_builder(prefix, dtype, device), device, dtype)
+        check_strict(
+            "siglip vision tower",
+            &weights.shapes(prefix),
+            &expected_weights(config),
+            in_scope,
+        )?;
+        Self::build(
+            config,
+            weights.var_builder(prefix, dtype, device),
+            device,
+            dtype,
+        )
     }
 
     /// Loads `config.json` (HF format) and the safetensors weight files.
@@ -118,22 +161,45 @@ impl SiglipVision {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let json = std::fs::read_to_string(config_json)
-            .map_err(|e| EncoderError::File { path: config_json.to_path_buf(), reason: e.to_string() })?;
+        let json = std::fs::read_to_string(config_json).map_err(|e| EncoderError::File {
+            path: config_json.to_path_buf(),
+            reason: e.to_string(),
+        })?;
         let config = parse_vision_config(&json)?;
         Self::load(&config, WeightFiles::open(weights)?, "", device, dtype)
     }
 
     /// A tower with seeded random weights (benchmarks, cache tests).
-    pub fn random(config: &VisionConfig, seed: u64, device: &Device, dtype: DType) -> Result<Self, EncoderError> {
+    pub fn random(
+        config: &VisionConfig,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, EncoderError> {
         validate(config)?;
         let tensors = random_tensors(&expected_weights(config), seed, device)?;
-        Self::build(config, VarBuilder::from_tensors(tensors, dtype, device), device, dtype)
+        Self::build(
+            config,
+            VarBuilder::from_tensors(tensors, dtype, device),
+            device,
+            dtype,
+        )
     }
 
-    fn build(config: &VisionConfig, vb: VarBuilder, device: &Device, dtype: DType) -> Result<Self, EncoderError> {
-        let model = VisionModel::new(config, false, vb.pp("vision_model")).ctx("loading siglip vision tower")?;
-        Ok(Self { model, config: config.clone(), device: device.clone(), dtype })
+    fn build(
+        config: &VisionConfig,
+        vb: VarBuilder,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, EncoderError> {
+        let model = VisionModel::new(config, false, vb.pp("vision_model"))
+            .ctx("loading siglip vision tower")?;
+        Ok(Self {
+            model,
+            config: config.clone(),
+            device: device.clone(),
+            dtype,
+        })
     }
 
     /// The tower's config.
@@ -179,17 +245,28 @@ impl SiglipVision {
                 })
             }
         }
-        let x = pixel_values.to_device(&self.device).and_then(|x| x.to_dtype(self.dtype)).ctx("siglip input")?;
+        let x = pixel_values
+            .to_device(&self.device)
+            .and_then(|x| x.to_dtype(self.dtype))
+            .ctx("siglip input")?;
         self.model.forward(&x).ctx("siglip forward")
     }
 
     /// Encodes preprocessed images as one batch.
     pub fn encode(&self, images: &[PixelValues]) -> Result<Tensor, EncoderError> {
         if images.is_empty() {
-            return Err(EncoderError::BadInput { what: "siglip vision tower", reason: "no images".into() });
+            return Err(EncoderError::BadInput {
+                what: "siglip vision tower",
+                reason: "no images".into(),
+            });
         }
-        let tensors = images.iter().map(|p| p.to_tensor(&self.device)).collect::<candle_core::Result<Vec<_>>>();
-        let batch = tensors.and_then(|t| Tensor::stack(&t, 0)).ctx("stacking images")?;
+        let tensors = images
+            .iter()
+            .map(|p| p.to_tensor(&self.device))
+            .collect::<candle_core::Result<Vec<_>>>();
+        let batch = tensors
+            .and_then(|t| Tensor::stack(&t, 0))
+            .ctx("stacking images")?;
         self.forward(&batch)
     }
 }

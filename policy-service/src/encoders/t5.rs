@@ -60,15 +60,24 @@ fn default_ff() -> String {
 impl T5Config {
     /// Parses an HF `config.json`.
     pub fn from_json(json: &str) -> Result<Self, EncoderError> {
-        let cfg: T5Config = serde_json::from_str(json)
-            .map_err(|e| EncoderError::Config { what: "t5", reason: format!("not a T5 config: {e}") })?;
+        let cfg: T5Config = serde_json::from_str(json).map_err(|e| EncoderError::Config {
+            what: "t5",
+            reason: format!("not a T5 config: {e}"),
+        })?;
         cfg.feed_forward()?;
         let cfg_err = |reason: String| Err(EncoderError::Config { what: "t5", reason });
-        if cfg.d_model == 0 || cfg.d_kv == 0 || cfg.num_heads == 0 || cfg.vocab_size == 0 || cfg.d_ff == 0 {
+        if cfg.d_model == 0
+            || cfg.d_kv == 0
+            || cfg.num_heads == 0
+            || cfg.vocab_size == 0
+            || cfg.d_ff == 0
+        {
             return cfg_err(format!("zero-sized dimension in {cfg:?}"));
         }
         if cfg.relative_attention_num_buckets < 4 || cfg.relative_attention_max_distance == 0 {
-            return cfg_err("relative attention needs >= 4 buckets and a positive max distance".into());
+            return cfg_err(
+                "relative attention needs >= 4 buckets and a positive max distance".into(),
+            );
         }
         Ok(cfg)
     }
@@ -165,14 +174,19 @@ struct RmsNorm {
 
 impl RmsNorm {
     fn load(vb: VarBuilder, d: usize, eps: f64) -> candle_core::Result<Self> {
-        Ok(Self { weight: vb.get(d, "weight")?, eps })
+        Ok(Self {
+            weight: vb.get(d, "weight")?,
+            eps,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let dtype = x.dtype();
         let xf = x.to_dtype(DType::F32)?;
         let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
-        let y = xf.broadcast_div(&(var + self.eps)?.sqrt()?)?.to_dtype(dtype)?;
+        let y = xf
+            .broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .to_dtype(dtype)?;
         y.broadcast_mul(&self.weight)
     }
 }
@@ -216,12 +230,27 @@ impl T5Encoder {
     ) -> Result<Self, EncoderError> {
         let mut available = weights.shapes(prefix);
         // T5EncoderModel ties `encoder.embed_tokens` to `shared`; checkpoints carry one or both.
-        let embed_name = if available.contains_key("shared.weight") { "shared" } else { "encoder.embed_tokens" };
+        let embed_name = if available.contains_key("shared.weight") {
+            "shared"
+        } else {
+            "encoder.embed_tokens"
+        };
         if let Some(shape) = available.get("encoder.embed_tokens.weight").cloned() {
             available.entry("shared.weight".into()).or_insert(shape);
         }
-        check_strict("t5 encoder", &available, &expected_weights(config), in_scope)?;
-        Self::build(config, weights.var_builder(prefix, dtype, device), embed_name, device, dtype)
+        check_strict(
+            "t5 encoder",
+            &available,
+            &expected_weights(config),
+            in_scope,
+        )?;
+        Self::build(
+            config,
+            weights.var_builder(prefix, dtype, device),
+            embed_name,
+            device,
+            dtype,
+        )
     }
 
     /// Loads `config.json` (HF format) and the safetensors weight files.
@@ -231,15 +260,34 @@ impl T5Encoder {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let json = std::fs::read_to_string(config_json)
-            .map_err(|e| EncoderError::File { path: config_json.to_path_buf(), reason: e.to_string() })?;
-        Self::load(&T5Config::from_json(&json)?, WeightFiles::open(weights)?, "", device, dtype)
+        let json = std::fs::read_to_string(config_json).map_err(|e| EncoderError::File {
+            path: config_json.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        Self::load(
+            &T5Config::from_json(&json)?,
+            WeightFiles::open(weights)?,
+            "",
+            device,
+            dtype,
+        )
     }
 
     /// An encoder with seeded random weights (tests, benchmarks).
-    pub fn random(config: &T5Config, seed: u64, device: &Device, dtype: DType) -> Result<Self, EncoderError> {
+    pub fn random(
+        config: &T5Config,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, EncoderError> {
         let tensors = random_tensors(&expected_weights(config), seed, device)?;
-        Self::build(config, VarBuilder::from_tensors(tensors, dtype, device), "shared", device, dtype)
+        Self::build(
+            config,
+            VarBuilder::from_tensors(tensors, dtype, device),
+            "shared",
+            device,
+            dtype,
+        )
     }
 
     fn build(
@@ -250,13 +298,21 @@ impl T5Encoder {
         dtype: DType,
     ) -> Result<Self, EncoderError> {
         let (gated, act) = config.feed_forward()?;
-        let (d, inner, ff, eps) = (config.d_model, config.inner_dim(), config.d_ff, config.layer_norm_epsilon);
+        let (d, inner, ff, eps) = (
+            config.d_model,
+            config.inner_dim(),
+            config.d_ff,
+            config.layer_norm_epsilon,
+        );
         let load = || -> candle_core::Result<Self> {
             let embed = Embedding::new(vb.pp(embed_name).get((config.vocab_size, d), "weight")?, d);
             let enc = vb.pp("encoder");
             let rel = enc.pp("block.0.layer.0.SelfAttention.relative_attention_bias");
             let relative_bias = Embedding::new(
-                rel.get((config.relative_attention_num_buckets, config.num_heads), "weight")?,
+                rel.get(
+                    (config.relative_attention_num_buckets, config.num_heads),
+                    "weight",
+                )?,
                 config.num_heads,
             );
             let mut blocks = Vec::with_capacity(config.num_layers);
@@ -265,7 +321,10 @@ impl T5Encoder {
                 let att = l.pp("0.SelfAttention");
                 let dense = l.pp("1.DenseReluDense");
                 let (wi, wi_gate) = if gated {
-                    (linear(dense.pp("wi_0"), d, ff)?, Some(linear(dense.pp("wi_1"), d, ff)?))
+                    (
+                        linear(dense.pp("wi_0"), d, ff)?,
+                        Some(linear(dense.pp("wi_1"), d, ff)?),
+                    )
                 } else {
                     (linear(dense.pp("wi"), d, ff)?, None)
                 };
@@ -308,8 +367,15 @@ impl T5Encoder {
 
     /// `(B, L)` token ids and an optional `(B, L)` 0/1 attention mask -> `(B, L, d_model)`.
     /// Masked positions are still computed (as in HF) but no position attends to them.
-    pub fn forward(&self, input_ids: &[Vec<u32>], attention_mask: Option<&[Vec<u8>]>) -> Result<Tensor, EncoderError> {
-        let bad = |reason: String| EncoderError::BadInput { what: "t5 encoder", reason };
+    pub fn forward(
+        &self,
+        input_ids: &[Vec<u32>],
+        attention_mask: Option<&[Vec<u8>]>,
+    ) -> Result<Tensor, EncoderError> {
+        let bad = |reason: String| EncoderError::BadInput {
+            what: "t5 encoder",
+            reason,
+        };
         let b = input_ids.len();
         let l = input_ids.first().map_or(0, Vec::len);
         if b == 0 || l == 0 {
@@ -318,29 +384,50 @@ impl T5Encoder {
         if input_ids.iter().any(|r| r.len() != l) {
             return Err(bad("rows of input_ids differ in length".into()));
         }
-        if let Some(&id) = input_ids.iter().flatten().find(|&&id| id as usize >= self.config.vocab_size) {
-            return Err(bad(format!("token id {id} outside the vocabulary of {}", self.config.vocab_size)));
+        if let Some(&id) = input_ids
+            .iter()
+            .flatten()
+            .find(|&&id| id as usize >= self.config.vocab_size)
+        {
+            return Err(bad(format!(
+                "token id {id} outside the vocabulary of {}",
+                self.config.vocab_size
+            )));
         }
         if let Some(mask) = attention_mask {
             if mask.len() != b || mask.iter().any(|r| r.len() != l) {
-                return Err(bad(format!("attention_mask must be {b}x{l} like input_ids")));
+                return Err(bad(format!(
+                    "attention_mask must be {b}x{l} like input_ids"
+                )));
             }
             if mask.iter().any(|r| r.iter().all(|&m| m == 0)) {
                 return Err(bad("a row of attention_mask masks every token".into()));
             }
         }
         let ids: Vec<u32> = input_ids.iter().flatten().copied().collect();
-        let mask: Option<Vec<f32>> = attention_mask.map(|m| m.iter().flatten().map(|&v| f32::from(v != 0)).collect());
-        self.forward_tensors(&ids, mask.as_deref(), b, l).ctx("t5 forward")
+        let mask: Option<Vec<f32>> =
+            attention_mask.map(|m| m.iter().flatten().map(|&v| f32::from(v != 0)).collect());
+        self.forward_tensors(&ids, mask.as_deref(), b, l)
+            .ctx("t5 forward")
     }
 
-    fn forward_tensors(&self, ids: &[u32], mask: Option<&[f32]>, b: usize, l: usize) -> candle_core::Result<Tensor> {
+    fn forward_tensors(
+        &self,
+        ids: &[u32],
+        mask: Option<&[f32]>,
+        b: usize,
+        l: usize,
+    ) -> candle_core::Result<Tensor> {
         let (h, dk) = (self.config.num_heads, self.config.d_kv);
         let ids = Tensor::from_slice(ids, (b, l), &self.device)?;
         let mut x = self.embed.forward(&ids)?;
         // (1, H, L, L) relative position bias shared by all blocks, plus the key mask.
         let buckets = Tensor::from_vec(self.buckets(l), (l, l), &self.device)?;
-        let mut bias = self.relative_bias.forward(&buckets)?.permute((2, 0, 1))?.unsqueeze(0)?;
+        let mut bias = self
+            .relative_bias
+            .forward(&buckets)?
+            .permute((2, 0, 1))?
+            .unsqueeze(0)?;
         if let Some(mask) = mask {
             let add: Vec<f32> = mask.iter().map(|&m| (1.0 - m) * f32::MIN).collect();
             let add = Tensor::from_vec(add, (b, 1, 1, l), &self.device)?.to_dtype(bias.dtype())?;
@@ -350,11 +437,17 @@ impl T5Encoder {
         for blk in &self.blocks {
             let y = blk.norm_attn.forward(&x)?;
             let heads = |lin: &Linear| -> candle_core::Result<Tensor> {
-                lin.forward(&y)?.reshape((b, l, h, dk))?.transpose(1, 2)?.contiguous()
+                lin.forward(&y)?
+                    .reshape((b, l, h, dk))?
+                    .transpose(1, 2)?
+                    .contiguous()
             };
             let (q, k, v) = (heads(&blk.q)?, heads(&blk.k)?, heads(&blk.v)?);
             // T5 does not scale scores by 1/sqrt(d_kv); the init absorbs it.
-            let scores = q.matmul(&k.t()?)?.to_dtype(DType::F32)?.broadcast_add(&bias)?;
+            let scores = q
+                .matmul(&k.t()?)?
+                .to_dtype(DType::F32)?
+                .broadcast_add(&bias)?;
             let probs = candle_nn::ops::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
             let att = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h * dk))?;
             x = (x + blk.o.forward(&att)?)?;
@@ -373,7 +466,8 @@ impl T5Encoder {
     fn buckets(&self, l: usize) -> Vec<u32> {
         let half = (self.config.relative_attention_num_buckets / 2) as i64;
         let max_exact = half / 2;
-        let log_span = ((self.config.relative_attention_max_distance as f64) / max_exact as f64).ln() as f32;
+        let log_span =
+            ((self.config.relative_attention_max_distance as f64) / max_exact as f64).ln() as f32;
         let mut out = Vec::with_capacity(l * l);
         for q in 0..l as i64 {
             for k in 0..l as i64 {
@@ -383,7 +477,8 @@ impl T5Encoder {
                 let bucket = if dist < max_exact {
                     dist
                 } else {
-                    let large = ((dist as f32 / max_exact as f32).ln() / log_span * (half - max_exact) as f32) as i64;
+                    let large = ((dist as f32 / max_exact as f32).ln() / log_span
+                        * (half - max_exact) as f32) as i64;
                     (max_exact + large).min(half - 1)
                 };
                 out.push((base + bucket) as u32);

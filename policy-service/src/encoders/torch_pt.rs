@@ -23,7 +23,10 @@ pub struct PtEmbedding {
 
 /// Reads a `.pt` file with one embedding tensor (dict with `embeddings`, or a bare tensor).
 pub fn read_pt_embedding(path: &Path) -> Result<PtEmbedding, EncoderError> {
-    let err = |reason: String| EncoderError::File { path: path.to_path_buf(), reason };
+    let err = |reason: String| EncoderError::File {
+        path: path.to_path_buf(),
+        reason,
+    };
     let file = std::fs::File::open(path).map_err(|e| err(e.to_string()))?;
     let mut zip = zip::ZipArchive::new(BufReader::new(file))
         .map_err(|e| err(format!("not a torch.save zip archive: {e}")))?;
@@ -32,13 +35,21 @@ pub fn read_pt_embedding(path: &Path) -> Result<PtEmbedding, EncoderError> {
         .filter_map(Result::ok)
         .find(|n| n.ends_with("data.pkl"))
         .map(|n| n.into_owned())
-        .ok_or_else(|| err("no data.pkl in the archive (legacy non-zip torch files are not supported)".into()))?;
+        .ok_or_else(|| {
+            err("no data.pkl in the archive (legacy non-zip torch files are not supported)".into())
+        })?;
     let root = pkl_name.trim_end_matches("data.pkl").to_string();
     let object = {
-        let entry = zip.by_name(&pkl_name).map_err(|e| err(format!("{pkl_name}: {e}")))?;
+        let entry = zip
+            .by_name(&pkl_name)
+            .map_err(|e| err(format!("{pkl_name}: {e}")))?;
         let mut stack = Stack::empty();
-        stack.read_loop(&mut BufReader::new(entry)).map_err(|e| err(format!("bad pickle: {e}")))?;
-        stack.finalize().map_err(|e| err(format!("bad pickle: {e}")))?
+        stack
+            .read_loop(&mut BufReader::new(entry))
+            .map_err(|e| err(format!("bad pickle: {e}")))?;
+        stack
+            .finalize()
+            .map_err(|e| err(format!("bad pickle: {e}")))?
     };
     let (instruction, tensor_obj) = match object {
         Object::Dict(items) => {
@@ -46,23 +57,35 @@ pub fn read_pt_embedding(path: &Path) -> Result<PtEmbedding, EncoderError> {
             let mut tensor = None;
             for (k, v) in items {
                 match (k, v) {
-                    (Object::Unicode(k), Object::Unicode(v)) if k == "instruction" => instruction = Some(v),
+                    (Object::Unicode(k), Object::Unicode(v)) if k == "instruction" => {
+                        instruction = Some(v)
+                    }
                     (Object::Unicode(k), v) if k == "embeddings" => tensor = Some(v),
                     _ => {}
                 }
             }
-            (instruction, tensor.ok_or_else(|| err("the dict has no \"embeddings\" entry".into()))?)
+            (
+                instruction,
+                tensor.ok_or_else(|| err("the dict has no \"embeddings\" entry".into()))?,
+            )
         }
         other => (None, other),
     };
-    let info = TensorRef::parse(tensor_obj).map_err(|reason| err(format!("embeddings: {reason}")))?;
+    let info =
+        TensorRef::parse(tensor_obj).map_err(|reason| err(format!("embeddings: {reason}")))?;
     let data_name = format!("{root}data/{}", info.storage_key);
-    let mut entry = zip.by_name(&data_name).map_err(|e| err(format!("{data_name}: {e}")))?;
+    let mut entry = zip
+        .by_name(&data_name)
+        .map_err(|e| err(format!("{data_name}: {e}")))?;
     let elem = info.dtype.size_in_bytes();
     let numel = info.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
-    let end = numel.and_then(|n| n.checked_add(info.offset)).and_then(|n| n.checked_mul(elem));
+    let end = numel
+        .and_then(|n| n.checked_add(info.offset))
+        .and_then(|n| n.checked_mul(elem));
     let numel = match (numel, end) {
-        (Some(n), Some(e)) if n + info.offset <= info.storage_numel && e as u64 <= entry.size() => n,
+        (Some(n), Some(e)) if n + info.offset <= info.storage_numel && e as u64 <= entry.size() => {
+            n
+        }
         _ => {
             return Err(err(format!(
                 "tensor of shape {:?} at offset {} overruns its storage ({} bytes)",
@@ -77,10 +100,17 @@ pub fn read_pt_embedding(path: &Path) -> Result<PtEmbedding, EncoderError> {
     entry
         .read_exact(&mut skip)
         .and_then(|_| entry.read_exact(&mut bytes))
-        .map_err(|e| err(format!("{data_name}: storage shorter than its header says: {e}")))?;
+        .map_err(|e| {
+            err(format!(
+                "{data_name}: storage shorter than its header says: {e}"
+            ))
+        })?;
     let embeddings = Tensor::from_raw_buffer(&bytes, info.dtype, &info.shape, &Device::Cpu)
         .map_err(|e| err(format!("embeddings: {e}")))?;
-    Ok(PtEmbedding { instruction, embeddings })
+    Ok(PtEmbedding {
+        instruction,
+        embeddings,
+    })
 }
 
 /// The parts of `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, ...)` we need.
@@ -98,14 +128,23 @@ impl TensorRef {
             return Err("not a tensor".into());
         };
         let mut args = match (*callable, *args) {
-            (Object::Class { module_name, class_name }, Object::Tuple(args))
-                if module_name == "torch._utils" && class_name == "_rebuild_tensor_v2" =>
-            {
-                args
-            }
+            (
+                Object::Class {
+                    module_name,
+                    class_name,
+                },
+                Object::Tuple(args),
+            ) if module_name == "torch._utils" && class_name == "_rebuild_tensor_v2" => args,
             // nn.Parameter wraps the tensor: _rebuild_parameter(tensor, requires_grad, hooks).
-            (Object::Class { module_name, class_name }, Object::Tuple(mut args))
-                if module_name == "torch._utils" && class_name == "_rebuild_parameter" && !args.is_empty() =>
+            (
+                Object::Class {
+                    module_name,
+                    class_name,
+                },
+                Object::Tuple(mut args),
+            ) if module_name == "torch._utils"
+                && class_name == "_rebuild_parameter"
+                && !args.is_empty() =>
             {
                 return Self::parse(args.swap_remove(0));
             }
@@ -145,14 +184,24 @@ impl TensorRef {
         let mut want = 1;
         for (&d, &s) in shape.iter().zip(&stride).rev() {
             if d > 1 && s != want {
-                return Err(format!("non-contiguous tensor (shape {shape:?}, stride {stride:?})"));
+                return Err(format!(
+                    "non-contiguous tensor (shape {shape:?}, stride {stride:?})"
+                ));
             }
             want *= d;
         }
         if stride.len() != shape.len() {
-            return Err(format!("shape {shape:?} and stride {stride:?} differ in rank"));
+            return Err(format!(
+                "shape {shape:?} and stride {stride:?} differ in rank"
+            ));
         }
-        Ok(Self { storage_key, storage_numel, dtype, offset, shape })
+        Ok(Self {
+            storage_key,
+            storage_numel,
+            dtype,
+            offset,
+            shape,
+        })
     }
 }
 
@@ -170,4 +219,3 @@ fn dims(o: Object) -> Result<Vec<usize>, String> {
         other => Err(format!("expected a tuple of sizes, found {other:?}")),
     }
 }
-

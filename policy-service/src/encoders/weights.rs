@@ -20,17 +20,26 @@ impl WeightFiles {
         let paths: Vec<PathBuf> = paths.iter().map(|p| p.as_ref().to_path_buf()).collect();
         let first = paths.first().cloned().unwrap_or_default();
         if paths.is_empty() {
-            return Err(EncoderError::File { path: first, reason: "no weight file given".into() });
+            return Err(EncoderError::File {
+                path: first,
+                reason: "no weight file given".into(),
+            });
         }
         for p in &paths {
             if !p.is_file() {
-                return Err(EncoderError::File { path: p.clone(), reason: "weight file not found".into() });
+                return Err(EncoderError::File {
+                    path: p.clone(),
+                    reason: "weight file not found".into(),
+                });
             }
         }
         // SAFETY: the mapping is read-only; like every mmap-based loader we rely on the file not
         // being truncated while the model is loaded (tensors are copied out by `VarBuilder`).
-        let files = unsafe { MmapedSafetensors::multi(&paths) }
-            .map_err(|e| EncoderError::File { path: first, reason: format!("not a safetensors file: {e}") })?;
+        let files =
+            unsafe { MmapedSafetensors::multi(&paths) }.map_err(|e| EncoderError::File {
+                path: first,
+                reason: format!("not a safetensors file: {e}"),
+            })?;
         Ok(Self { files, paths })
     }
 
@@ -44,12 +53,20 @@ impl WeightFiles {
         self.files
             .tensors()
             .into_iter()
-            .filter_map(|(name, view)| name.strip_prefix(prefix).map(|n| (n.to_string(), view.shape().to_vec())))
+            .filter_map(|(name, view)| {
+                name.strip_prefix(prefix)
+                    .map(|n| (n.to_string(), view.shape().to_vec()))
+            })
             .collect()
     }
 
     /// A `VarBuilder` over the tensors under `prefix` (e.g. `"siglip.weights"` or `""`).
-    pub(crate) fn var_builder(self, prefix: &str, dtype: DType, device: &Device) -> VarBuilder<'static> {
+    pub(crate) fn var_builder(
+        self,
+        prefix: &str,
+        dtype: DType,
+        device: &Device,
+    ) -> VarBuilder<'static> {
         let vb = VarBuilder::from_backend(Box::new(self.files), dtype, device.clone());
         let prefix = prefix.trim_end_matches('.');
         if prefix.is_empty() {
@@ -74,16 +91,26 @@ pub(crate) fn check_strict(
     for (name, shape) in expected {
         match available.get(name) {
             None => missing.push(name.clone()),
-            Some(found) if found != shape => mismatched.push((name.clone(), shape.clone(), found.clone())),
+            Some(found) if found != shape => {
+                mismatched.push((name.clone(), shape.clone(), found.clone()))
+            }
             Some(_) => {}
         }
     }
-    let unexpected: Vec<String> =
-        available.keys().filter(|n| in_scope(n) && !want.contains_key(n.as_str())).cloned().collect();
+    let unexpected: Vec<String> = available
+        .keys()
+        .filter(|n| in_scope(n) && !want.contains_key(n.as_str()))
+        .cloned()
+        .collect();
     if missing.is_empty() && unexpected.is_empty() && mismatched.is_empty() {
         Ok(())
     } else {
-        Err(EncoderError::Weights { model, missing, unexpected, mismatched })
+        Err(EncoderError::Weights {
+            model,
+            missing,
+            unexpected,
+            mismatched,
+        })
     }
 }
 
@@ -109,10 +136,19 @@ pub(crate) fn random_tensors(
         } else {
             (0.02, 0.0)
         };
-        let data: Vec<f32> =
-            (0..n).map(|_| offset + scale * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng)).collect();
-        let t = Tensor::from_vec(data, shape.as_slice(), device)
-            .map_err(|source| EncoderError::Tensor { context: "random weights", source })?;
+        let data: Vec<f32> = (0..n)
+            .map(|_| {
+                offset
+                    + scale
+                        * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng)
+            })
+            .collect();
+        let t = Tensor::from_vec(data, shape.as_slice(), device).map_err(|source| {
+            EncoderError::Tensor {
+                context: "random weights",
+                source,
+            }
+        })?;
         out.insert(name.clone(), t);
     }
     Ok(out)
