@@ -38,8 +38,8 @@ impl Mount {
             ),
             Mount::Wrist(side) => {
                 let tool = iso_to_mat4(&world.tool_pose(side));
-                let eye = tool.transform_point3(Vec3::new(-0.06, 0.0, -0.09));
-                let target = tool.transform_point3(Vec3::new(0.0, 0.0, 0.08));
+                let eye = tool.transform_point3(Vec3::new(-0.065, 0.0, -0.07));
+                let target = tool.transform_point3(Vec3::new(0.0, 0.0, 0.12));
                 let up = tool.transform_vector3(-Vec3::X);
                 CameraView::look_at(eye, target, up, 70.0, (width, height), 0.01)
             }

@@ -1,16 +1,19 @@
 //! A scripted expert that solves each task from privileged world state, one command per tick.
 //!
-//! It moves a Cartesian setpoint per arm toward the current phase's goal at a bounded speed,
-//! solves damped-least-squares IK from the last command, and limits each joint's change per tick
-//! to just under the embodiment's velocity limit, so its commands are smooth demonstrations a
-//! policy could imitate and the safety filter would pass unchanged.
+//! Large moves (to a pre-grasp, to the handover pose) are planned as straight lines in joint
+//! space toward an IK solution chosen from several seeds, so the arm never wanders through a
+//! wrist singularity; short moves near the cube (descend, lift, insert, retreat) move a Cartesian
+//! setpoint at bounded speed and solve damped-least-squares IK each tick from the last command.
+//! Every joint's change per tick stays just under the embodiment's velocity limit, so the
+//! commands are smooth demonstrations a policy could imitate and the safety filter passes them
+//! unchanged.
 
 use super::kinematics::{ArmJoints, IkOptions, ARM_DOF};
-use super::scene::{CubeColor, Side, World, CUBE_SIZE, GRIPPER_MAX_GAP};
+use super::scene::{Arm, CubeColor, Side, World, CUBE_SIZE, GRIPPER_MAX_GAP};
 use super::tasks::Task;
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, UnitQuaternion, Vector3};
 use schemas::embodiment::Embodiment;
-use std::f64::consts::FRAC_PI_2;
+use std::f64::consts::{FRAC_PI_2, PI};
 
 /// Cartesian setpoint speed limits.
 const LINEAR_SPEED: f64 = 0.20;
@@ -22,12 +25,12 @@ const POSITION_TOLERANCE: f64 = 0.004;
 const ORIENTATION_TOLERANCE: f64 = 0.05;
 /// Heights above the cube centre of the pre-grasp and of the lift.
 const PREGRASP_HEIGHT: f64 = 0.10;
-const LIFT_HEIGHT: f64 = 0.12;
+const LIFT_HEIGHT: f64 = 0.08;
 /// Ticks to wait for fingers to close on a cube before trying the grasp again.
 const GRASP_TIMEOUT_TICKS: usize = 40;
 /// Where the right arm presents the cube for the handover, world frame.
 const HANDOVER_POINT: [f64; 3] = [0.32, -0.02, 0.22];
-/// How far from the cube the left gripper starts its sideways approach.
+/// How far from the cube the left gripper starts its approach in the handover.
 const SIDE_APPROACH: f64 = 0.10;
 /// The left fingers open only this wide for the handover, to stay clear of the right palm.
 const HANDOVER_GAP: f64 = 0.055;
@@ -52,6 +55,8 @@ pub enum Phase {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Goal {
     pose: Isometry3<f64>,
+    /// Set for joint-space moves: the IK solution for `pose` the joints move to in a line.
+    joints: Option<ArmJoints>,
     gripper: f64,
 }
 
@@ -79,6 +84,7 @@ pub struct Expert {
 
 impl Expert {
     pub fn new(task: Task, embodiment: &Embodiment) -> Self {
+        let idle = Goal { pose: Isometry3::identity(), joints: None, gripper: 0.0 };
         Self {
             task,
             embodiment: embodiment.clone(),
@@ -86,7 +92,7 @@ impl Expert {
             phase: Phase::Approach,
             phase_ticks: 0,
             plans: None,
-            goals: [Goal { pose: Isometry3::identity(), gripper: 0.0 }; 2],
+            goals: [idle; 2],
             retries: 0,
         }
     }
@@ -111,7 +117,6 @@ impl Expert {
                     gripper: world.arm(s).gripper,
                     setpoint: world.tool_pose(s),
                 });
-                self.plans = Some(plans);
                 self.enter(Phase::Approach, world, &plans);
                 plans
             }
@@ -137,33 +142,51 @@ impl Expert {
         }
     }
 
-    /// Moves one arm's setpoint a tick toward its goal and solves IK for it.
+    /// One tick of motion toward `goal`: a joint-space line, or a Cartesian setpoint step.
     fn track(&self, world: &World, side: Side, plan: ArmPlan, goal: &Goal) -> ArmPlan {
         let arm = world.arm(side);
-        let setpoint = step_toward(&plan.setpoint, &goal.pose, LINEAR_SPEED * self.dt, ANGULAR_SPEED * self.dt);
-        let local = arm.base.inverse() * setpoint;
-        let opts = IkOptions { max_iterations: 30, ..IkOptions::default() };
-        let solution = world.model().solve_ik(&local, &plan.joints, arm.limits(), &opts);
-        let mut joints = plan.joints;
-        for k in 0..ARM_DOF {
-            let limit = VELOCITY_MARGIN * arm.velocity_max()[k] * self.dt;
-            joints[k] += (solution.joints[k] - plan.joints[k]).clamp(-limit, limit);
-        }
+        let step_limits: [f64; ARM_DOF] = std::array::from_fn(|k| VELOCITY_MARGIN * arm.velocity_max()[k] * self.dt);
         let gripper_limit = VELOCITY_MARGIN * arm.gripper_velocity_max() * self.dt;
         let gripper = plan.gripper + (goal.gripper - plan.gripper).clamp(-gripper_limit, gripper_limit);
+        let joints = match goal.joints {
+            Some(target) => {
+                // All joints arrive together: scale the step by the joint that needs longest.
+                let ticks = (0..ARM_DOF)
+                    .map(|k| (target[k] - plan.joints[k]).abs() / step_limits[k])
+                    .fold(1.0_f64, f64::max);
+                std::array::from_fn(|k| plan.joints[k] + (target[k] - plan.joints[k]) / ticks)
+            }
+            None => {
+                let setpoint =
+                    step_toward(&plan.setpoint, &goal.pose, LINEAR_SPEED * self.dt, ANGULAR_SPEED * self.dt);
+                let local = arm.base.inverse() * setpoint;
+                let opts = IkOptions { max_iterations: 30, ..IkOptions::default() };
+                let solution = world.model().solve_ik(&local, &plan.joints, arm.limits(), &opts);
+                let mut joints = plan.joints;
+                for k in 0..ARM_DOF {
+                    joints[k] += (solution.joints[k] - plan.joints[k]).clamp(-step_limits[k], step_limits[k]);
+                }
+                return ArmPlan { joints, gripper, setpoint };
+            }
+        };
+        let setpoint = arm.base * world.model().forward(&joints).tool;
         ArmPlan { joints, gripper, setpoint }
     }
 
-    /// Whether both arms' setpoints are at their goals and the measured tools have arrived.
+    /// Whether both arms' commands are at their goals and the measured tools have arrived.
     fn reached(&self, world: &World, plans: &[ArmPlan; 2]) -> bool {
         Side::BOTH.iter().all(|&s| {
             let goal = &self.goals[s.index()];
             let plan = &plans[s.index()];
+            let commanded = match goal.joints {
+                Some(j) => plan.joints == j,
+                None => plan.setpoint == goal.pose,
+            };
             let actual = world.tool_pose(s);
-            pose_distance(&plan.setpoint, &goal.pose) == (0.0, 0.0)
+            commanded
                 && (actual.translation.vector - goal.pose.translation.vector).norm() < POSITION_TOLERANCE
                 && actual.rotation.angle_to(&goal.pose.rotation) < ORIENTATION_TOLERANCE
-                && (plan.gripper - goal.gripper).abs() < 1e-9
+                && plan.gripper == goal.gripper
         })
     }
 
@@ -203,82 +226,121 @@ impl Expert {
         }
     }
 
-    /// Starts a phase: fixes both arms' goals from the world as it is now.
+    /// Starts a phase: fixes both arms' goals from the world as it is now. Arms a phase does
+    /// not move hold their last command.
     fn enter(&mut self, phase: Phase, world: &World, plans: &[ArmPlan; 2]) {
         self.phase = phase;
         self.phase_ticks = 0;
         let Some(red) = world.cube(CubeColor::Red) else {
             return;
         };
-        let cube = red.pose;
+        let cube = red.pose.translation.vector;
         let open = |s: Side| world.arm(s).gripper_max();
-        let hold = |s: Side| Goal { pose: plans[s.index()].setpoint, gripper: plans[s.index()].gripper };
+        let hold = |s: Side| Goal { pose: plans[s.index()].setpoint, joints: None, gripper: plans[s.index()].gripper };
         let picker = self.picker();
+        let previous = self.goals;
         let mut goals = Side::BOTH.map(hold);
-        let p = picker.index();
+        let (p, l, r) = (picker.index(), Side::Left.index(), Side::Right.index());
+        // A Cartesian move from the previous goal's orientation to a new position.
+        let linear = |from: &Goal, at: Vector3<f64>, gripper: f64| Goal {
+            pose: Isometry3::from_parts(at.into(), from.pose.rotation),
+            joints: None,
+            gripper,
+        };
         match phase {
-            Phase::Approach | Phase::Descend => {
-                let rotation = self.choose_rotation(world, picker, plans, &top_down_grasps(&cube));
-                let height = if phase == Phase::Approach { PREGRASP_HEIGHT } else { 0.0 };
-                let at = cube.translation.vector + Vector3::new(0.0, 0.0, height);
-                goals[p] = Goal { pose: Isometry3::from_parts(at.into(), rotation), gripper: open(picker) };
+            Phase::Approach => {
+                let pre = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT);
+                let candidates: Vec<Candidate> = top_down_grasps(&red.pose).into_iter().map(|r| (pre, cube, r)).collect();
+                goals[p] = joint_goal(world, picker, &plans[p], &candidates, open(picker));
             }
+            Phase::Descend => goals[p] = linear(&previous[p], cube, open(picker)),
             Phase::Close => goals[p].gripper = 0.0,
             Phase::Lift => {
-                goals[p].pose.translation.vector.z += LIFT_HEIGHT;
-                goals[p].gripper = 0.0;
+                let at = previous[p].pose.translation.vector + Vector3::new(0.0, 0.0, LIFT_HEIGHT);
+                goals[p] = linear(&previous[p], at, 0.0);
             }
             Phase::Present => {
-                let [x, y, z] = HANDOVER_POINT;
-                let candidates = [0.0, std::f64::consts::PI].map(|yaw| top_down(yaw));
-                let rotation = self.choose_rotation(world, Side::Right, plans, &candidates);
-                goals[1] = Goal { pose: Isometry3::from_parts(Translation3::new(x, y, z), rotation), gripper: 0.0 };
+                let at = Vector3::from(HANDOVER_POINT);
+                let candidates: Vec<Candidate> = presentations().into_iter().map(|r| (at, at, r)).collect();
+                goals[r] = joint_goal(world, Side::Right, &plans[r], &candidates, 0.0);
             }
-            Phase::LeftApproach | Phase::LeftInsert => {
-                let offset = if phase == Phase::LeftApproach { SIDE_APPROACH } else { 0.0 };
-                let rotation = self.choose_rotation(world, Side::Left, plans, &side_grasps());
-                let at = cube.translation.vector + Vector3::new(0.0, offset, 0.0);
+            Phase::LeftApproach => {
                 let gap = HANDOVER_GAP / GRIPPER_MAX_GAP * open(Side::Left);
-                goals[0] = Goal { pose: Isometry3::from_parts(at.into(), rotation), gripper: gap };
+                let right_tool = world.tool_pose(Side::Right).rotation;
+                let candidates: Vec<Candidate> = handover_grasps(&red.pose, &right_tool)
+                    .into_iter()
+                    .map(|r| (cube - r * Vector3::z() * SIDE_APPROACH, cube, r))
+                    .collect();
+                goals[l] = joint_goal(world, Side::Left, &plans[l], &candidates, gap);
             }
-            Phase::LeftClose => goals[0].gripper = 0.0,
-            Phase::RightOpen => goals[1].gripper = open(Side::Right),
+            Phase::LeftInsert => goals[l] = linear(&previous[l], cube, previous[l].gripper),
+            Phase::LeftClose => goals[l].gripper = 0.0,
+            Phase::RightOpen => goals[r].gripper = open(Side::Right),
             Phase::RightRetreat => {
-                goals[1].pose.translation.vector += Vector3::new(0.0, -0.05, 0.10);
+                let at = plans[r].setpoint.translation.vector + Vector3::new(0.0, -0.05, 0.10);
+                goals[r] = linear(&hold(Side::Right), at, open(Side::Right));
             }
             Phase::Hold => {}
         }
         self.goals = goals;
     }
+}
 
-    /// Of several acceptable tool orientations at the goal, the one IK reaches best from the
-    /// arm's current command; ties go to the one needing the least rotation.
-    fn choose_rotation(
-        &self,
-        world: &World,
-        side: Side,
-        plans: &[ArmPlan; 2],
-        candidates: &[UnitQuaternion<f64>],
-    ) -> UnitQuaternion<f64> {
-        let arm = world.arm(side);
-        let plan = &plans[side.index()];
-        let reference = match world.cube(CubeColor::Red) {
-            Some(c) => c.pose.translation.vector,
-            None => plan.setpoint.translation.vector,
-        };
-        let opts = IkOptions { max_iterations: 200, ..IkOptions::default() };
-        let score = |r: &UnitQuaternion<f64>| {
-            let target = arm.base.inverse() * Isometry3::from_parts(reference.into(), *r);
-            let s = world.model().solve_ik(&target, &plan.joints, arm.limits(), &opts);
-            let reach = s.position_error + opts.orientation_weight * s.orientation_error;
-            (reach > 1e-3, plan.setpoint.rotation.angle_to(r))
-        };
-        candidates
-            .iter()
-            .copied()
-            .min_by(|a, b| score(a).partial_cmp(&score(b)).unwrap_or(std::cmp::Ordering::Equal))
-            .unwrap_or(plan.setpoint.rotation)
+/// One way to reach a grasp: a pre-pose position, the final position, the tool orientation.
+type Candidate = (Vector3<f64>, Vector3<f64>, UnitQuaternion<f64>);
+
+/// A joint-space goal at a candidate's `pre` from which a straight Cartesian move reaches its
+/// `at`: over all candidates and several IK seeds, the solution pair (both converged, the one at
+/// `pre` seeded from the one at `at` so they lie on one IK branch) whose `pre` configuration is
+/// nearest the arm's current command. Falls back to the least-bad solution when none converges,
+/// so the arm still moves toward the target.
+fn joint_goal(world: &World, side: Side, plan: &ArmPlan, candidates: &[Candidate], gripper: f64) -> Goal {
+    let arm = world.arm(side);
+    let opts = IkOptions { max_iterations: 300, ..IkOptions::default() };
+    let model = world.model();
+    let local = |p: &Vector3<f64>, r: &UnitQuaternion<f64>| arm.base.inverse() * Isometry3::from_parts((*p).into(), *r);
+    // (both converged, joint distance or miss, joints at `pre`); smaller is better after `true`.
+    let mut best: Option<(bool, f64, ArmJoints)> = None;
+    for (pre, at, rotation) in candidates {
+        let target = local(at, rotation);
+        for seed in seeds(arm, &plan.joints, &target) {
+            let end = model.solve_ik(&target, &seed, arm.limits(), &opts);
+            let start = model.solve_ik(&local(pre, rotation), &end.joints, arm.limits(), &opts);
+            let ok = end.converged && start.converged;
+            let score = if ok {
+                (0..ARM_DOF).map(|k| (start.joints[k] - plan.joints[k]).powi(2)).sum()
+            } else {
+                end.position_error + start.position_error + opts.orientation_weight * (end.orientation_error + start.orientation_error)
+            };
+            let better = match &best {
+                None => true,
+                Some((b_ok, b_score, _)) => (ok && !b_ok) || (ok == *b_ok && score < *b_score),
+            };
+            if better {
+                best = Some((ok, score, start.joints));
+            }
+        }
     }
+    let joints = best.map_or(plan.joints, |(_, _, j)| j);
+    let pose = arm.base * model.forward(&joints).tool;
+    Goal { pose, joints: Some(joints), gripper }
+}
+
+/// IK starting points: the current command, and "ready" poses facing the target with the
+/// wrist bent either way (away from the J5 = 0 singularity).
+fn seeds(arm: &Arm, current: &ArmJoints, target: &Isometry3<f64>) -> Vec<ArmJoints> {
+    let facing = target.translation.y.atan2(target.translation.x);
+    let mut out = vec![*current];
+    for j4 in [0.0, 1.0, -1.0] {
+        for j5 in [0.8, -0.8] {
+            let mut q = [facing, 1.2, -1.0, j4, j5, 0.0];
+            for (v, (lo, hi)) in q.iter_mut().zip(arm.limits()) {
+                *v = v.clamp(*lo, *hi);
+            }
+            out.push(q);
+        }
+    }
+    out
 }
 
 /// Tool pointing straight down with the fingers opening along world heading `yaw`.
@@ -295,10 +357,48 @@ fn top_down_grasps(cube: &Isometry3<f64>) -> Vec<UnitQuaternion<f64>> {
     (0..4).map(|k| top_down(yaw + k as f64 * FRAC_PI_2)).collect()
 }
 
-/// Sideways grasps from the robot's left (approach toward -y), fingers on the top and bottom.
-fn side_grasps() -> Vec<UnitQuaternion<f64>> {
-    let z = -Vector3::y();
-    [Vector3::z(), -Vector3::z()].into_iter().map(|y| frame(y.cross(&z), y, z)).collect()
+/// Orientations the right arm may hold the cube up in for the handover: fingers roughly along
+/// the table's depth (so the cube's faces toward the left arm are free), the tool pointing down
+/// and tilted 20 to 70 degrees toward the left arm. Straight down is out of reach that high:
+/// J5 bends at most 75 degrees.
+fn presentations() -> Vec<UnitQuaternion<f64>> {
+    let mut out = Vec::new();
+    for yaw in [-0.3, 0.0, 0.3_f64] {
+        let f = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+        let toward_left = Vector3::z().cross(&f);
+        for tilt in [20.0_f64, 45.0, 70.0] {
+            let (s, c) = tilt.to_radians().sin_cos();
+            let z = -Vector3::z() * c + toward_left * s;
+            for y in [f, -f] {
+                out.push(frame(y.cross(&z), y, z));
+            }
+        }
+    }
+    out
+}
+
+/// Orientations the left gripper may take a cube from the right gripper in: fingers on one of
+/// the two face pairs the right fingers leave free, approaching from any direction around that
+/// axis that keeps the left palm clear of the right fingers and of the right palm.
+fn handover_grasps(cube: &Isometry3<f64>, right_tool: &UnitQuaternion<f64>) -> Vec<UnitQuaternion<f64>> {
+    let right_fingers = right_tool * Vector3::y();
+    let right_approach = right_tool * Vector3::z();
+    let axes = [Vector3::x(), Vector3::y(), Vector3::z()].map(|a| cube.rotation * a);
+    let mut out = Vec::new();
+    for finger in axes.iter().filter(|a| a.dot(&right_fingers).abs() < 0.5) {
+        let (u, v) = (finger.cross(&right_fingers).normalize(), right_fingers);
+        for k in 0..12 {
+            let angle = k as f64 * PI / 6.0;
+            let approach = u * angle.cos() + v * angle.sin();
+            if approach.dot(&right_fingers).abs() > 0.5 || approach.dot(&right_approach) > 0.3 {
+                continue;
+            }
+            for y in [*finger, -finger] {
+                out.push(frame(y.cross(&approach), y, approach));
+            }
+        }
+    }
+    out
 }
 
 fn frame(x: Vector3<f64>, y: Vector3<f64>, z: Vector3<f64>) -> UnitQuaternion<f64> {
@@ -318,9 +418,4 @@ fn step_toward(from: &Isometry3<f64>, to: &Isometry3<f64>, max_linear: f64, max_
         from.rotation.try_slerp(&to.rotation, max_angular / angle, 1e-9).unwrap_or(to.rotation)
     };
     Isometry3::from_parts(translation.into(), rotation)
-}
-
-/// (metres, radians) between two poses.
-fn pose_distance(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
-    ((a.translation.vector - b.translation.vector).norm(), a.rotation.angle_to(&b.rotation))
 }

@@ -1,0 +1,77 @@
+//! Shared set-up for the simulator tests.
+
+#![allow(dead_code)]
+
+use robot_agent::robot::{CameraFrame, Robot};
+use robot_agent::sim::{tasks::Task, Expert, SimClock, SimConfig, SimRobot};
+use schemas::embodiment::Embodiment;
+use std::time::Duration;
+
+/// One control period of the AgileX embodiment (25 Hz).
+pub const TICK: Duration = Duration::from_millis(40);
+
+pub fn aloha() -> Embodiment {
+    Embodiment::builtin("agilex_aloha").expect("built-in embodiment")
+}
+
+/// A simulator with reproducible stamps at the given resolution.
+pub fn sim_sized(task: Task, seed: u64, width: u32, height: u32) -> SimRobot {
+    let config = SimConfig {
+        task,
+        seed,
+        width,
+        height,
+        clock: SimClock::Simulated { start_ns: 1_700_000_000_000_000_000 },
+        ..SimConfig::default()
+    };
+    SimRobot::new(aloha(), config).expect("sim config is valid")
+}
+
+pub fn sim(task: Task, seed: u64) -> SimRobot {
+    sim_sized(task, seed, 640, 480)
+}
+
+/// Runs the task's expert for `ticks` control ticks (or until success when `stop_on_success`),
+/// returning the tick at which the task first succeeded.
+pub fn run_expert(sim: &SimRobot, ticks: usize, stop_on_success: bool) -> (Option<usize>, Expert) {
+    let mut expert = Expert::new(sim.task(), sim.embodiment());
+    let mut first_success = None;
+    for t in 0..ticks {
+        let command = sim.with_world(|w| expert.next_command(w));
+        sim.command(&command).expect("expert commands are well formed");
+        sim.advance(TICK);
+        if first_success.is_none() && sim.success() {
+            first_success = Some(t + 1);
+            if stop_on_success {
+                break;
+            }
+        }
+    }
+    (first_success, expert)
+}
+
+/// Decodes a frame with a real JPEG decoder: (RGB8 pixels, width, height).
+pub fn decode(frame: &CameraFrame) -> (Vec<u8>, usize, usize) {
+    let mut decoder = zune_jpeg::JpegDecoder::new(std::io::Cursor::new(&frame.jpeg));
+    let pixels = decoder.decode().expect("frame is a valid JPEG");
+    let info = decoder.info().expect("decoded JPEG has headers");
+    (pixels, info.width as usize, info.height as usize)
+}
+
+/// Mean colour of the (2r+1)^2 pixels around (x, y).
+pub fn mean_rgb(pixels: &[u8], width: usize, x: usize, y: usize, r: usize) -> [f32; 3] {
+    let mut sum = [0.0; 3];
+    let mut n = 0.0;
+    for yy in y.saturating_sub(r)..=y + r {
+        for xx in x.saturating_sub(r)..=x + r {
+            let i = (yy * width + xx) * 3;
+            if i + 2 < pixels.len() {
+                for c in 0..3 {
+                    sum[c] += pixels[i + c] as f32;
+                }
+                n += 1.0;
+            }
+        }
+    }
+    sum.map(|s| s / n)
+}
