@@ -23,6 +23,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole stack on this machine: simulated robot, policy service (small model with
+    /// RANDOM weights unless --policy-config gives real ones) and this console, recorded to
+    /// sessions/. Opens the TUI; --headless runs for --duration seconds and prints a summary.
+    Demo(DemoArgs),
     /// Send an instruction to a robot and exit once an agent has received it.
     Send(SendArgs),
     /// Send a mode change (start, pause, resume, stop, estop, reset, home) to a robot.
@@ -54,6 +58,33 @@ struct RecordArgs {
     meta: Vec<(String, String)>,
     #[command(flatten)]
     zenoh: ZenohArgs,
+    #[command(flatten)]
+    foxglove: FoxgloveArgs,
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// No TUI: run for --duration seconds, then print a summary and the review of the file.
+    #[arg(long)]
+    headless: bool,
+    /// Seconds to run in --headless mode.
+    #[arg(long, value_name = "SECONDS", default_value_t = 30.0)]
+    duration: f64,
+    /// The recording (default: sessions/rdt-<robot>-<UTC time>.mcap).
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
+    /// Simulated task: lift_red_left, lift_red_right or handover_right_to_left.
+    #[arg(long, default_value = "lift_red_left")]
+    task: String,
+    /// Scene seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Serve this policy.toml instead of the small random model (e.g. official RDT weights).
+    #[arg(long, value_name = "FILE")]
+    policy_config: Option<PathBuf>,
+    /// Write logs here (default: sessions/demo.log with the TUI, stderr when headless).
+    #[arg(long, value_name = "FILE")]
+    log: Option<PathBuf>,
     #[command(flatten)]
     foxglove: FoxgloveArgs,
 }
@@ -121,7 +152,8 @@ fn parse_key_value(s: &str) -> Result<(String, String), String> {
 /// `--foxglove-ws`, shared by the TUI, `record` and `replay`.
 #[derive(Args)]
 struct FoxgloveArgs {
-    /// Serve the live topics to the Foxglove app over WebSocket (default address 127.0.0.1:8765).
+    /// Serve the live topics to the Foxglove app over WebSocket (default address 127.0.0.1:8765;
+    /// write `--foxglove-ws=ADDR` when a file argument follows).
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_ADDR,
           value_parser = foxglove_ws::parse_addr)]
     foxglove_ws: Option<SocketAddr>,
@@ -201,6 +233,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         None => run_tui(cli.tui),
+        Some(Command::Demo(args)) => demo(args),
         Some(Command::Send(args)) => {
             log_to_stderr();
             deliver(&args.delivery, |commander, timeout| {
@@ -367,18 +400,52 @@ fn log_to_stderr() {
         .init();
 }
 
+/// Logs go to a file while the TUI owns the screen.
+fn log_to_file(path: &std::path::Path) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file = std::fs::File::create(path)
+        .with_context(|| format!("creating log file {}", path.display()))?;
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_ansi(false)
+        .with_writer(std::sync::Mutex::new(file))
+        .init();
+    Ok(())
+}
+
+fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    match (&args.log, args.headless) {
+        (Some(path), _) => log_to_file(path)?,
+        (None, true) => log_to_stderr(),
+        (None, false) => log_to_file(std::path::Path::new("sessions/demo.log"))?,
+    }
+    let options = operator_console::demo::DemoOptions {
+        headless: args.headless,
+        duration: Duration::from_secs_f64(args.duration.max(0.0)),
+        out: args.out,
+        task: args.task,
+        seed: args.seed,
+        policy_config: args.policy_config,
+        foxglove_ws: args.foxglove.foxglove_ws,
+    };
+    if let Some(summary) = operator_console::demo::run(&options)? {
+        println!("{summary}");
+        println!();
+        println!(
+            "{}",
+            operator_console::demo::review_recording(&summary.file)?
+        );
+    }
+    Ok(())
+}
+
 fn run_tui(args: TuiArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.log {
-        let file = std::fs::File::create(path)
-            .with_context(|| format!("creating log file {}", path.display()))?;
-        tracing_subscriber::fmt()
-            .with_env_filter(
-                tracing_subscriber::EnvFilter::try_from_default_env()
-                    .unwrap_or_else(|_| "info".into()),
-            )
-            .with_ansi(false)
-            .with_writer(std::sync::Mutex::new(file))
-            .init();
+        log_to_file(path)?;
     }
     let record = match (args.no_record, args.record) {
         (true, _) => RecordTarget::Off,
