@@ -377,11 +377,23 @@ fn t5_config_reads_hf_json() {
 // ---- tokenizer -----------------------------------------------------------------------------
 
 #[test]
-fn tokenizer_matches_transformers_t5_tokenizer_fast() {
+fn tokenizer_json_matches_transformers_t5_tokenizer_fast() {
+    check_tokenizer(|max| T5Tokenizer::from_file(&fixture("t5_tokenizer.json"), max).unwrap());
+}
+
+#[test]
+fn spiece_model_converts_like_transformers() {
+    check_tokenizer(|max| {
+        T5Tokenizer::from_spiece_model(&fixture("t5_spiece.model"), 100, max).unwrap()
+    });
+}
+
+/// The ids `transformers`' converted T5TokenizerFast gave for the fixture texts.
+fn check_tokenizer(load: impl Fn(usize) -> T5Tokenizer) {
     let cases: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixture("t5_tokenizer_cases.json")).unwrap())
             .unwrap();
-    let tok = T5Tokenizer::from_file(&fixture("t5_tokenizer.json"), RDT_MAX_TOKENS).unwrap();
+    let tok = load(RDT_MAX_TOKENS);
     let ids = |v: &serde_json::Value| -> Vec<u32> {
         v.as_array()
             .unwrap()
@@ -414,11 +426,7 @@ fn tokenizer_matches_transformers_t5_tokenizer_fast() {
         .collect();
     assert_eq!(batch, want);
     assert_eq!(mask, want_mask);
-    let short = T5Tokenizer::from_file(
-        &fixture("t5_tokenizer.json"),
-        cases["truncate_max"].as_u64().unwrap() as usize,
-    )
-    .unwrap();
+    let short = load(cases["truncate_max"].as_u64().unwrap() as usize);
     assert_eq!(
         short
             .encode(cases["truncate_text"].as_str().unwrap())
@@ -437,6 +445,19 @@ fn tokenizer_file_errors_are_typed() {
         T5Tokenizer::from_file(&fixture("missing.json"), 8),
         Err(EncoderError::File { .. })
     ));
+    // A file that is not a SentencePiece model (the tokenizer.json) and a truncated one.
+    assert!(matches!(
+        T5Tokenizer::from_spiece_model(&fixture("t5_tokenizer.json"), 100, 8),
+        Err(EncoderError::File { .. })
+    ));
+    let tmp = std::env::temp_dir().join(format!("enc-spiece-{}.model", std::process::id()));
+    let bytes = std::fs::read(fixture("t5_spiece.model")).unwrap();
+    std::fs::write(&tmp, &bytes[..bytes.len() / 3]).unwrap();
+    assert!(matches!(
+        T5Tokenizer::from_spiece_model(&tmp, 100, 8),
+        Err(EncoderError::File { .. })
+    ));
+    std::fs::remove_file(&tmp).ok();
     assert!(matches!(
         T5Tokenizer::from_bytes(b"{\"not\": 1}", 8),
         Err(EncoderError::Tokenizer(_))

@@ -30,7 +30,8 @@
 //! # Instructions
 //!
 //! - [`InstructionEncoder::T5`]: [`T5Encoder`] (own implementation with attention-mask support,
-//!   HF names) with a [`T5Tokenizer`] read from `tokenizer.json`.
+//!   HF names) with a [`T5Tokenizer`] read from `tokenizer.json` or converted from the
+//!   `spiece.model` that `google/t5-v1_1-xxl` ships ([`T5Tokenizer::from_spiece_model`]).
 //! - [`InstructionEncoder::Precomputed`]: a [`PrecomputedEmbeddings`] table loaded from RDT's
 //!   `.pt` files (`{"instruction", "embeddings": (1,L,4096)}` or a bare `(L,4096)` tensor) or from
 //!   safetensors whose tensor names are the instruction texts.

@@ -5,7 +5,7 @@ Run once with Pillow, sentencepiece and transformers==4.41.0 installed (no torch
 
 * pillow_resize.safetensors: RGB inputs of odd sizes and Pillow 13's BICUBIC resize of each
   (and of RDT's expand2square of each), uint8.
-* t5_tokenizer.json + t5_tokenizer_cases.json: a small SentencePiece unigram model in T5's
+* t5_spiece.model, t5_tokenizer.json + t5_tokenizer_cases.json: a small SentencePiece unigram model in T5's
   layout (pad 0, </s> 1, <unk> 2, 100 <extra_id_*>), converted by transformers' T5 converter
   exactly as AutoTokenizer converts google/t5-v1_1-xxl's spiece.model, with the ids the
   converted tokenizer gives for a few texts (padding="longest", truncation=True).
@@ -20,6 +20,7 @@ import io
 import json
 import os
 import pickle
+import shutil
 import struct
 import sys
 import types
@@ -103,6 +104,7 @@ def tokenizer_fixtures(tmp):
     fast = T5TokenizerFast(vocab_file=prefix + ".model", extra_ids=100, legacy=True, from_slow=True,
                            model_max_length=1024)
     fast.backend_tokenizer.save(os.path.join(HERE, "t5_tokenizer.json"))
+    shutil.copy(prefix + ".model", os.path.join(HERE, "t5_spiece.model"))
     texts = ["pour water into the cup until one-third full", "Open the Drawer!", "  wipe   the plate  ",
              "fold the towel ▁ next to the plate", "", "zebra éclair 42"]
     cases = []
