@@ -167,9 +167,16 @@ fn quit_restores_the_terminal() {
     let pty = Pty::open(120, 32);
     assert!(!pty.raw());
     let before = pty.termios();
-    let mut child = pty.spawn(&["--no-record", "--listen", "tcp/127.0.0.1:27631"]);
+    let mut child = pty.spawn(&[
+        "--no-record",
+        "--listen",
+        "tcp/127.0.0.1:27631",
+        "--foxglove-ws",
+        "127.0.0.1:27634",
+    ]);
     let entered = pty.wait_for(ENTER_ALT, 0, Duration::from_secs(20));
     pty.wait_for("E-STOP", entered, Duration::from_secs(10));
+    pty.wait_for("ws://127.0.0.1:27634", entered, Duration::from_secs(10));
     assert!(pty.raw(), "the TUI runs in raw mode");
     pty.write(b"\x1b[21~"); // F10
     let status = wait_exit(&mut child, Duration::from_secs(10));
