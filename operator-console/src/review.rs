@@ -148,7 +148,11 @@ pub struct Review {
     pub messages: u64,
     pub topics: Vec<TopicStats>,
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Instructions recorded on `rdt/<robot>/instruction` (what the console sent).
     pub instructions: Vec<Timed>,
+    /// Instruction changes in the agent's status (what the robot worked on), which also
+    /// covers instructions sent by a console whose messages this recording did not see.
+    pub agent_instructions: Vec<Timed>,
     pub controls: Vec<Timed>,
     pub chunks: ChunkReview,
     pub ticks: u64,
@@ -220,6 +224,7 @@ struct Acc {
     topics: BTreeMap<String, TopicAcc>,
     metadata: BTreeMap<String, BTreeMap<String, String>>,
     instructions: Vec<(u64, String, String)>,
+    agent_instructions: Vec<(u64, String, String)>,
     controls: Vec<(u64, String)>,
     chunk_count: u64,
     chunks: Vec<ChunkSeen>,
@@ -396,6 +401,17 @@ impl Acc {
     }
 
     fn status(&mut self, t: u64, s: AgentStatus) {
+        let changed = self
+            .last_status
+            .as_ref()
+            .is_none_or(|l| l.instruction_id != s.instruction_id || l.instruction != s.instruction);
+        if changed && !s.instruction.is_empty() {
+            self.agent_instructions.push((
+                t,
+                format!("#{}", s.instruction_id),
+                s.instruction.clone(),
+            ));
+        }
         self.ticks.observe(s.ticks);
         self.starved.observe(s.starved_ticks);
         self.interventions.observe(s.safety_interventions);
@@ -509,6 +525,7 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
         topics,
         metadata: acc.metadata.clone(),
         instructions: timed(&acc.instructions),
+        agent_instructions: timed(&acc.agent_instructions),
         controls: acc
             .controls
             .iter()
@@ -719,9 +736,19 @@ impl fmt::Display for Review {
             )?;
         }
         writeln!(f)?;
-        writeln!(f, "instructions ({})", self.instructions.len())?;
+        writeln!(f, "instructions sent ({})", self.instructions.len())?;
         for i in &self.instructions {
             writeln!(f, "  {:>8.2} s  {} {:?}", i.t_s, i.what, i.detail)?;
+        }
+        if !self.agent_instructions.is_empty() {
+            writeln!(
+                f,
+                "instructions taken by the agent ({})",
+                self.agent_instructions.len()
+            )?;
+            for i in &self.agent_instructions {
+                writeln!(f, "  {:>8.2} s  {} {:?}", i.t_s, i.what, i.detail)?;
+            }
         }
         if !self.controls.is_empty() {
             writeln!(f, "controls ({})", self.controls.len())?;

@@ -91,6 +91,13 @@ fn write_known(path: &Path) {
                     chunks_accepted: s / 2,
                     rtt_p50_ms: 300.0,
                     rtt_p95_ms: 480.0,
+                    instruction: if s < 5 {
+                        "pick up the cup"
+                    } else {
+                        "pour water"
+                    }
+                    .into(),
+                    instruction_id: if s < 5 { 1 } else { 2 },
                     ..Default::default()
                 },
             );
@@ -237,6 +244,13 @@ fn review_of_a_known_file() {
         .collect();
     assert_eq!(instr, [("#1", "pick up the cup"), ("#2", "pour water")]);
     assert!((r.instructions[1].t_s - 5.004).abs() < 1e-9);
+    let taken: Vec<(&str, &str)> = r
+        .agent_instructions
+        .iter()
+        .map(|i| (i.what.as_str(), i.detail.as_str()))
+        .collect();
+    assert_eq!(taken, [("#1", "pick up the cup"), ("#2", "pour water")]);
+    assert!((r.agent_instructions[1].t_s - 5.002).abs() < 1e-9);
     assert_eq!(r.controls[0].what, "start");
 
     let text = r.to_string();
