@@ -753,3 +753,32 @@ fn frame_keys_depend_on_camera_and_content() {
         FrameKey::of_jpeg("cam_high", &b)
     );
 }
+
+#[test]
+fn bf16_t5_stays_close_to_f32_and_cpu_siglip_refuses_bf16() {
+    let g = load(&golden_path());
+    let cfg = tiny_siglip_config();
+    let w = WeightFiles::open(&[golden_path()]).unwrap();
+    // candle's CPU conv2d has no bf16 kernel: a clear error at load time, not a failed request.
+    assert!(matches!(
+        SiglipVision::load(&cfg, w, "siglip.weights.", &Device::Cpu, DType::BF16),
+        Err(EncoderError::Config { .. })
+    ));
+
+    let t5cfg = T5Config::from_json(&golden_meta("t5_config")).unwrap();
+    let w = WeightFiles::open(&[golden_path()]).unwrap();
+    let t5 = T5Encoder::load(&t5cfg, w, "t5.weights.", &Device::Cpu, DType::BF16).unwrap();
+    let ids: Vec<Vec<u32>> = rows(&g["t5.inputs.input_ids"]);
+    let mask: Vec<Vec<u8>> = rows(&g["t5.inputs.attention_mask"]);
+    let out = t5.forward(&ids, Some(&mask)).unwrap();
+    assert_eq!(out.dtype(), DType::BF16);
+    // bf16 keeps ~3 significant digits through two blocks: a sanity bound (measured 4% of the
+    // largest activation), not a parity check; a wrong computation is off by ~100%.
+    let want = &g["t5.outputs.last_hidden_state"];
+    let scale = values(want).iter().fold(0f32, |m, v| m.max(v.abs()));
+    let err = max_diff(&out, want);
+    assert!(
+        err < 0.1 * scale,
+        "t5 bf16 vs f32 golden: {err} (max |golden| {scale})"
+    );
+}

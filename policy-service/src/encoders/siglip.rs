@@ -192,6 +192,14 @@ impl SiglipVision {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
+        // candle's CPU conv2d (the patch embedding) has no bf16/f16 kernel; fail here, not on
+        // the first request.
+        if device.is_cpu() && dtype != DType::F32 {
+            return Err(EncoderError::Config {
+                what: "siglip",
+                reason: format!("{dtype:?} needs a GPU device; on the CPU the tower runs in f32"),
+            });
+        }
         let model = VisionModel::new(config, false, vb.pp("vision_model"))
             .ctx("loading siglip vision tower")?;
         Ok(Self {
