@@ -41,7 +41,14 @@ pub struct BatchQueue<T> {
 impl<T> BatchQueue<T> {
     /// An empty queue that refuses items beyond `capacity`.
     pub fn new(capacity: usize) -> Self {
-        BatchQueue { state: Mutex::new(State { items: VecDeque::new(), closed: false }), ready: Condvar::new(), capacity }
+        BatchQueue {
+            state: Mutex::new(State {
+                items: VecDeque::new(),
+                closed: false,
+            }),
+            ready: Condvar::new(),
+            capacity,
+        }
     }
 
     fn lock(&self) -> MutexGuard<'_, State<T>> {
@@ -58,7 +65,10 @@ impl<T> BatchQueue<T> {
         if s.items.len() >= self.capacity {
             return Err(PushError::Full(item));
         }
-        s.items.push_back(Queued { item, enqueued: Instant::now() });
+        s.items.push_back(Queued {
+            item,
+            enqueued: Instant::now(),
+        });
         drop(s);
         self.ready.notify_all();
         Ok(())
@@ -85,7 +95,11 @@ impl<T> BatchQueue<T> {
             if now >= deadline {
                 break;
             }
-            s = self.ready.wait_timeout(s, deadline - now).unwrap_or_else(|e| e.into_inner()).0;
+            s = self
+                .ready
+                .wait_timeout(s, deadline - now)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
         }
         let n = s.items.len().min(max);
         Some(s.items.drain(..n).collect())
@@ -120,9 +134,19 @@ mod tests {
         for i in 0..5 {
             q.push(i).unwrap();
         }
-        let b: Vec<i32> = q.pop_batch(3, Duration::from_secs(5)).unwrap().into_iter().map(|x| x.item).collect();
+        let b: Vec<i32> = q
+            .pop_batch(3, Duration::from_secs(5))
+            .unwrap()
+            .into_iter()
+            .map(|x| x.item)
+            .collect();
         assert_eq!(b, [0, 1, 2]);
-        let b: Vec<i32> = q.pop_batch(3, Duration::ZERO).unwrap().into_iter().map(|x| x.item).collect();
+        let b: Vec<i32> = q
+            .pop_batch(3, Duration::ZERO)
+            .unwrap()
+            .into_iter()
+            .map(|x| x.item)
+            .collect();
         assert_eq!(b, [3, 4]);
     }
 
@@ -133,7 +157,11 @@ mod tests {
         let t = Instant::now();
         let b = q.pop_batch(4, Duration::from_millis(30)).unwrap();
         assert_eq!(b.len(), 1);
-        assert!(t.elapsed() >= Duration::from_millis(25), "waited {:?}", t.elapsed());
+        assert!(
+            t.elapsed() >= Duration::from_millis(25),
+            "waited {:?}",
+            t.elapsed()
+        );
     }
 
     #[test]

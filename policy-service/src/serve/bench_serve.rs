@@ -15,8 +15,8 @@ use super::service::{ServeError, Service};
 use super::status::percentile;
 use schemas::codec;
 use schemas::embodiment::{Embodiment, EmbodimentError};
-use schemas::messages::{CameraImage, InferenceRequest};
 use schemas::messages::HeaderSource;
+use schemas::messages::{CameraImage, InferenceRequest};
 use std::io::Write;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -58,8 +58,15 @@ pub struct SimulatedRobot {
 
 impl SimulatedRobot {
     /// A robot of a built-in embodiment with `width x height` cameras.
-    pub fn new(robot_id: &str, embodiment: &str, width: usize, height: usize) -> Result<Self, BenchServeError> {
-        let salt = robot_id.bytes().fold(17u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)));
+    pub fn new(
+        robot_id: &str,
+        embodiment: &str,
+        width: usize,
+        height: usize,
+    ) -> Result<Self, BenchServeError> {
+        let salt = robot_id
+            .bytes()
+            .fold(17u64, |h, b| h.wrapping_mul(31).wrapping_add(u64::from(b)));
         Ok(SimulatedRobot {
             robot_id: robot_id.to_string(),
             embodiment: Embodiment::resolve(embodiment)?,
@@ -74,13 +81,23 @@ impl SimulatedRobot {
 
     /// The next request. The first one marks its t-1 frames missing (as an agent's first
     /// request does); later ones repeat the previous t frames as t-1.
-    pub fn next_request(&mut self, instruction: &str, noise_seed: u64) -> Result<InferenceRequest, BenchServeError> {
+    pub fn next_request(
+        &mut self,
+        instruction: &str,
+        noise_seed: u64,
+    ) -> Result<InferenceRequest, BenchServeError> {
         self.step += 1;
         let cams = self.embodiment.cameras.clone();
         let now: Vec<Vec<u8>> = cams
             .iter()
             .enumerate()
-            .map(|(c, _)| synthetic_jpeg(self.width, self.height, self.salt ^ (self.step * 8 + c as u64)))
+            .map(|(c, _)| {
+                synthetic_jpeg(
+                    self.width,
+                    self.height,
+                    self.salt ^ (self.step * 8 + c as u64),
+                )
+            })
             .collect::<Result<_, _>>()?;
         let mut images = Vec::with_capacity(2 * cams.len());
         for (c, cam) in cams.iter().enumerate() {
@@ -146,7 +163,9 @@ pub fn synthetic_jpeg(width: usize, height: usize, seed: u64) -> Result<Vec<u8>,
     let mut out = Vec::new();
     let (w, h) = (u16::try_from(width), u16::try_from(height));
     let (Ok(w), Ok(h)) = (w, h) else {
-        return Err(BenchServeError::Jpeg(format!("{width}x{height} is too large for JPEG")));
+        return Err(BenchServeError::Jpeg(format!(
+            "{width}x{height} is too large for JPEG"
+        )));
     };
     jpeg_encoder::Encoder::new(&mut out, 90)
         .encode(&rgb, w, h, jpeg_encoder::ColorType::Rgb)
@@ -284,7 +303,8 @@ impl Samples {
             preprocess_p50_ms: p(&mut self.preprocess, 0.5),
             image_p50_ms: p(&mut self.image, 0.5),
             sample_p50_ms: p(&mut self.sample, 0.5),
-            mean_batch: self.batch.iter().map(|&b| f64::from(b)).sum::<f64>() / self.batch.len().max(1) as f64,
+            mean_batch: self.batch.iter().map(|&b| f64::from(b)).sum::<f64>()
+                / self.batch.len().max(1) as f64,
             request_bytes: self.request_bytes,
             reply_bytes: self.reply_bytes,
         }
@@ -295,7 +315,11 @@ const TIMEOUT: Duration = Duration::from_secs(60);
 const INSTRUCTION: &str = "pick up the red cube with the right hand";
 
 /// Runs every row and prints the table (or one JSON object per row) as rows finish.
-pub fn run(opts: &BenchServeOptions, json: bool, out: &mut dyn Write) -> Result<Vec<Row>, BenchServeError> {
+pub fn run(
+    opts: &BenchServeOptions,
+    json: bool,
+    out: &mut dyn Write,
+) -> Result<Vec<Row>, BenchServeError> {
     let mut rows = Vec::new();
     if !json {
         writeln!(out, "{}", header())?;
@@ -354,10 +378,22 @@ fn run_service(
     let mut largest = (0, 0);
     for &robots in robot_counts {
         let (samples, wall) = run_robots(&session, key, robots, requests, opts)?;
-        largest = (largest.0.max(samples.request_bytes), largest.1.max(samples.reply_bytes));
+        largest = (
+            largest.0.max(samples.request_bytes),
+            largest.1.max(samples.reply_bytes),
+        );
         rows.push(samples.row(&format!("{robots} robot(s)"), &model, robots, wall));
     }
-    let bare_row = if bare { Some(bare_zenoh(service.session(), &session, largest, requests.max(50))?) } else { None };
+    let bare_row = if bare {
+        Some(bare_zenoh(
+            service.session(),
+            &session,
+            largest,
+            requests.max(50),
+        )?)
+    } else {
+        None
+    };
     drop(session);
     service.stop();
     Ok((rows, bare_row))
@@ -367,12 +403,19 @@ fn run_service(
 fn wait_for_service(session: &zenoh::Session, key: &str) -> Result<(), BenchServeError> {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        let replies = session.liveliness().get(schemas::keys::ANY_POLICY_ALIVE).timeout(Duration::from_secs(1)).wait();
+        let replies = session
+            .liveliness()
+            .get(schemas::keys::ANY_POLICY_ALIVE)
+            .timeout(Duration::from_secs(1))
+            .wait();
         if replies.map_err(zerr)?.recv().is_ok() {
             return Ok(());
         }
         if Instant::now() > deadline {
-            return Err(BenchServeError::Client(ClientError::NoReply { key: key.into(), timeout: Duration::from_secs(10) }));
+            return Err(BenchServeError::Client(ClientError::NoReply {
+                key: key.into(),
+                timeout: Duration::from_secs(10),
+            }));
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -390,9 +433,18 @@ fn run_robots(
     // Build every request before timing, so JPEG encoding on this side is not measured.
     let mut payloads = Vec::with_capacity(robots);
     for i in 0..robots {
-        let mut robot = SimulatedRobot::new(&format!("bench-{i}"), "agilex_aloha", opts.width, opts.height)?;
+        let mut robot = SimulatedRobot::new(
+            &format!("bench-{i}"),
+            "agilex_aloha",
+            opts.width,
+            opts.height,
+        )?;
         let reqs = (0..WARMUP + requests)
-            .map(|k| robot.next_request(INSTRUCTION, 1 + k as u64).map(|r| codec::encode(&r)))
+            .map(|k| {
+                robot
+                    .next_request(INSTRUCTION, 1 + k as u64)
+                    .map(|r| codec::encode(&r))
+            })
             .collect::<Result<Vec<_>, _>>()?;
         payloads.push(reqs);
     }
@@ -419,7 +471,13 @@ fn run_robots(
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(ClientError::Zenoh("robot thread panicked".into())))).collect()
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(ClientError::Zenoh("robot thread panicked".into())))
+            })
+            .collect()
     });
     let wall_end = Instant::now();
     let mut all = Samples::default();
@@ -464,7 +522,9 @@ fn bare_zenoh(
             .timeout(TIMEOUT)
             .wait()
             .map_err(zerr)?;
-        let r = replies.recv().map_err(|e| BenchServeError::Zenoh(format!("bare query: {e}")))?;
+        let r = replies
+            .recv()
+            .map_err(|e| BenchServeError::Zenoh(format!("bare query: {e}")))?;
         let elapsed = t.elapsed().as_nanos() as u64;
         if r.result().is_ok() && k >= 5 {
             rtt.push(elapsed);

@@ -35,7 +35,13 @@ pub enum ClientError {
 }
 
 fn refusal(r: &ErrorReply) -> String {
-    format!("{} refused request {}: {:?}: {}", r.service_id, r.request_id, r.kind(), r.message)
+    format!(
+        "{} refused request {}: {:?}: {}",
+        r.service_id,
+        r.request_id,
+        r.kind(),
+        r.message
+    )
 }
 
 impl ClientError {
@@ -58,12 +64,22 @@ pub struct Answer {
 }
 
 /// Sends one request and waits for the first reply.
-pub fn infer(session: &Session, key: &str, request: &InferenceRequest, timeout: Duration) -> Result<Answer, ClientError> {
+pub fn infer(
+    session: &Session,
+    key: &str,
+    request: &InferenceRequest,
+    timeout: Duration,
+) -> Result<Answer, ClientError> {
     infer_bytes(session, key, codec::encode(request), timeout)
 }
 
 /// [`infer`] with an already encoded payload (benchmarks encode once).
-pub fn infer_bytes(session: &Session, key: &str, payload: Vec<u8>, timeout: Duration) -> Result<Answer, ClientError> {
+pub fn infer_bytes(
+    session: &Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: Duration,
+) -> Result<Answer, ClientError> {
     let sent = Instant::now();
     let replies = session
         .get(key)
@@ -73,12 +89,20 @@ pub fn infer_bytes(session: &Session, key: &str, payload: Vec<u8>, timeout: Dura
         .timeout(timeout)
         .wait()
         .map_err(|e| ClientError::Zenoh(e.to_string()))?;
-    let reply = replies.recv().map_err(|_| ClientError::NoReply { key: key.to_string(), timeout })?;
+    let reply = replies.recv().map_err(|_| ClientError::NoReply {
+        key: key.to_string(),
+        timeout,
+    })?;
     let rtt = sent.elapsed();
     match reply.into_result() {
         Ok(sample) => {
-            let chunk: ActionChunk = codec::decode(&sample.payload().to_bytes(), sample.encoding())?;
-            Ok(Answer { chunk, rtt, reply_key: sample.key_expr().to_string() })
+            let chunk: ActionChunk =
+                codec::decode(&sample.payload().to_bytes(), sample.encoding())?;
+            Ok(Answer {
+                chunk,
+                rtt,
+                reply_key: sample.key_expr().to_string(),
+            })
         }
         Err(err) => {
             let bytes = err.payload().to_bytes();

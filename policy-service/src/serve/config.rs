@@ -13,11 +13,18 @@ use std::time::Duration;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("{path}: cannot read: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{origin}: {message}")]
     Parse { origin: String, message: String },
     #[error("{origin}: field `{field}`: {message}")]
-    Field { origin: String, field: &'static str, message: String },
+    Field {
+        origin: String,
+        field: &'static str,
+        message: String,
+    },
     #[error("zenoh config: {0}")]
     Zenoh(String),
 }
@@ -47,6 +54,13 @@ pub struct ServeConfig {
     /// request can never make the service read a path of its choosing).
     #[serde(default)]
     pub embodiments: Vec<PathBuf>,
+    /// Answer queries on the whole `rdt/policy/*/infer` space, not only on this service's key.
+    /// Replicas of one model keep this on: each query is then computed by exactly one of them,
+    /// whichever key it names. Turn it off on every service when services with *different*
+    /// models share a network and agents address them by name (a query on the wildcard then
+    /// reaches all of them and each computes it).
+    #[serde(default = "default_true")]
+    pub anycast: bool,
     /// How often PolicyStatus is published.
     #[serde(default = "default_status_period_ms")]
     pub status_period_ms: u64,
@@ -111,8 +125,9 @@ impl DTypeName {
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VisionSection {
-    /// `so400m-patch14-384`, `small`, or a path to an HF `config.json`; defaults to the tower
-    /// that matches the model (`small` for `small`, so400m otherwise).
+    /// `so400m-patch14-384`, `small`, `so400m-shape` (so400m's token grid at 378 px, for random
+    /// stand-ins), or a path to an HF `config.json`; defaults to the tower that matches the model
+    /// (`small` for `small`, so400m otherwise).
     #[serde(default)]
     pub config: Option<String>,
     /// Safetensors file(s) of the tower (HF names, `vision_model.*`), or a directory holding
@@ -171,7 +186,12 @@ pub struct BatchingSection {
 
 impl Default for BatchingSection {
     fn default() -> Self {
-        BatchingSection { max_batch: 8, max_wait_ms: 5.0, queue_capacity: 64, preprocess_workers: 2 }
+        BatchingSection {
+            max_batch: 8,
+            max_wait_ms: 5.0,
+            queue_capacity: 64,
+            preprocess_workers: 2,
+        }
     }
 }
 
@@ -224,12 +244,19 @@ pub struct CacheSection {
 impl Default for CacheSection {
     fn default() -> Self {
         // Frames: the t frames of 16 robots with 3 cameras, which become their t-1 frames.
-        CacheSection { instructions: 256, frames: 96 }
+        CacheSection {
+            instructions: 256,
+            frames: 96,
+        }
     }
 }
 
 fn default_device() -> String {
     "cpu".into()
+}
+
+fn default_true() -> bool {
+    true
 }
 
 fn default_status_period_ms() -> u64 {
@@ -240,14 +267,19 @@ impl ServeConfig {
     /// Reads and checks a `policy.toml`.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
     /// Parses and checks TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: ServeConfig =
-            toml::from_str(text).map_err(|e| ConfigError::Parse { origin: origin.to_string(), message: e.to_string() })?;
+        let cfg: ServeConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
         cfg.validate(origin)?;
         Ok(cfg)
     }
@@ -269,64 +301,111 @@ impl ServeConfig {
                 dtype: DTypeName::F32,
                 device: default_device(),
             },
-            vision: VisionSection { layers: stand_in.then_some(1), ..VisionSection::default() },
+            vision: VisionSection {
+                config: stand_in.then(|| super::small::SO400M_SHAPE.to_string()),
+                weights: None,
+                layers: stand_in.then_some(1),
+            },
             language: LanguageSection::default(),
             zenoh: ZenohSettings::default(),
             batching: BatchingSection::default(),
             limits: Limits::default(),
             caches: CacheSection::default(),
             embodiments: Vec::new(),
+            anycast: true,
             status_period_ms: default_status_period_ms(),
         }
     }
 
     /// Checks the fields that do not need any file.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let field = |field: &'static str, message: String| ConfigError::Field { origin: origin.to_string(), field, message };
-        schemas::keys::policy_infer(&self.service_id).map_err(|e| field("service_id", e.to_string()))?;
+        let field = |field: &'static str, message: String| ConfigError::Field {
+            origin: origin.to_string(),
+            field,
+            message,
+        };
+        schemas::keys::policy_infer(&self.service_id)
+            .map_err(|e| field("service_id", e.to_string()))?;
         if self.model.config.trim().is_empty() {
             return Err(field("model.config", "must name a model".into()));
         }
         if !self.model.random_weights && self.model.weights.is_none() {
-            return Err(field("model.weights", "no checkpoint given; set it or `random_weights = true`".into()));
+            return Err(field(
+                "model.weights",
+                "no checkpoint given; set it or `random_weights = true`".into(),
+            ));
         }
         parse_device(&self.model.device).map_err(|message| field("model.device", message))?;
         let b = &self.batching;
         if b.max_batch == 0 || b.max_batch > 256 {
-            return Err(field("batching.max_batch", format!("{} is not in 1..=256", b.max_batch)));
+            return Err(field(
+                "batching.max_batch",
+                format!("{} is not in 1..=256", b.max_batch),
+            ));
         }
         if !(b.max_wait_ms.is_finite() && (0.0..=10_000.0).contains(&b.max_wait_ms)) {
-            return Err(field("batching.max_wait_ms", format!("{} is not in [0, 10000]", b.max_wait_ms)));
+            return Err(field(
+                "batching.max_wait_ms",
+                format!("{} is not in [0, 10000]", b.max_wait_ms),
+            ));
         }
         if b.queue_capacity < b.max_batch {
-            return Err(field("batching.queue_capacity", format!("{} is below max_batch {}", b.queue_capacity, b.max_batch)));
+            return Err(field(
+                "batching.queue_capacity",
+                format!("{} is below max_batch {}", b.queue_capacity, b.max_batch),
+            ));
         }
         if b.preprocess_workers == 0 || b.preprocess_workers > 64 {
-            return Err(field("batching.preprocess_workers", format!("{} is not in 1..=64", b.preprocess_workers)));
+            return Err(field(
+                "batching.preprocess_workers",
+                format!("{} is not in 1..=64", b.preprocess_workers),
+            ));
         }
         let l = &self.limits;
-        if l.max_request_bytes == 0 || l.max_image_bytes == 0 || l.max_image_side == 0 || l.max_instruction_bytes == 0 {
+        if l.max_request_bytes == 0
+            || l.max_image_bytes == 0
+            || l.max_image_side == 0
+            || l.max_instruction_bytes == 0
+        {
             return Err(field("limits", "every size limit must be positive".into()));
         }
         if !(l.state_limit_margin.is_finite() && l.state_limit_margin >= 0.0) {
-            return Err(field("limits.state_limit_margin", format!("{} must be >= 0", l.state_limit_margin)));
+            return Err(field(
+                "limits.state_limit_margin",
+                format!("{} must be >= 0", l.state_limit_margin),
+            ));
         }
         if !self.model.random_weights {
             if self.vision.weights.is_none() {
-                return Err(field("vision.weights", "no SigLIP checkpoint given (or set model.random_weights)".into()));
+                return Err(field(
+                    "vision.weights",
+                    "no SigLIP checkpoint given (or set model.random_weights)".into(),
+                ));
             }
             if self.vision.layers.is_some() {
-                return Err(field("vision.layers", "truncating a tower is only for random weights".into()));
+                return Err(field(
+                    "vision.layers",
+                    "truncating a tower is only for random weights".into(),
+                ));
             }
             match self.language.kind.unwrap_or(LanguageKind::T5) {
                 LanguageKind::T5 if self.language.t5.is_none() => {
-                    return Err(field("language.t5", "kind = \"t5\" needs the T5 directory".into()))
+                    return Err(field(
+                        "language.t5",
+                        "kind = \"t5\" needs the T5 directory".into(),
+                    ))
                 }
                 LanguageKind::Precomputed if self.language.embeddings.is_none() => {
-                    return Err(field("language.embeddings", "kind = \"precomputed\" needs an embeddings file".into()))
+                    return Err(field(
+                        "language.embeddings",
+                        "kind = \"precomputed\" needs an embeddings file".into(),
+                    ))
                 }
                 LanguageKind::Builtin => {
-                    return Err(field("language.kind", "the builtin encoder is untrained: random weights only".into()))
+                    return Err(field(
+                        "language.kind",
+                        "the builtin encoder is untrained: random weights only".into(),
+                    ))
                 }
                 _ => {}
             }
@@ -334,7 +413,9 @@ impl ServeConfig {
         if self.vision.layers == Some(0) || self.language.layers == Some(0) {
             return Err(field("layers", "a tower needs at least one layer".into()));
         }
-        self.zenoh.to_config().map_err(|e| field("zenoh", e.to_string()))?;
+        self.zenoh
+            .to_config()
+            .map_err(|e| field("zenoh", e.to_string()))?;
         if self.status_period_ms == 0 {
             return Err(field("status_period_ms", "must be positive".into()));
         }
@@ -359,7 +440,9 @@ impl ServeConfig {
 
     /// The Zenoh session config.
     pub fn zenoh_config(&self) -> Result<zenoh::Config, ConfigError> {
-        self.zenoh.to_config().map_err(|e| ConfigError::Zenoh(e.to_string()))
+        self.zenoh
+            .to_config()
+            .map_err(|e| ConfigError::Zenoh(e.to_string()))
     }
 }
 
@@ -388,7 +471,11 @@ mod tests {
 
     #[test]
     fn the_shipped_configs_parse() {
-        for path in ["configs/small.toml", "configs/rdt-1b.toml", "configs/rdt-170m-random.toml"] {
+        for path in [
+            "configs/small.toml",
+            "configs/rdt-1b.toml",
+            "configs/rdt-170m-random.toml",
+        ] {
             let full = Path::new(env!("CARGO_MANIFEST_DIR")).join(path);
             let cfg = ServeConfig::load(&full).unwrap_or_else(|e| panic!("{path}: {e}"));
             cfg.zenoh_config().unwrap_or_else(|e| panic!("{path}: {e}"));
@@ -397,7 +484,11 @@ mod tests {
 
     #[test]
     fn minimal_file_takes_defaults() {
-        let cfg = ServeConfig::from_toml("service_id = \"a\"\n[model]\nconfig = \"small\"\nrandom_weights = true\n", "p.toml").unwrap();
+        let cfg = ServeConfig::from_toml(
+            "service_id = \"a\"\n[model]\nconfig = \"small\"\nrandom_weights = true\n",
+            "p.toml",
+        )
+        .unwrap();
         assert_eq!(cfg.batching.max_batch, 8);
         assert_eq!(cfg.model.device, "cpu");
         assert_eq!(cfg.model_id(), "small-random");
@@ -407,19 +498,45 @@ mod tests {
     fn bad_fields_are_named() {
         let base = "service_id = \"a\"\n[model]\nconfig = \"small\"\nrandom_weights = true\n";
         let cases = [
-            ("service_id = \"a/b\"\n[model]\nconfig = \"small\"\nrandom_weights = true\n".to_string(), "service_id"),
-            ("service_id = \"a\"\n[model]\nconfig = \"small\"\n".to_string(), "model.weights"),
+            (
+                "service_id = \"a/b\"\n[model]\nconfig = \"small\"\nrandom_weights = true\n"
+                    .to_string(),
+                "service_id",
+            ),
+            (
+                "service_id = \"a\"\n[model]\nconfig = \"small\"\n".to_string(),
+                "model.weights",
+            ),
             (format!("{base}device = \"tpu\"\n"), "model.device"),
-            (format!("{base}[batching]\nmax_batch = 0\n"), "batching.max_batch"),
-            (format!("{base}[batching]\nmax_batch = 8\nqueue_capacity = 4\n"), "batching.queue_capacity"),
-            (format!("{base}[zenoh]\nconnect = [\"nonsense\"]\n"), "connect"),
-            (format!("{base}[batching]\nmax_wait_ms = -1.0\n"), "batching.max_wait_ms"),
+            (
+                format!("{base}[batching]\nmax_batch = 0\n"),
+                "batching.max_batch",
+            ),
+            (
+                format!("{base}[batching]\nmax_batch = 8\nqueue_capacity = 4\n"),
+                "batching.queue_capacity",
+            ),
+            (
+                format!("{base}[zenoh]\nconnect = [\"nonsense\"]\n"),
+                "connect",
+            ),
+            (
+                format!("{base}[batching]\nmax_wait_ms = -1.0\n"),
+                "batching.max_wait_ms",
+            ),
         ];
         for (text, field) in cases {
-            let err = ServeConfig::from_toml(&text, "p.toml").unwrap_err().to_string();
-            assert!(err.starts_with("p.toml") && err.contains(field), "{field}: {err}");
+            let err = ServeConfig::from_toml(&text, "p.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.starts_with("p.toml") && err.contains(field),
+                "{field}: {err}"
+            );
         }
-        let err = ServeConfig::from_toml(&format!("{base}typo = 1\n"), "p.toml").unwrap_err().to_string();
+        let err = ServeConfig::from_toml(&format!("{base}typo = 1\n"), "p.toml")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("typo"), "{err}");
     }
 

@@ -1,9 +1,23 @@
 //! Serving action chunks over Zenoh: `policy-service serve` and its in-process API.
 //!
-//! A service declares the queryable `rdt/policy/<service>/infer` and the liveliness token
-//! `rdt/policy/<service>/alive`, and publishes a PolicyStatus on `rdt/policy/<service>/status`
-//! every second. Each query carries a self-contained InferenceRequest; the answer is an
-//! ActionChunk, or an ErrorReply (sent with `reply_err`) that says what was wrong.
+//! A service publishes a PolicyStatus on `rdt/policy/<service>/status` every second, holds the
+//! liveliness token `rdt/policy/<service>/alive`, and answers inference queries: each carries a
+//! self-contained InferenceRequest; the answer is an ActionChunk on `rdt/policy/<service>/infer`,
+//! or an ErrorReply (sent with `reply_err`) that says what was wrong.
+//!
+//! Replicas: by default (`anycast = true`) a service declares one *complete* queryable on the
+//! whole inference key space `rdt/policy/*/infer`. Zenoh's default `QueryTarget::BestMatching`
+//! sends a query to a single complete queryable that covers its key when there is one, so with N
+//! replicas exactly one computes each request; when it dies its declaration goes with it and the
+//! next query reaches another (measured: the first query after a SIGKILL gets "no reply" within
+//! about a millisecond, the next one is served by the survivor). Had each service declared only
+//! `rdt/policy/<service>/infer`, no queryable would cover `rdt/policy/*/infer` and BestMatching
+//! would deliver every query to every replica: all compute, and with Zenoh's default reply
+//! consolidation the first answer is held back until the slowest replica is done. The price of
+//! anycast is that a query addressed to one service's key may be answered by another replica (the
+//! chunk's `service_id` says which; the reply comes on the key asked for), so services with
+//! *different* models that agents address by name set `anycast = false`. Clients should ask with
+//! `ConsolidationMode::None` (see [`client`]).
 //!
 //! - [`config`]: `policy.toml`.
 //! - [`request`]: decode, validate and map one request to model inputs.

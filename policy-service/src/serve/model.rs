@@ -10,10 +10,14 @@ use super::request::PreparedRequest;
 use super::small;
 use super::status::CacheCounts;
 use crate::encoders::{
-    self, CachedInstructionEncoder, EncoderError, Frame as ImageFrame, FrameSource, ImageEncoder, InstructionEncoder,
-    PrecomputedEmbeddings, SiglipVision, T5Encoder, T5Tokenizer,
+    self, CachedInstructionEncoder, EncoderError, Frame as ImageFrame, FrameSource, ImageEncoder,
+    ImagePreprocessor, InstructionEncoder, PrecomputedEmbeddings, SiglipVision, T5Encoder,
+    T5Tokenizer,
 };
-use crate::rdt::{self, Conditions, FrameId, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig, RunnerOptions};
+use crate::rdt::{
+    self, Conditions, FrameId, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
+    RunnerOptions,
+};
 use candle_core::{DType, Device, Tensor};
 use candle_transformers::models::siglip::VisionConfig;
 use rand::SeedableRng;
@@ -34,7 +38,10 @@ pub enum ModelError {
         source: EncoderError,
     },
     #[error("{field}: {message}")]
-    Config { field: &'static str, message: String },
+    Config {
+        field: &'static str,
+        message: String,
+    },
     #[error("device {0:?} needs CUDA, but this binary was built without the `cuda` feature (cargo build --release -p policy-service --features cuda)")]
     CudaNotBuilt(String),
     #[error("device {device:?}: {message}")]
@@ -84,7 +91,10 @@ impl ModelStack {
         let dtype = m.dtype.dtype();
         let random = m.random_weights;
         let runner_cfg = runner_config(&m.config)?;
-        let opts = RunnerOptions { frame_cache_frames: cfg.caches.frames, ..RunnerOptions::default() };
+        let opts = RunnerOptions {
+            frame_cache_frames: cfg.caches.frames,
+            ..RunnerOptions::default()
+        };
         let runner = if random {
             RdtRunner::random_with(runner_cfg.clone(), m.seed, &device, dtype, opts)?
         } else {
@@ -92,7 +102,13 @@ impl ModelStack {
                 field: "model.weights",
                 message: "no checkpoint given".into(),
             })?;
-            RdtRunner::load_with(runner_cfg.clone(), &rdt_weights_file(weights)?, &device, dtype, opts)?
+            RdtRunner::load_with(
+                runner_cfg.clone(),
+                &rdt_weights_file(weights)?,
+                &device,
+                dtype,
+                opts,
+            )?
         };
         let vision = load_vision(cfg, &runner_cfg, &device, dtype)?;
         let language = load_language(cfg, &runner_cfg, &device, dtype)?;
@@ -116,6 +132,11 @@ impl ModelStack {
         self.device_name.clone()
     }
 
+    /// The preprocessing the vision tower expects (requests are resized to it ahead of the batch).
+    pub fn image_preprocessor(&self) -> &ImagePreprocessor {
+        self.images.preprocessor()
+    }
+
     /// The runner's configuration.
     pub fn runner_config(&self) -> &RunnerConfig {
         self.runner.config()
@@ -128,9 +149,27 @@ impl ModelStack {
         let f = self.images.cache_stats();
         let kv = self.runner.frame_cache_stats();
         vec![
-            ("instructions", CacheCounts { hits: l.hits, misses: l.misses }),
-            ("frame_features", CacheCounts { hits: f.hits, misses: f.misses }),
-            ("frame_kv", CacheCounts { hits: kv.hits, misses: kv.misses }),
+            (
+                "instructions",
+                CacheCounts {
+                    hits: l.hits,
+                    misses: l.misses,
+                },
+            ),
+            (
+                "frame_features",
+                CacheCounts {
+                    hits: f.hits,
+                    misses: f.misses,
+                },
+            ),
+            (
+                "frame_kv",
+                CacheCounts {
+                    hits: kv.hits,
+                    misses: kv.misses,
+                },
+            ),
         ]
     }
 
@@ -139,7 +178,8 @@ impl ModelStack {
     pub fn run_batch(&self, requests: &[&PreparedRequest]) -> Result<BatchOutput, ModelError> {
         let horizon = self.runner.config().model.horizon;
         let t0 = Instant::now();
-        let mut actions: Vec<Option<Result<Vec<f32>, ModelError>>> = Vec::with_capacity(requests.len());
+        let mut actions: Vec<Option<Result<Vec<f32>, ModelError>>> =
+            Vec::with_capacity(requests.len());
         let mut lang = Vec::new();
         for r in requests {
             match self.language.encode(&r.instruction) {
@@ -151,8 +191,12 @@ impl ModelStack {
             }
         }
         let language_encode_ns = t0.elapsed().as_nanos() as u64;
-        let live: Vec<&PreparedRequest> =
-            requests.iter().zip(&actions).filter(|(_, a)| a.is_none()).map(|(r, _)| *r).collect();
+        let live: Vec<&PreparedRequest> = requests
+            .iter()
+            .zip(&actions)
+            .filter(|(_, a)| a.is_none())
+            .map(|(r, _)| *r)
+            .collect();
         let (mut image_encode_ns, mut sample_ns) = (0, 0);
         if !live.is_empty() {
             let t1 = Instant::now();
@@ -161,7 +205,10 @@ impl ModelStack {
             let t2 = Instant::now();
             let conditions = self.conditions(&live, &lang, frames)?;
             let out = self.runner.predict(&conditions)?;
-            let out = out.to_dtype(DType::F32).and_then(|t| t.to_vec3::<f32>()).map_err(tensor_err("reading actions"))?;
+            let out = out
+                .to_dtype(DType::F32)
+                .and_then(|t| t.to_vec3::<f32>())
+                .map_err(tensor_err("reading actions"))?;
             sample_ns = t2.elapsed().as_nanos() as u64;
             let mut out = out.into_iter();
             for a in actions.iter_mut().filter(|a| a.is_none()) {
@@ -170,7 +217,10 @@ impl ModelStack {
             }
         }
         Ok(BatchOutput {
-            actions: actions.into_iter().map(|a| a.unwrap_or_else(|| Ok(Vec::new()))).collect(),
+            actions: actions
+                .into_iter()
+                .map(|a| a.unwrap_or_else(|| Ok(Vec::new())))
+                .collect(),
             horizon,
             image_encode_ns,
             language_encode_ns,
@@ -180,22 +230,40 @@ impl ModelStack {
 
     /// SigLIP features of every frame of every request (cached by frame content), as the runner's
     /// per-frame inputs keyed by the same content.
-    fn encode_frames(&self, requests: &[&PreparedRequest]) -> Result<Vec<Vec<rdt::Frame>>, ModelError> {
+    fn encode_frames(
+        &self,
+        requests: &[&PreparedRequest],
+    ) -> Result<Vec<Vec<rdt::Frame>>, ModelError> {
         let slots: Vec<Option<ImageFrame<'_>>> = requests
             .iter()
             .flat_map(|r| r.frames.iter())
-            .map(|f| f.as_ref().map(|f| ImageFrame { key: Some(f.key), source: FrameSource::Rgb(&f.image) }))
+            .map(|f| {
+                f.as_ref().map(|f| ImageFrame {
+                    key: Some(f.key),
+                    source: FrameSource::Rgb(&f.image),
+                })
+            })
             .collect();
-        let features = self.images.encode_frames(&slots).map_err(encoder_err("image encoder"))?;
+        let features = self
+            .images
+            .encode_frames(&slots)
+            .map_err(encoder_err("image encoder"))?;
         let per_request = requests.first().map_or(0, |r| r.frames.len());
         let mut out = Vec::with_capacity(requests.len());
         for (i, r) in requests.iter().enumerate() {
             let mut row = Vec::with_capacity(per_request);
             for (j, f) in r.frames.iter().enumerate() {
-                let tokens = features.get(i * per_request + j).map_err(tensor_err("splitting frame features"))?;
+                let tokens = features
+                    .get(i * per_request + j)
+                    .map_err(tensor_err("splitting frame features"))?;
                 // The missing-camera image is always the same grey frame: one id for all of them.
-                let id = f.as_ref().map_or(FrameId(0), |f| FrameId((f.key.0 as u64).max(1)));
-                row.push(rdt::Frame { id: Some(id), tokens });
+                let id = f
+                    .as_ref()
+                    .map_or(FrameId(0), |f| FrameId((f.key.0 as u64).max(1)));
+                row.push(rdt::Frame {
+                    id: Some(id),
+                    tokens,
+                });
             }
             out.push(row);
         }
@@ -218,14 +286,26 @@ impl ModelStack {
         let mut mask = Vec::with_capacity(b * longest);
         for t in lang {
             let l = t.dims()[1];
-            let p = t.pad_with_zeros(1, 0, longest - l).map_err(tensor_err("padding instructions"))?;
-            padded.push(p.to_device(dev).map_err(tensor_err("instructions to device"))?);
+            let p = t
+                .pad_with_zeros(1, 0, longest - l)
+                .map_err(tensor_err("padding instructions"))?;
+            padded.push(
+                p.to_device(dev)
+                    .map_err(tensor_err("instructions to device"))?,
+            );
             mask.extend((0..longest).map(|i| if i < l { 1f32 } else { 0.0 }));
         }
         let lang_tokens = Tensor::cat(&padded, 0).map_err(tensor_err("batching instructions"))?;
-        let lang_mask = Tensor::from_vec(mask, (b, longest), dev).map_err(tensor_err("instruction mask"))?;
-        let state: Vec<f32> = requests.iter().flat_map(|r| r.unified_state.iter().copied()).collect();
-        let action_mask: Vec<f32> = requests.iter().flat_map(|r| r.mask.iter().copied()).collect();
+        let lang_mask =
+            Tensor::from_vec(mask, (b, longest), dev).map_err(tensor_err("instruction mask"))?;
+        let state: Vec<f32> = requests
+            .iter()
+            .flat_map(|r| r.unified_state.iter().copied())
+            .collect();
+        let action_mask: Vec<f32> = requests
+            .iter()
+            .flat_map(|r| r.mask.iter().copied())
+            .collect();
         let s = cfg.state_token_dim;
         let freqs: Vec<f32> = requests.iter().map(|r| r.control_hz).collect();
         let mut noise = Vec::with_capacity(b * horizon * adim);
@@ -237,9 +317,12 @@ impl ModelStack {
             lang_mask: Some(lang_mask),
             images: ImageInput::Frames(frames),
             state: Tensor::from_vec(state, (b, 1, s), dev).map_err(tensor_err("state"))?,
-            action_mask: Tensor::from_vec(action_mask, (b, 1, s), dev).map_err(tensor_err("action mask"))?,
+            action_mask: Tensor::from_vec(action_mask, (b, 1, s), dev)
+                .map_err(tensor_err("action mask"))?,
             ctrl_freqs: Tensor::from_vec(freqs, b, dev).map_err(tensor_err("control rates"))?,
-            noise: InitialNoise::Tensor(Tensor::from_vec(noise, (b, horizon, adim), dev).map_err(tensor_err("noise"))?),
+            noise: InitialNoise::Tensor(
+                Tensor::from_vec(noise, (b, horizon, adim), dev).map_err(tensor_err("noise"))?,
+            ),
         })
     }
 }
@@ -252,13 +335,19 @@ pub fn seeded_noise(seed: u64, n: usize) -> Vec<f32> {
 }
 
 fn open_device(name: &str) -> Result<Device, ModelError> {
-    match parse_device(name).map_err(|message| ModelError::Config { field: "model.device", message })? {
+    match parse_device(name).map_err(|message| ModelError::Config {
+        field: "model.device",
+        message,
+    })? {
         DeviceName::Cpu => Ok(Device::Cpu),
         DeviceName::Cuda(n) => {
             if !cfg!(feature = "cuda") {
                 return Err(ModelError::CudaNotBuilt(name.to_string()));
             }
-            Device::new_cuda(n).map_err(|e| ModelError::Device { device: name.to_string(), message: e.to_string() })
+            Device::new_cuda(n).map_err(|e| ModelError::Device {
+                device: name.to_string(),
+                message: e.to_string(),
+            })
         }
     }
 }
@@ -277,11 +366,22 @@ fn rdt_weights_file(path: &Path) -> Result<PathBuf, ModelError> {
     if path.is_file() {
         return Ok(path.to_path_buf());
     }
-    let candidates = ["pytorch_model.bin", "model.safetensors", "ema/model.safetensors"];
-    candidates.iter().map(|c| path.join(c)).find(|p| p.is_file()).ok_or_else(|| ModelError::Config {
-        field: "model.weights",
-        message: format!("{} is neither a file nor a directory holding one of {candidates:?}", path.display()),
-    })
+    let candidates = [
+        "pytorch_model.bin",
+        "model.safetensors",
+        "ema/model.safetensors",
+    ];
+    candidates
+        .iter()
+        .map(|c| path.join(c))
+        .find(|p| p.is_file())
+        .ok_or_else(|| ModelError::Config {
+            field: "model.weights",
+            message: format!(
+                "{} is neither a file nor a directory holding one of {candidates:?}",
+                path.display()
+            ),
+        })
 }
 
 /// The safetensors files of an HF model directory (`model.safetensors` or the shards).
@@ -290,26 +390,44 @@ fn safetensors_in(path: &Path, field: &'static str) -> Result<Vec<PathBuf>, Mode
         return Ok(vec![path.to_path_buf()]);
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-        .map_err(|e| ModelError::Config { field, message: format!("{}: {e}", path.display()) })?
+        .map_err(|e| ModelError::Config {
+            field,
+            message: format!("{}: {e}", path.display()),
+        })?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(ModelError::Config { field, message: format!("no .safetensors file in {}", path.display()) });
+        return Err(ModelError::Config {
+            field,
+            message: format!("no .safetensors file in {}", path.display()),
+        });
     }
     Ok(files)
 }
 
-fn load_vision(cfg: &ServeConfig, runner: &RunnerConfig, device: &Device, dtype: DType) -> Result<SiglipVision, ModelError> {
+fn load_vision(
+    cfg: &ServeConfig,
+    runner: &RunnerConfig,
+    device: &Device,
+    dtype: DType,
+) -> Result<SiglipVision, ModelError> {
     let v = &cfg.vision;
-    let default = if cfg.model.config == small::NAME { small::NAME } else { "so400m-patch14-384" };
+    let default = if cfg.model.config == small::NAME {
+        small::NAME
+    } else {
+        "so400m-patch14-384"
+    };
     let mut vcfg: VisionConfig = match v.config.as_deref().unwrap_or(default) {
         "small" => small::vision_config(),
         "so400m-patch14-384" => encoders::siglip::so400m_patch14_384(),
+        small::SO400M_SHAPE => small::so400m_shape(),
         path => {
-            let json = std::fs::read_to_string(path)
-                .map_err(|e| ModelError::Config { field: "vision.config", message: format!("{path}: {e}") })?;
+            let json = std::fs::read_to_string(path).map_err(|e| ModelError::Config {
+                field: "vision.config",
+                message: format!("{path}: {e}"),
+            })?;
             encoders::siglip::parse_vision_config(&json).map_err(encoder_err("vision.config"))?
         }
     };
@@ -328,9 +446,13 @@ fn load_vision(cfg: &ServeConfig, runner: &RunnerConfig, device: &Device, dtype:
         });
     }
     if cfg.model.random_weights {
-        return SiglipVision::random(&vcfg, cfg.model.seed ^ 0x5161_1100, device, dtype).map_err(encoder_err("vision"));
+        return SiglipVision::random(&vcfg, cfg.model.seed ^ 0x5161_1100, device, dtype)
+            .map_err(encoder_err("vision"));
     }
-    let weights = v.weights.as_deref().ok_or(ModelError::Config { field: "vision.weights", message: "not set".into() })?;
+    let weights = v.weights.as_deref().ok_or(ModelError::Config {
+        field: "vision.weights",
+        message: "not set".into(),
+    })?;
     let files = safetensors_in(weights, "vision.weights")?;
     let w = encoders::WeightFiles::open(&files).map_err(encoder_err("vision.weights"))?;
     SiglipVision::load(&vcfg, w, "", device, dtype).map_err(encoder_err("vision.weights"))
@@ -343,45 +465,78 @@ fn load_language(
     dtype: DType,
 ) -> Result<InstructionEncoder, ModelError> {
     let l = &cfg.language;
-    let default = if cfg.model.random_weights { LanguageKind::Builtin } else { LanguageKind::T5 };
+    let default = if cfg.model.random_weights {
+        LanguageKind::Builtin
+    } else {
+        LanguageKind::T5
+    };
     let width = runner.lang_token_dim;
     let encoder = match l.kind.unwrap_or(default) {
         LanguageKind::Builtin => {
-            let layers = l.layers.unwrap_or(if cfg.model.config == small::NAME { 2 } else { 1 });
+            let layers = l.layers.unwrap_or(if cfg.model.config == small::NAME {
+                2
+            } else {
+                1
+            });
             let t5 = small::builtin_t5(width, layers);
-            let model = T5Encoder::random(&t5, cfg.model.seed ^ 0x7505, device, dtype).map_err(encoder_err("language"))?;
+            let model = T5Encoder::random(&t5, cfg.model.seed ^ 0x7505, device, dtype)
+                .map_err(encoder_err("language"))?;
             let tokenizer = small::tokenizer().map_err(encoder_err("language tokenizer"))?;
-            InstructionEncoder::T5 { model: Box::new(model), tokenizer }
+            InstructionEncoder::T5 {
+                model: Box::new(model),
+                tokenizer,
+            }
         }
         LanguageKind::T5 => {
-            let dir = l.t5.as_deref().ok_or(ModelError::Config { field: "language.t5", message: "not set".into() })?;
+            let dir = l.t5.as_deref().ok_or(ModelError::Config {
+                field: "language.t5",
+                message: "not set".into(),
+            })?;
             let files = safetensors_in(dir, "language.t5")?;
-            let model = T5Encoder::from_files(&dir.join("config.json"), &files, device, dtype).map_err(encoder_err("language.t5"))?;
+            let model = T5Encoder::from_files(&dir.join("config.json"), &files, device, dtype)
+                .map_err(encoder_err("language.t5"))?;
             if model.hidden_size() != width {
                 return Err(ModelError::Config {
                     field: "language.t5",
-                    message: format!("T5 width {} but the model wants {width}", model.hidden_size()),
+                    message: format!(
+                        "T5 width {} but the model wants {width}",
+                        model.hidden_size()
+                    ),
                 });
             }
-            let tokenizer = T5Tokenizer::from_file(&dir.join("tokenizer.json"), encoders::RDT_MAX_TOKENS)
-                .map_err(encoder_err("language tokenizer"))?;
-            InstructionEncoder::T5 { model: Box::new(model), tokenizer }
+            let tokenizer =
+                T5Tokenizer::from_file(&dir.join("tokenizer.json"), encoders::RDT_MAX_TOKENS)
+                    .map_err(encoder_err("language tokenizer"))?;
+            InstructionEncoder::T5 {
+                model: Box::new(model),
+                tokenizer,
+            }
         }
         LanguageKind::Precomputed => {
-            let path = l
-                .embeddings
-                .as_deref()
-                .ok_or(ModelError::Config { field: "language.embeddings", message: "not set".into() })?;
+            let path = l.embeddings.as_deref().ok_or(ModelError::Config {
+                field: "language.embeddings",
+                message: "not set".into(),
+            })?;
             let mut table = PrecomputedEmbeddings::new(device, dtype);
-            let n = if path.is_dir() { table.load_dir(path) } else { table.load_file(path) }
-                .map_err(encoder_err("language.embeddings"))?;
+            let n = if path.is_dir() {
+                table.load_dir(path)
+            } else {
+                table.load_file(path)
+            }
+            .map_err(encoder_err("language.embeddings"))?;
             if table.dim().is_some_and(|d| d != width) {
                 return Err(ModelError::Config {
                     field: "language.embeddings",
-                    message: format!("embeddings of width {:?} but the model wants {width}", table.dim()),
+                    message: format!(
+                        "embeddings of width {:?} but the model wants {width}",
+                        table.dim()
+                    ),
                 });
             }
-            tracing::info!(instructions = n, "loaded precomputed instruction embeddings");
+            tracing::info!(
+                instructions = n,
+                "loaded precomputed instruction embeddings"
+            );
             InstructionEncoder::Precomputed(table)
         }
     };

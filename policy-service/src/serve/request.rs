@@ -5,7 +5,7 @@
 //! is a [`RequestError`] with the wire [`ErrorKind`] it is answered with.
 
 use super::config::Limits;
-use crate::encoders::{FrameKey, RgbImage};
+use crate::encoders::{FrameKey, ImagePreprocessor, RgbImage};
 use schemas::codec::{self, DecodeError};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{ErrorKind, InferenceRequest};
@@ -25,13 +25,18 @@ pub struct RequestError {
 
 impl RequestError {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        RequestError { kind, message: message.into() }
+        RequestError {
+            kind,
+            message: message.into(),
+        }
     }
 }
 
 /// The short counter name of an error kind (`bad_image` for `ERROR_KIND_BAD_IMAGE`).
 pub fn kind_name(kind: ErrorKind) -> String {
-    kind.as_str_name().trim_start_matches("ERROR_KIND_").to_ascii_lowercase()
+    kind.as_str_name()
+        .trim_start_matches("ERROR_KIND_")
+        .to_ascii_lowercase()
 }
 
 /// The wire kind a decode failure is answered with.
@@ -39,7 +44,9 @@ fn decode_error_kind(e: &DecodeError) -> ErrorKind {
     match e {
         DecodeError::Oversize { .. } => ErrorKind::TooLarge,
         DecodeError::ProtocolVersion { .. } => ErrorKind::ProtocolVersion,
-        DecodeError::NonFinite { field, .. } | DecodeError::WrongDims { field, .. } | DecodeError::Invalid { field, .. }
+        DecodeError::NonFinite { field, .. }
+        | DecodeError::WrongDims { field, .. }
+        | DecodeError::Invalid { field, .. }
             if field.starts_with("state") =>
         {
             ErrorKind::BadState
@@ -69,12 +76,17 @@ impl Embodiments {
     pub fn load(files: &[PathBuf]) -> Result<Self, EmbodimentFileError> {
         let mut by_name = HashMap::new();
         for (name, _) in schemas::embodiment::BUILTIN {
-            let e = Embodiment::builtin(name)
-                .map_err(|source| EmbodimentFileError { path: PathBuf::from(format!("built-in {name}")), source })?;
+            let e = Embodiment::builtin(name).map_err(|source| EmbodimentFileError {
+                path: PathBuf::from(format!("built-in {name}")),
+                source,
+            })?;
             by_name.insert(name.to_string(), Arc::new(e));
         }
         for path in files {
-            let e = Embodiment::load(path).map_err(|source| EmbodimentFileError { path: path.clone(), source })?;
+            let e = Embodiment::load(path).map_err(|source| EmbodimentFileError {
+                path: path.clone(),
+                source,
+            })?;
             by_name.insert(e.name.clone(), Arc::new(e));
         }
         Ok(Embodiments { by_name })
@@ -98,7 +110,8 @@ impl Embodiments {
 pub struct PreparedFrame {
     /// Content key for the image-feature cache.
     pub key: FrameKey,
-    /// The decoded pixels (the JPEG was decoded once, here, to prove it valid).
+    /// The decoded frame, already padded to a square and resized to the vision tower's input
+    /// (RDT's `expand2square` + bicubic), so the inference thread only normalises it.
     pub image: RgbImage,
 }
 
@@ -128,29 +141,41 @@ pub struct PreparedRequest {
 }
 
 /// Decodes the protobuf and checks what the message can check about itself.
-pub fn decode(payload: &[u8], encoding: Option<&Encoding>, limits: &Limits) -> Result<InferenceRequest, RequestError> {
+pub fn decode(
+    payload: &[u8],
+    encoding: Option<&Encoding>,
+    limits: &Limits,
+) -> Result<InferenceRequest, RequestError> {
     if payload.len() > limits.max_request_bytes {
         return Err(RequestError::new(
             ErrorKind::TooLarge,
-            format!("request of {} bytes exceeds the {}-byte limit", payload.len(), limits.max_request_bytes),
+            format!(
+                "request of {} bytes exceeds the {}-byte limit",
+                payload.len(),
+                limits.max_request_bytes
+            ),
         ));
     }
     let encoding = encoding.cloned().unwrap_or_default();
-    codec::decode::<InferenceRequest>(payload, &encoding).map_err(|e| RequestError::new(decode_error_kind(&e), e.to_string()))
+    codec::decode::<InferenceRequest>(payload, &encoding)
+        .map_err(|e| RequestError::new(decode_error_kind(&e), e.to_string()))
 }
 
 /// The request id inside bytes that failed validation (0 when they are not a request at all),
 /// so that the error reply names the request it refuses.
 pub fn request_id_of(payload: &[u8]) -> u64 {
-    <InferenceRequest as prost::Message>::decode(payload).map(|r| r.request_id).unwrap_or(0)
+    <InferenceRequest as prost::Message>::decode(payload)
+        .map(|r| r.request_id)
+        .unwrap_or(0)
 }
 
 /// Validates a decoded request against its embodiment and the limits, maps its state to the
-/// unified space and decodes its frames.
+/// unified space, and decodes and resizes its frames for `images`.
 pub fn prepare(
     req: InferenceRequest,
     embodiments: &Embodiments,
     limits: &Limits,
+    images: &ImagePreprocessor,
     fallback_seed: u64,
     decode_ns: u64,
 ) -> Result<PreparedRequest, RequestError> {
@@ -158,20 +183,31 @@ pub fn prepare(
     let embodiment = embodiments.get(&req.embodiment).cloned().ok_or_else(|| {
         RequestError::new(
             ErrorKind::UnknownEmbodiment,
-            format!("embodiment {:?} is not served here; known: {}", req.embodiment, embodiments.names().join(", ")),
+            format!(
+                "embodiment {:?} is not served here; known: {}",
+                req.embodiment,
+                embodiments.names().join(", ")
+            ),
         )
     })?;
-    let (unified, mask) = embodiment
-        .state_to_unified(&req.state)
-        .map_err(|e| RequestError::new(ErrorKind::BadState, format!("state for {}: {e}", embodiment.name)))?;
+    let (unified, mask) = embodiment.state_to_unified(&req.state).map_err(|e| {
+        RequestError::new(
+            ErrorKind::BadState,
+            format!("state for {}: {e}", embodiment.name),
+        )
+    })?;
     check_state_range(&embodiment, &req.state, limits.state_limit_margin)?;
     if req.instruction.len() > limits.max_instruction_bytes {
         return Err(RequestError::new(
             ErrorKind::TooLarge,
-            format!("instruction of {} bytes exceeds the {}-byte limit", req.instruction.len(), limits.max_instruction_bytes),
+            format!(
+                "instruction of {} bytes exceeds the {}-byte limit",
+                req.instruction.len(),
+                limits.max_instruction_bytes
+            ),
         ));
     }
-    let frames = prepare_frames(&req, &embodiment, limits)?;
+    let frames = prepare_frames(&req, &embodiment, limits, images)?;
     let header = req.header.unwrap_or_default();
     Ok(PreparedRequest {
         request_id: req.request_id,
@@ -184,7 +220,11 @@ pub fn prepare(
         instruction_id: req.instruction_id,
         episode_id: req.episode_id,
         state_stamp_ns: req.state_stamp_ns,
-        noise_seed: if req.noise_seed == 0 { fallback_seed.max(1) } else { req.noise_seed },
+        noise_seed: if req.noise_seed == 0 {
+            fallback_seed.max(1)
+        } else {
+            req.noise_seed
+        },
         frames,
         decode_ns,
         preprocess_ns: started.elapsed().as_nanos() as u64,
@@ -193,7 +233,11 @@ pub fn prepare(
 
 /// Refuses states far outside the joint limits (wrong units or wrong joint order); states just
 /// past a limit, as sensors report at an end stop, pass.
-fn check_state_range(embodiment: &Embodiment, state: &[f32], margin: f32) -> Result<(), RequestError> {
+fn check_state_range(
+    embodiment: &Embodiment,
+    state: &[f32],
+    margin: f32,
+) -> Result<(), RequestError> {
     for (j, &v) in embodiment.joints.iter().zip(state) {
         let slack = margin * (j.position_max - j.position_min);
         if v < j.position_min - slack || v > j.position_max + slack {
@@ -215,6 +259,7 @@ fn prepare_frames(
     req: &InferenceRequest,
     embodiment: &Embodiment,
     limits: &Limits,
+    images: &ImagePreprocessor,
 ) -> Result<Vec<Option<PreparedFrame>>, RequestError> {
     let cams = &embodiment.cameras;
     let mut slots: Vec<Option<usize>> = vec![None; 2 * cams.len()];
@@ -222,21 +267,31 @@ fn prepare_frames(
         let c = cams.iter().position(|c| *c == img.camera).ok_or_else(|| {
             RequestError::new(
                 ErrorKind::BadImage,
-                format!("images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}", img.camera, embodiment.name),
+                format!(
+                    "images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}",
+                    img.camera, embodiment.name
+                ),
             )
         })?;
         let slot = img.history_index as usize * cams.len() + c;
         if slots[slot].replace(i).is_some() {
             return Err(RequestError::new(
                 ErrorKind::BadImage,
-                format!("images[{i}]: a second entry for camera {:?} at history index {}", img.camera, img.history_index),
+                format!(
+                    "images[{i}]: a second entry for camera {:?} at history index {}",
+                    img.camera, img.history_index
+                ),
             ));
         }
     }
     let mut frames = Vec::with_capacity(slots.len());
     for (slot, entry) in slots.into_iter().enumerate() {
         let camera = &cams[slot % cams.len()];
-        let when = if slot < cams.len() { "t-1 (history_index 0)" } else { "t (history_index 1)" };
+        let when = if slot < cams.len() {
+            "t-1 (history_index 0)"
+        } else {
+            "t (history_index 1)"
+        };
         let Some(i) = entry else {
             return Err(RequestError::new(
                 ErrorKind::MissingCamera,
@@ -250,26 +305,50 @@ fn prepare_frames(
         }
         let at = format!("images[{i}] ({camera} at {when})");
         if !img.format.eq_ignore_ascii_case("jpeg") {
-            return Err(RequestError::new(ErrorKind::BadImage, format!("{at}: format {:?}; only \"jpeg\" is accepted", img.format)));
+            return Err(RequestError::new(
+                ErrorKind::BadImage,
+                format!("{at}: format {:?}; only \"jpeg\" is accepted", img.format),
+            ));
         }
         if img.data.is_empty() {
-            return Err(RequestError::new(ErrorKind::BadImage, format!("{at}: no image bytes and not marked missing")));
+            return Err(RequestError::new(
+                ErrorKind::BadImage,
+                format!("{at}: no image bytes and not marked missing"),
+            ));
         }
         if img.data.len() > limits.max_image_bytes {
             return Err(RequestError::new(
                 ErrorKind::TooLarge,
-                format!("{at}: {} bytes exceed the {}-byte image limit", img.data.len(), limits.max_image_bytes),
+                format!(
+                    "{at}: {} bytes exceed the {}-byte image limit",
+                    img.data.len(),
+                    limits.max_image_bytes
+                ),
             ));
         }
-        let (w, h) = jpeg_dimensions(&img.data).map_err(|m| RequestError::new(ErrorKind::BadImage, format!("{at}: {m}")))?;
+        let (w, h) = jpeg_dimensions(&img.data)
+            .map_err(|m| RequestError::new(ErrorKind::BadImage, format!("{at}: {m}")))?;
         if w > limits.max_image_side || h > limits.max_image_side {
             return Err(RequestError::new(
                 ErrorKind::TooLarge,
-                format!("{at}: {w}x{h} exceeds the {} pixel side limit", limits.max_image_side),
+                format!(
+                    "{at}: {w}x{h} exceeds the {} pixel side limit",
+                    limits.max_image_side
+                ),
             ));
         }
-        let image = RgbImage::from_jpeg(&img.data).map_err(|e| RequestError::new(ErrorKind::BadImage, format!("{at}: {e}")))?;
-        frames.push(Some(PreparedFrame { key: FrameKey::of_jpeg(camera, &img.data), image }));
+        let bad = |e: crate::encoders::EncoderError| {
+            RequestError::new(ErrorKind::BadImage, format!("{at}: {e}"))
+        };
+        let image = RgbImage::from_jpeg(&img.data).map_err(bad)?;
+        let image = image
+            .expand_to_square(images.background)
+            .resize_bicubic(images.size, images.size)
+            .map_err(bad)?;
+        frames.push(Some(PreparedFrame {
+            key: FrameKey::of_jpeg(camera, &img.data),
+            image,
+        }));
     }
     Ok(frames)
 }
@@ -284,7 +363,9 @@ fn jpeg_dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
         return Err("JPEG stream has no end-of-image marker (truncated?)".into());
     }
     let mut decoder = zune_jpeg::JpegDecoder::new(ZCursor::new(bytes));
-    decoder.decode_headers().map_err(|e| format!("not a JPEG: {e:?}"))?;
+    decoder
+        .decode_headers()
+        .map_err(|e| format!("not a JPEG: {e:?}"))?;
     let info = decoder.info().ok_or("not a JPEG: no frame header")?;
     Ok((usize::from(info.width), usize::from(info.height)))
 }
@@ -298,7 +379,9 @@ mod tests {
     fn jpeg(w: usize, h: usize) -> Vec<u8> {
         let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
         let mut out = Vec::new();
-        jpeg_encoder::Encoder::new(&mut out, 90).encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb).unwrap();
+        jpeg_encoder::Encoder::new(&mut out, 90)
+            .encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
         out
     }
 
@@ -314,7 +397,11 @@ mod tests {
                     missing: h == 0 && cam == "left_wrist",
                     stamp_ns: 1,
                     format: "jpeg".into(),
-                    data: if h == 0 && cam == "left_wrist" { vec![] } else { frame.clone() },
+                    data: if h == 0 && cam == "left_wrist" {
+                        vec![]
+                    } else {
+                        frame.clone()
+                    },
                 });
             }
         }
@@ -334,8 +421,19 @@ mod tests {
     fn run(req: &InferenceRequest) -> Result<PreparedRequest, RequestError> {
         let limits = Limits::default();
         let bytes = codec::encode(req);
-        let decoded = decode(&bytes, Some(&codec::encoding::<InferenceRequest>()), &limits)?;
-        prepare(decoded, &Embodiments::load(&[]).unwrap(), &limits, 99, 0)
+        let decoded = decode(
+            &bytes,
+            Some(&codec::encoding::<InferenceRequest>()),
+            &limits,
+        )?;
+        prepare(
+            decoded,
+            &Embodiments::load(&[]).unwrap(),
+            &limits,
+            &ImagePreprocessor::rdt(16),
+            99,
+            0,
+        )
     }
 
     #[test]
@@ -345,12 +443,22 @@ mod tests {
         assert_eq!(p.mask.iter().sum::<f32>(), 14.0);
         assert_eq!(p.frames.len(), 6);
         assert!(p.frames[2].is_none(), "left wrist t-1 is missing");
-        assert!(p.frames.iter().enumerate().all(|(i, f)| i == 2 || f.is_some()));
+        assert!(p
+            .frames
+            .iter()
+            .enumerate()
+            .all(|(i, f)| i == 2 || f.is_some()));
         assert_eq!(p.noise_seed, 99);
         assert_eq!(p.robot_id, "r1");
         // The same bytes from the same camera share a cache key across history slots.
-        assert_eq!(p.frames[0].as_ref().unwrap().key, p.frames[3].as_ref().unwrap().key);
-        assert_ne!(p.frames[0].as_ref().unwrap().key, p.frames[1].as_ref().unwrap().key);
+        assert_eq!(
+            p.frames[0].as_ref().unwrap().key,
+            p.frames[3].as_ref().unwrap().key
+        );
+        assert_ne!(
+            p.frames[0].as_ref().unwrap().key,
+            p.frames[1].as_ref().unwrap().key
+        );
     }
 
     #[test]
@@ -408,9 +516,19 @@ mod tests {
             let err = run(&r).expect_err(&format!("case {i} should fail"));
             assert_eq!(err.kind, kind, "case {i}: {err}");
         }
-        let garbage = decode(b"\xff\xff\xff", Some(&codec::encoding::<InferenceRequest>()), &limits).unwrap_err();
+        let garbage = decode(
+            b"\xff\xff\xff",
+            Some(&codec::encoding::<InferenceRequest>()),
+            &limits,
+        )
+        .unwrap_err();
         assert_eq!(garbage.kind, ErrorKind::Decode);
-        let wrong_type = decode(&codec::encode(&request()), Some(&Encoding::TEXT_PLAIN), &limits).unwrap_err();
+        let wrong_type = decode(
+            &codec::encode(&request()),
+            Some(&Encoding::TEXT_PLAIN),
+            &limits,
+        )
+        .unwrap_err();
         assert_eq!(wrong_type.kind, ErrorKind::Decode);
         let big = decode(&vec![0; limits.max_request_bytes + 1], None, &limits).unwrap_err();
         assert_eq!(big.kind, ErrorKind::TooLarge);

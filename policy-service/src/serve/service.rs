@@ -7,7 +7,7 @@
 //! ```
 //!
 //! Zenoh's callback threads only enqueue (or answer "overloaded"); everything heavy runs on the
-//! service's own threads. The liveliness token and the queryable are undeclared before the
+//! service's own threads. The liveliness token and the queryables are undeclared before the
 //! workers stop, so a replica takes over the key space while in-flight requests still finish.
 
 use super::batcher::{BatchQueue, PushError, Queued};
@@ -16,8 +16,8 @@ use super::model::{ModelError, ModelStack};
 use super::request::{self, EmbodimentFileError, Embodiments, PreparedRequest, RequestError};
 use super::status::{policy_status, ServiceInfo, ServiceStats, StatsSnapshot};
 use schemas::codec;
-use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
 use schemas::messages::HeaderSource;
+use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc, Arc};
@@ -40,11 +40,17 @@ pub enum ServeError {
     #[error("zenoh: {what}: {message}")]
     Zenoh { what: &'static str, message: String },
     #[error("cannot start the {what} thread: {source}")]
-    Thread { what: &'static str, source: std::io::Error },
+    Thread {
+        what: &'static str,
+        source: std::io::Error,
+    },
 }
 
 fn zenoh_err(what: &'static str) -> impl FnOnce(zenoh::Error) -> ServeError {
-    move |e| ServeError::Zenoh { what, message: e.to_string() }
+    move |e| ServeError::Zenoh {
+        what,
+        message: e.to_string(),
+    }
 }
 
 /// A query waiting for a preprocess worker.
@@ -86,7 +92,12 @@ impl Shared {
 
     fn status(&self) -> PolicyStatus {
         let snap = self.stats.snapshot(self.queue_depth());
-        policy_status(self.status_headers.next(), &self.info, &snap, &self.model.cache_counts())
+        policy_status(
+            self.status_headers.next(),
+            &self.info,
+            &snap,
+            &self.model.cache_counts(),
+        )
     }
 
     /// Answers a query with an ErrorReply and counts it.
@@ -100,7 +111,11 @@ impl Shared {
             kind: err.kind as i32,
             message: err.message.clone(),
         };
-        if let Err(e) = query.reply_err(codec::encode(&reply)).encoding(codec::encoding::<ErrorReply>()).wait() {
+        if let Err(e) = query
+            .reply_err(codec::encode(&reply))
+            .encoding(codec::encoding::<ErrorReply>())
+            .wait()
+        {
             tracing::warn!(request_id, "cannot send the error reply: {e}");
         }
     }
@@ -115,10 +130,14 @@ impl Shared {
         }
         match self.intake.push(Incoming { query, arrived }) {
             Ok(()) => {}
-            Err(PushError::Full(inc)) => self.reply_error(&inc.query, 0, &overloaded(self.queue_depth())),
-            Err(PushError::Closed(inc)) => {
-                self.reply_error(&inc.query, 0, &RequestError::new(ErrorKind::Overloaded, "the service is stopping"))
+            Err(PushError::Full(inc)) => {
+                self.reply_error(&inc.query, 0, &overloaded(self.queue_depth()))
             }
+            Err(PushError::Closed(inc)) => self.reply_error(
+                &inc.query,
+                0,
+                &RequestError::new(ErrorKind::Overloaded, "the service is stopping"),
+            ),
         }
     }
 
@@ -134,7 +153,10 @@ impl Shared {
     fn preprocess(&self, Incoming { query, arrived }: Incoming) {
         let started = Instant::now();
         let limits = &self.config.limits;
-        let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let payload = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
         let decoded = request::decode(&payload, query.encoding(), limits);
         let decode_ns = started.elapsed().as_nanos() as u64;
         let mut request_id = match &decoded {
@@ -144,11 +166,23 @@ impl Shared {
         let prepared = decoded.and_then(|req| {
             request_id = req.request_id;
             let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
-            request::prepare(req, &self.embodiments, limits, seed, decode_ns)
+            request::prepare(
+                req,
+                &self.embodiments,
+                limits,
+                self.model.image_preprocessor(),
+                seed,
+                decode_ns,
+            )
         });
         match prepared {
             Ok(request) => {
-                let job = Job { query, arrived, intake_wait: started - arrived, request };
+                let job = Job {
+                    query,
+                    arrived,
+                    intake_wait: started - arrived,
+                    request,
+                };
                 match self.batches.push(job) {
                     Ok(()) => {}
                     Err(PushError::Full(job) | PushError::Closed(job)) => {
@@ -177,7 +211,8 @@ impl Shared {
             Ok(Ok(out)) => out,
             Ok(Err(e)) => {
                 tracing::error!(batch = batch.len(), "forward pass failed: {e}");
-                let err = RequestError::new(ErrorKind::Internal, format!("forward pass failed: {e}"));
+                let err =
+                    RequestError::new(ErrorKind::Internal, format!("forward pass failed: {e}"));
                 for q in &batch {
                     self.reply_error(&q.item.query, q.item.request.request_id, &err);
                 }
@@ -185,7 +220,10 @@ impl Shared {
             }
             Err(_) => {
                 tracing::error!(batch = batch.len(), "forward pass panicked");
-                let err = RequestError::new(ErrorKind::Internal, "forward pass panicked; see the service log");
+                let err = RequestError::new(
+                    ErrorKind::Internal,
+                    "forward pass panicked; see the service log",
+                );
                 for q in &batch {
                     self.reply_error(&q.item.query, q.item.request.request_id, &err);
                 }
@@ -193,12 +231,24 @@ impl Shared {
             }
         };
         let batch_size = batch.len() as u32;
-        for (Queued { item: job, enqueued }, unified) in batch.into_iter().zip(output.actions) {
+        for (
+            Queued {
+                item: job,
+                enqueued,
+            },
+            unified,
+        ) in batch.into_iter().zip(output.actions)
+        {
             let r = &job.request;
             let native = unified.map_err(|e| model_error(&e)).and_then(|u| {
-                r.embodiment.unified_to_native_chunk(&u, output.horizon).map_err(|e| {
-                    RequestError::new(ErrorKind::Internal, format!("model output for {}: {e}", r.embodiment.name))
-                })
+                r.embodiment
+                    .unified_to_native_chunk(&u, output.horizon)
+                    .map_err(|e| {
+                        RequestError::new(
+                            ErrorKind::Internal,
+                            format!("model output for {}: {e}", r.embodiment.name),
+                        )
+                    })
             });
             let native = match native {
                 Ok(n) => n,
@@ -265,7 +315,11 @@ impl Shared {
             Ok(k) => k,
             Err(e) => return tracing::error!("status key: {e}"),
         };
-        let publisher = match session.declare_publisher(key).encoding(codec::encoding::<PolicyStatus>()).wait() {
+        let publisher = match session
+            .declare_publisher(key)
+            .encoding(codec::encoding::<PolicyStatus>())
+            .wait()
+        {
             Ok(p) => p,
             Err(e) => return tracing::error!("cannot declare the status publisher: {e}"),
         };
@@ -286,15 +340,19 @@ impl Shared {
 /// hold is the client's to fix; anything else is the service's.
 fn model_error(e: &ModelError) -> RequestError {
     match e {
-        ModelError::Encoder { source: crate::encoders::EncoderError::UnknownInstruction { .. }, .. } => {
-            RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}"))
-        }
+        ModelError::Encoder {
+            source: crate::encoders::EncoderError::UnknownInstruction { .. },
+            ..
+        } => RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}")),
         _ => RequestError::new(ErrorKind::Internal, e.to_string()),
     }
 }
 
 fn overloaded(depth: usize) -> RequestError {
-    RequestError::new(ErrorKind::Overloaded, format!("{depth} requests are already waiting; retry later or add a replica"))
+    RequestError::new(
+        ErrorKind::Overloaded,
+        format!("{depth} requests are already waiting; retry later or add a replica"),
+    )
 }
 
 /// SplitMix64: turns a counter into well-spread seeds.
@@ -313,13 +371,19 @@ impl Service {
     /// the model loads (seconds for RDT-1B); call it from a plain thread, not an async task.
     pub fn start(config: ServeConfig) -> Result<ServiceHandle, ServeError> {
         let zconfig = config.zenoh_config()?;
-        let session = zenoh::open(zconfig).wait().map_err(zenoh_err("opening the session"))?;
+        let session = zenoh::open(zconfig)
+            .wait()
+            .map_err(zenoh_err("opening the session"))?;
         Self::start_on(config, session, true)
     }
 
     /// Serves on an existing session (a one-process demo shares one session between parts).
     /// `owns_session`: close the session when the service stops.
-    pub fn start_on(config: ServeConfig, session: Session, owns_session: bool) -> Result<ServiceHandle, ServeError> {
+    pub fn start_on(
+        config: ServeConfig,
+        session: Session,
+        owns_session: bool,
+    ) -> Result<ServiceHandle, ServeError> {
         config.validate("config")?;
         let embodiments = Embodiments::load(&config.embodiments)?;
         let model = ModelStack::load(&config)?;
@@ -364,46 +428,71 @@ impl Service {
 
         let mut threads = Vec::new();
         let spawn = |name: String, what: &'static str, f: Box<dyn FnOnce() + Send>| {
-            std::thread::Builder::new().name(name).spawn(f).map_err(|source| ServeError::Thread { what, source })
+            std::thread::Builder::new()
+                .name(name)
+                .spawn(f)
+                .map_err(|source| ServeError::Thread { what, source })
         };
         for i in 0..shared.config.batching.preprocess_workers {
             let s = shared.clone();
-            threads.push(spawn(format!("preprocess-{i}"), "preprocess", Box::new(move || s.preprocess_loop()))?);
+            threads.push(spawn(
+                format!("preprocess-{i}"),
+                "preprocess",
+                Box::new(move || s.preprocess_loop()),
+            )?);
         }
         let s = shared.clone();
-        threads.push(spawn("inference".into(), "inference", Box::new(move || s.inference_loop()))?);
+        threads.push(spawn(
+            "inference".into(),
+            "inference",
+            Box::new(move || s.inference_loop()),
+        )?);
         let (stop_tx, stop_rx) = mpsc::channel();
         let (s, sess) = (shared.clone(), session.clone());
-        threads.push(spawn("status".into(), "status", Box::new(move || s.status_loop(&sess, stop_rx)))?);
+        threads.push(spawn(
+            "status".into(),
+            "status",
+            Box::new(move || s.status_loop(&sess, stop_rx)),
+        )?);
 
         let mut handle = ServiceHandle {
             shared: shared.clone(),
             session: session.clone(),
             owns_session,
-            queryable: None,
+            queryables: Vec::new(),
             token: None,
             threads,
             stop: Some(stop_tx),
         };
-        // One complete queryable on the whole inference key space: with Zenoh's default
-        // QueryTarget::BestMatching a query reaches exactly one complete queryable that covers its
-        // key, so of N replicas exactly one computes each request, and when it leaves the next
-        // query is routed to another. (A queryable on `rdt/policy/<id>/infer` alone would not
-        // cover `rdt/policy/*/infer`; BestMatching then falls back to all matches and every
-        // replica would compute every request.)
+        // With `anycast`, the queryable covers the whole inference key space, complete: Zenoh's
+        // default QueryTarget::BestMatching then sends a query on `rdt/policy/*/infer` (or on any
+        // service's key) to exactly one such replica. Without it, the queryable covers only this
+        // service's key: queries addressed to it reach it alone, while a query on the wildcard
+        // is covered by no queryable, so BestMatching delivers it to every service.
+        let key = if shared.config.anycast {
+            schemas::keys::ANY_POLICY_INFER
+        } else {
+            shared.infer_key.as_str()
+        };
         let s = shared.clone();
         let queryable = session
-            .declare_queryable(schemas::keys::ANY_POLICY_INFER)
+            .declare_queryable(key)
             .complete(true)
             .callback(move |query| s.accept(query))
             .wait()
             .map_err(zenoh_err("declaring the infer queryable"))?;
-        handle.queryable = Some(queryable);
-        let alive = schemas::keys::policy_alive(&shared.info.service_id).map_err(|e| ServeError::Zenoh {
-            what: "alive key",
-            message: e.to_string(),
+        handle.queryables.push(queryable);
+        let alive = schemas::keys::policy_alive(&shared.info.service_id).map_err(|e| {
+            ServeError::Zenoh {
+                what: "alive key",
+                message: e.to_string(),
+            }
         })?;
-        let token = session.liveliness().declare_token(alive).wait().map_err(zenoh_err("declaring the liveliness token"))?;
+        let token = session
+            .liveliness()
+            .declare_token(alive)
+            .wait()
+            .map_err(zenoh_err("declaring the liveliness token"))?;
         handle.token = Some(token);
         tracing::info!(key = %shared.infer_key, "serving");
         Ok(handle)
@@ -415,7 +504,7 @@ pub struct ServiceHandle {
     shared: Arc<Shared>,
     session: Session,
     owns_session: bool,
-    queryable: Option<Queryable<()>>,
+    queryables: Vec<Queryable<()>>,
     token: Option<LivelinessToken>,
     threads: Vec<JoinHandle<()>>,
     stop: Option<mpsc::Sender<()>>,
@@ -458,7 +547,7 @@ impl ServiceHandle {
     }
 
     fn shutdown(&mut self) {
-        if let Some(q) = self.queryable.take() {
+        for q in self.queryables.drain(..) {
             if let Err(e) = q.undeclare().wait() {
                 tracing::warn!("undeclaring the queryable: {e}");
             }
@@ -477,7 +566,10 @@ impl ServiceHandle {
             }
         };
         self.shared.intake.close();
-        threads.by_ref().take(self.shared.config.batching.preprocess_workers).for_each(join);
+        threads
+            .by_ref()
+            .take(self.shared.config.batching.preprocess_workers)
+            .for_each(join);
         self.shared.batches.close();
         threads.by_ref().take(1).for_each(join);
         drop(self.stop.take());
@@ -492,7 +584,7 @@ impl ServiceHandle {
 
 impl Drop for ServiceHandle {
     fn drop(&mut self) {
-        if !self.threads.is_empty() || self.queryable.is_some() {
+        if !self.threads.is_empty() || !self.queryables.is_empty() {
             self.shutdown();
         }
     }

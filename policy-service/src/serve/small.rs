@@ -32,6 +32,18 @@ pub fn vision_config() -> VisionConfig {
     cfg
 }
 
+/// Name of [`so400m_shape`] in `vision.config`.
+pub const SO400M_SHAPE: &str = "so400m-shape";
+
+/// A tower with so400m's widths and token grid (27 x 27 patches of 1152, patch 14) on 378 px
+/// inputs: what so400m computes on 384 px (its patch convolution drops the last 6 px), for random
+/// stand-in towers beside real-sized RDT models.
+pub fn so400m_shape() -> VisionConfig {
+    let mut cfg = VisionConfig::paligemma_3b_224();
+    cfg.image_size = 378;
+    cfg
+}
+
 /// The RDT runner: official layout (adaptors, scheduler, 64-step horizon, 128-d unified space)
 /// at hidden 256, depth 6, 8 heads, with token counts matching the tiny encoders.
 pub fn runner_config() -> RunnerConfig {
@@ -41,8 +53,10 @@ pub fn runner_config() -> RunnerConfig {
     cfg.img_token_dim = VISION_HIDDEN;
     cfg.lang_token_dim = TEXT_HIDDEN;
     cfg.model.img_cond_len = FRAMES * patches;
-    cfg.model.img_pos_embed_config =
-        Some(vec![PosEntry { modality: "image".into(), size: PosSize::Grid(vec![2, 3, -(patches as i64)]) }]);
+    cfg.model.img_pos_embed_config = Some(vec![PosEntry {
+        modality: "image".into(),
+        size: PosSize::Grid(vec![2, 3, -(patches as i64)]),
+    }]);
     cfg
 }
 
@@ -82,7 +96,11 @@ pub fn tokenizer() -> Result<T5Tokenizer, EncoderError> {
         serde_json::json!({"id": id, "content": content, "single_word": false, "lstrip": false,
                            "rstrip": false, "normalized": false, "special": true})
     };
-    let mut vocab = vec![serde_json::json!(["<pad>", 0.0]), serde_json::json!(["</s>", 0.0]), serde_json::json!(["<unk>", 0.0])];
+    let mut vocab = vec![
+        serde_json::json!(["<pad>", 0.0]),
+        serde_json::json!(["</s>", 0.0]),
+        serde_json::json!(["<unk>", 0.0]),
+    ];
     vocab.extend(alphabet().map(|c| serde_json::json!([c.to_string(), -1.0])));
     let json = serde_json::json!({
         "version": "1.0",
@@ -116,7 +134,11 @@ mod tests {
         assert_eq!(*ids.last().unwrap(), 1, "ends in </s>");
         assert_ne!(ids[0], ids[1]);
         assert_eq!(ids[0], tok.encode("a").unwrap()[0]);
-        assert_eq!(tok.encode("é").unwrap(), vec![2, 1], "unknown characters are <unk>");
+        assert_eq!(
+            tok.encode("é").unwrap(),
+            vec![2, 1],
+            "unknown characters are <unk>"
+        );
         assert!(tok.vocab_size() <= t5_config().vocab_size);
     }
 

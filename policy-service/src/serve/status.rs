@@ -84,17 +84,29 @@ impl ServiceStats {
     /// A forward pass over `size` requests ran.
     pub fn record_batch(&self, size: usize) {
         self.batches.fetch_add(1, Ordering::Relaxed);
-        self.batched_requests.fetch_add(size as u64, Ordering::Relaxed);
+        self.batched_requests
+            .fetch_add(size as u64, Ordering::Relaxed);
     }
 
     /// An error reply of this kind was sent.
     pub fn record_error(&self, kind: ErrorKind) {
-        *self.errors.lock().unwrap_or_else(|e| e.into_inner()).entry(kind as i32).or_insert(0) += 1;
+        *self
+            .errors
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(kind as i32)
+            .or_insert(0) += 1;
     }
 
     /// The counters now; `queue_depth` is what the service's queues hold.
     pub fn snapshot(&self, queue_depth: usize) -> StatsSnapshot {
-        let mut lat: Vec<u64> = self.latencies_ns.lock().unwrap_or_else(|e| e.into_inner()).iter().copied().collect();
+        let mut lat: Vec<u64> = self
+            .latencies_ns
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .copied()
+            .collect();
         lat.sort_unstable();
         let errors = self
             .errors
@@ -145,7 +157,12 @@ pub struct CacheCounts {
 
 /// The PolicyStatus message for this snapshot; `caches` are named counters such as
 /// (`instructions`, counts) and (`frames`, counts).
-pub fn policy_status(header: Header, info: &ServiceInfo, snap: &StatsSnapshot, caches: &[(&str, CacheCounts)]) -> PolicyStatus {
+pub fn policy_status(
+    header: Header,
+    info: &ServiceInfo,
+    snap: &StatsSnapshot,
+    caches: &[(&str, CacheCounts)],
+) -> PolicyStatus {
     PolicyStatus {
         header: Some(header),
         service_id: info.service_id.clone(),
@@ -158,13 +175,26 @@ pub fn policy_status(header: Header, info: &ServiceInfo, snap: &StatsSnapshot, c
         latency_p50_ms: snap.latency_p50_ms,
         latency_p95_ms: snap.latency_p95_ms,
         requests_served: snap.served,
-        errors: snap.errors.iter().map(|(&k, &v)| Counter { name: kind_name(k), value: v }).collect(),
+        errors: snap
+            .errors
+            .iter()
+            .map(|(&k, &v)| Counter {
+                name: kind_name(k),
+                value: v,
+            })
+            .collect(),
         caches: caches
             .iter()
             .flat_map(|(name, c)| {
                 [
-                    Counter { name: format!("{name}_hits"), value: c.hits },
-                    Counter { name: format!("{name}_misses"), value: c.misses },
+                    Counter {
+                        name: format!("{name}_hits"),
+                        value: c.hits,
+                    },
+                    Counter {
+                        name: format!("{name}_misses"),
+                        value: c.misses,
+                    },
                 ]
             })
             .collect(),
@@ -209,10 +239,19 @@ mod tests {
             trained: false,
             max_batch: 4,
         };
-        let msg = policy_status(Header::default(), &info, &snap, &[("frames", CacheCounts { hits: 5, misses: 1 })]);
+        let msg = policy_status(
+            Header::default(),
+            &info,
+            &snap,
+            &[("frames", CacheCounts { hits: 5, misses: 1 })],
+        );
         assert!(!msg.trained);
         assert_eq!(msg.requests_served, 20);
-        let names: Vec<(&str, u64)> = msg.errors.iter().map(|c| (c.name.as_str(), c.value)).collect();
+        let names: Vec<(&str, u64)> = msg
+            .errors
+            .iter()
+            .map(|c| (c.name.as_str(), c.value))
+            .collect();
         assert_eq!(names, [("bad_image", 2), ("overloaded", 1)]);
         assert_eq!(msg.caches[0].name, "frames_hits");
         assert_eq!(msg.caches[0].value, 5);
