@@ -542,11 +542,12 @@ fn track(q: f64, target: f64, v_max: f64, h: f64) -> f64 {
     q + step.clamp(-limit, limit)
 }
 
-/// A free cube falls until it rests, then settles flat keeping its heading.
+/// A free cube falls until it rests, then settles flat keeping its heading. One let go of
+/// inside the table (fingers do not collide with it) comes to rest on top of it.
 fn fall(cube: &mut Cube, h: f64) {
     let rest = cube.rest_z();
     let z = cube.pose.translation.z;
-    if z <= rest + 1e-9 && cube.fall_speed == 0.0 {
+    if (z - rest).abs() <= 1e-9 && cube.fall_speed == 0.0 {
         return;
     }
     cube.fall_speed += GRAVITY * h;
