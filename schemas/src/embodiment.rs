@@ -380,7 +380,7 @@ impl Embodiment {
     /// [`Self::unified_to_native_chunk`] on the used slots (training targets, evaluation).
     pub fn native_to_unified_chunk(&self, native: &[f32]) -> Result<Vec<f32>, MappingError> {
         let dims = self.dims();
-        if native.is_empty() || native.len() % dims != 0 {
+        if native.is_empty() || !native.len().is_multiple_of(dims) {
             return Err(MappingError::WrongLength {
                 expected: dims,
                 got: native.len(),
