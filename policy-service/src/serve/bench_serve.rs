@@ -253,7 +253,7 @@ struct Samples {
 
 impl Samples {
     fn add(&mut self, answer: &client::Answer, request_bytes: usize) {
-        let t = answer.chunk.timings.clone().unwrap_or_default();
+        let t = answer.chunk.timings.unwrap_or_default();
         let rtt = answer.rtt.as_nanos() as u64;
         self.rtt.push(rtt);
         self.service.push(t.total_ns);

@@ -23,7 +23,7 @@ pub enum ClientError {
     NoReply { key: String, timeout: Duration },
     /// The service refused the request.
     #[error("{}", refusal(.reply))]
-    Refused { reply: ErrorReply },
+    Refused { reply: Box<ErrorReply> },
     /// Zenoh timed out or the replier's error was not an ErrorReply.
     #[error("error reply on {key}: {message}")]
     Transport { key: String, message: String },
@@ -107,7 +107,9 @@ pub fn infer_bytes(
         Err(err) => {
             let bytes = err.payload().to_bytes();
             match codec::decode::<ErrorReply>(&bytes, err.encoding()) {
-                Ok(reply) => Err(ClientError::Refused { reply }),
+                Ok(reply) => Err(ClientError::Refused {
+                    reply: Box::new(reply),
+                }),
                 Err(_) => Err(ClientError::Transport {
                     key: key.to_string(),
                     message: String::from_utf8_lossy(&bytes).into_owned(),

@@ -19,15 +19,16 @@
 //! *different* models that agents address by name set `anycast = false`. Clients should ask with
 //! `ConsolidationMode::None` (see [`client`]).
 //!
-//! - [`config`]: `policy.toml`.
-//! - [`request`]: decode, validate and map one request to model inputs.
-//! - [`batcher`]: the queue that groups concurrent requests into one forward pass.
-//! - [`model`]: RDT + SigLIP + the language path, loaded from the config, run on a batch.
-//! - [`small`]: the built-in demo model that needs no downloaded file.
-//! - [`status`]: counters, latency percentiles and the PolicyStatus message.
-//! - [`service`]: the queryable, the worker threads and the [`ServiceHandle`].
-//! - [`client`]: the asking side, with the query settings replicas rely on.
-//! - [`bench_serve`]: `policy-service bench-serve`.
+//! Modules:
+//! - [`config`] reads `policy.toml`.
+//! - [`request`] decodes, validates and maps one request to model inputs.
+//! - [`batcher`] is the queue that groups concurrent requests into one forward pass.
+//! - [`model`] holds RDT + SigLIP + the language path, loaded from the config, run on a batch.
+//! - [`small`] is the built-in demo model that needs no downloaded file.
+//! - [`status`] keeps counters and latency percentiles and builds PolicyStatus.
+//! - [`service`] runs the queryable, the worker threads and the [`ServiceHandle`].
+//! - [`client`] is the asking side, with the query settings replicas rely on.
+//! - [`bench_serve`] is `policy-service bench-serve`.
 //!
 //! ```no_run
 //! use policy_service::serve::{ServeConfig, Service};

@@ -26,16 +26,17 @@ use rand_distr::{Distribution, StandardNormal};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// A model that cannot be built or run, naming the part.
+/// A model that cannot be built or run, naming the part. (Sources are boxed: these errors
+/// travel through every `Result` of the serving path.)
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     #[error("RDT: {0}")]
-    Rdt(#[from] RdtError),
+    Rdt(Box<RdtError>),
     #[error("{part}: {source}")]
     Encoder {
         part: &'static str,
         #[source]
-        source: EncoderError,
+        source: Box<EncoderError>,
     },
     #[error("{field}: {message}")]
     Config {
@@ -50,16 +51,38 @@ pub enum ModelError {
     Tensor {
         context: &'static str,
         #[source]
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
 }
 
+impl From<RdtError> for ModelError {
+    fn from(e: RdtError) -> Self {
+        ModelError::Rdt(Box::new(e))
+    }
+}
+
+impl ModelError {
+    /// The encoder error inside, if this is one.
+    pub fn encoder_error(&self) -> Option<&EncoderError> {
+        match self {
+            ModelError::Encoder { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
 fn tensor_err(context: &'static str) -> impl FnOnce(candle_core::Error) -> ModelError {
-    move |source| ModelError::Tensor { context, source }
+    move |source| ModelError::Tensor {
+        context,
+        source: Box::new(source),
+    }
 }
 
 fn encoder_err(part: &'static str) -> impl FnOnce(EncoderError) -> ModelError {
-    move |source| ModelError::Encoder { part, source }
+    move |source| ModelError::Encoder {
+        part,
+        source: Box::new(source),
+    }
 }
 
 /// The chunks of one forward pass and what its stages cost.

@@ -339,11 +339,10 @@ impl Shared {
 /// The wire kind of a per-request model failure: an instruction the precomputed table does not
 /// hold is the client's to fix; anything else is the service's.
 fn model_error(e: &ModelError) -> RequestError {
-    match e {
-        ModelError::Encoder {
-            source: crate::encoders::EncoderError::UnknownInstruction { .. },
-            ..
-        } => RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}")),
+    match e.encoder_error() {
+        Some(crate::encoders::EncoderError::UnknownInstruction { .. }) => {
+            RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}"))
+        }
         _ => RequestError::new(ErrorKind::Internal, e.to_string()),
     }
 }
