@@ -47,7 +47,10 @@ fn success_holds_for_the_right_reasons() {
         assert!(red.lift() >= LIFT_HEIGHT);
         // The other cubes were not disturbed.
         for color in [CubeColor::Green, CubeColor::Blue] {
-            assert!(w.cube(color).unwrap().lift().abs() < 1e-9, "{color:?} moved");
+            assert!(
+                w.cube(color).unwrap().lift().abs() < 1e-9,
+                "{color:?} moved"
+            );
         }
     });
     // The same world does not count for the other arm's task.
@@ -83,12 +86,18 @@ fn expert_commands_are_within_limits_and_speed() {
         let mut previous: Option<Vec<f32>> = None;
         for _ in 0..tick_budget(task) {
             let command = s.with_world(|w| expert.next_command(w));
-            embodiment.validate_command(&command).unwrap_or_else(|e| panic!("{task}: {e}"));
+            embodiment
+                .validate_command(&command)
+                .unwrap_or_else(|e| panic!("{task}: {e}"));
             if let Some(prev) = &previous {
                 for ((j, a), b) in embodiment.joints.iter().zip(prev).zip(&command) {
                     let step = (b - a).abs();
                     let allowed = j.command_velocity_max() * dt;
-                    assert!(step <= allowed * 1.0001, "{task}: {} moved {step} > {allowed} in one tick", j.name);
+                    assert!(
+                        step <= allowed * 1.0001,
+                        "{task}: {} moved {step} > {allowed} in one tick",
+                        j.name
+                    );
                 }
             }
             s.command(&command).unwrap();

@@ -13,7 +13,10 @@ use sim_common::{aloha, decode, mean_rgb, run_expert, sim, sim_sized, TICK};
 use std::sync::Arc;
 
 fn resting_at(x: f64, y: f64) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::new(x, y, CUBE_SIZE / 2.0), UnitQuaternion::identity())
+    Isometry3::from_parts(
+        Translation3::new(x, y, CUBE_SIZE / 2.0),
+        UnitQuaternion::identity(),
+    )
 }
 
 /// Whether a pixel is clearly the cube colour: that channel bright enough and dominant, whatever
@@ -29,49 +32,88 @@ fn is_colour(rgb: [f32; 3], color: CubeColor) -> bool {
 
 /// Pixel coordinates of a world point in a camera, as integers.
 fn pixel(s: &SimRobot, camera: &str, p: Vec3) -> (usize, usize) {
-    let px = s.camera_view(camera).unwrap().project(p).expect("point is in view");
+    let px = s
+        .camera_view(camera)
+        .unwrap()
+        .project(p)
+        .expect("point is in view");
     (px.x as usize, px.y as usize)
 }
 
 #[test]
 fn cubes_placed_at_known_points_appear_at_their_projected_pixels() {
     let s = sim(Task::LiftRedLeft, 0);
-    let spots = [(CubeColor::Red, 0.40, 0.10), (CubeColor::Green, 0.30, -0.12), (CubeColor::Blue, 0.50, 0.0)];
+    let spots = [
+        (CubeColor::Red, 0.40, 0.10),
+        (CubeColor::Green, 0.30, -0.12),
+        (CubeColor::Blue, 0.50, 0.0),
+    ];
     for (color, x, y) in spots {
-        s.with_world_mut(|w| w.place_cube(color, resting_at(x, y))).unwrap();
+        s.with_world_mut(|w| w.place_cube(color, resting_at(x, y)))
+            .unwrap();
     }
     let frame = s.capture("exterior").unwrap();
     let (pixels, width, _) = decode(&frame);
     for (color, x, y) in spots {
         // The centre of the top face, which the exterior camera looks down on.
-        let (px, py) = pixel(&s, "exterior", Vec3::new(x as f32, y as f32, CUBE_SIZE as f32));
+        let (px, py) = pixel(
+            &s,
+            "exterior",
+            Vec3::new(x as f32, y as f32, CUBE_SIZE as f32),
+        );
         let seen = mean_rgb(&pixels, width, px, py, 1);
-        assert!(is_colour(seen, color), "{color:?} cube at ({x}, {y}) -> pixel ({px}, {py}) shows {seen:?}");
+        assert!(
+            is_colour(seen, color),
+            "{color:?} cube at ({x}, {y}) -> pixel ({px}, {py}) shows {seen:?}"
+        );
     }
     // A bare patch of table between them is table-coloured, not any cube's.
     let (px, py) = pixel(&s, "exterior", Vec3::new(0.45, -0.20, 0.0));
     let table = mean_rgb(&pixels, width, px, py, 1);
-    assert!(CubeColor::ALL.iter().all(|&c| !is_colour(table, c)), "table patch looks like a cube: {table:?}");
-    assert!(table[0] > table[1] && table[1] > table[2], "table should be brown: {table:?}");
+    assert!(
+        CubeColor::ALL.iter().all(|&c| !is_colour(table, c)),
+        "table patch looks like a cube: {table:?}"
+    );
+    assert!(
+        table[0] > table[1] && table[1] > table[2],
+        "table should be brown: {table:?}"
+    );
 }
 
 #[test]
 fn moving_a_cube_moves_its_pixels_and_left_is_left() {
     let s = sim(Task::LiftRedLeft, 0);
-    s.with_world_mut(|w| w.place_cube(CubeColor::Red, resting_at(0.40, 0.15))).unwrap();
+    s.with_world_mut(|w| w.place_cube(CubeColor::Red, resting_at(0.40, 0.15)))
+        .unwrap();
     let left_of_robot = s.capture("exterior").unwrap();
     let at_left = pixel(&s, "exterior", Vec3::new(0.40, 0.15, 0.04));
-    s.with_world_mut(|w| w.place_cube(CubeColor::Red, resting_at(0.40, -0.15))).unwrap();
+    s.with_world_mut(|w| w.place_cube(CubeColor::Red, resting_at(0.40, -0.15)))
+        .unwrap();
     let right_of_robot = s.capture("exterior").unwrap();
     let at_right = pixel(&s, "exterior", Vec3::new(0.40, -0.15, 0.04));
     // The camera looks forward over the arms, so the robot's left is the image's left.
-    assert!(at_left.0 < 320 && at_right.0 > 320, "{at_left:?} {at_right:?}");
+    assert!(
+        at_left.0 < 320 && at_right.0 > 320,
+        "{at_left:?} {at_right:?}"
+    );
     let (a, w, _) = decode(&left_of_robot);
     let (b, _, _) = decode(&right_of_robot);
-    assert!(is_colour(mean_rgb(&a, w, at_left.0, at_left.1, 1), CubeColor::Red));
-    assert!(!is_colour(mean_rgb(&a, w, at_right.0, at_right.1, 1), CubeColor::Red));
-    assert!(is_colour(mean_rgb(&b, w, at_right.0, at_right.1, 1), CubeColor::Red));
-    assert!(!is_colour(mean_rgb(&b, w, at_left.0, at_left.1, 1), CubeColor::Red));
+    assert!(is_colour(
+        mean_rgb(&a, w, at_left.0, at_left.1, 1),
+        CubeColor::Red
+    ));
+    assert!(!is_colour(
+        mean_rgb(&a, w, at_right.0, at_right.1, 1),
+        CubeColor::Red
+    ));
+    assert!(is_colour(
+        mean_rgb(&b, w, at_right.0, at_right.1, 1),
+        CubeColor::Red
+    ));
+    assert!(!is_colour(
+        mean_rgb(&b, w, at_left.0, at_left.1, 1),
+        CubeColor::Red
+    ));
 }
 
 #[test]
@@ -81,7 +123,10 @@ fn a_wrist_camera_sees_what_is_in_front_of_its_gripper() {
         let tool = s.with_world(|w| w.tool_pose(side));
         let ahead = tool * Point3::new(0.0, 0.0, 0.10);
         s.with_world_mut(|w| {
-            w.place_cube(CubeColor::Blue, Isometry3::from_parts(ahead.coords.into(), tool.rotation))
+            w.place_cube(
+                CubeColor::Blue,
+                Isometry3::from_parts(ahead.coords.into(), tool.rotation),
+            )
         })
         .unwrap();
         let camera = match side {
@@ -90,11 +135,24 @@ fn a_wrist_camera_sees_what_is_in_front_of_its_gripper() {
         };
         let frame = s.capture(camera).unwrap();
         let (pixels, width, _) = decode(&frame);
-        let (px, py) = pixel(&s, camera, Vec3::new(ahead.x as f32, ahead.y as f32, ahead.z as f32));
+        let (px, py) = pixel(
+            &s,
+            camera,
+            Vec3::new(ahead.x as f32, ahead.y as f32, ahead.z as f32),
+        );
         let seen = mean_rgb(&pixels, width, px, py, 2);
-        assert!(is_colour(seen, CubeColor::Blue), "{camera}: pixel ({px}, {py}) shows {seen:?}");
+        assert!(
+            is_colour(seen, CubeColor::Blue),
+            "{camera}: pixel ({px}, {py}) shows {seen:?}"
+        );
         // The cube is in front of this gripper only: the other wrist camera does not see it there.
-        let other = s.capture(if camera == "left_wrist" { "right_wrist" } else { "left_wrist" }).unwrap();
+        let other = s
+            .capture(if camera == "left_wrist" {
+                "right_wrist"
+            } else {
+                "left_wrist"
+            })
+            .unwrap();
         assert_ne!(other.jpeg, frame.jpeg);
     }
 }
@@ -122,9 +180,15 @@ fn different_seeds_place_the_cubes_differently() {
     let poses = |s: &SimRobot| s.with_world(|w| w.cubes.iter().map(|c| c.pose).collect::<Vec<_>>());
     let (pa, pb) = (poses(&a), poses(&b));
     for (x, y) in pa.iter().zip(&pb) {
-        assert!((x.translation.vector - y.translation.vector).norm() > 1e-3, "a cube sits at the same place");
+        assert!(
+            (x.translation.vector - y.translation.vector).norm() > 1e-3,
+            "a cube sits at the same place"
+        );
     }
-    assert_ne!(a.capture("exterior").unwrap().jpeg, b.capture("exterior").unwrap().jpeg);
+    assert_ne!(
+        a.capture("exterior").unwrap().jpeg,
+        b.capture("exterior").unwrap().jpeg
+    );
     // Same seed, same placement, even through a reset.
     let c = sim(Task::LiftRedRight, 7);
     c.reset(1).unwrap();
@@ -133,7 +197,10 @@ fn different_seeds_place_the_cubes_differently() {
 
 /// Sampling factors of each component from a baseline JPEG's SOF0 segment.
 fn sampling_factors(jpeg: &[u8]) -> Vec<u8> {
-    let at = jpeg.windows(2).position(|w| w == [0xFF, 0xC0]).expect("baseline SOF0 marker");
+    let at = jpeg
+        .windows(2)
+        .position(|w| w == [0xFF, 0xC0])
+        .expect("baseline SOF0 marker");
     let n = jpeg[at + 9] as usize;
     (0..n).map(|i| jpeg[at + 10 + i * 3 + 1]).collect()
 }
@@ -150,7 +217,11 @@ fn frames_are_jpeg_at_the_configured_size_with_4_2_0_chroma() {
             let (pixels, dw, dh) = decode(&frame);
             assert_eq!((dw, dh), (w as usize, h as usize));
             assert_eq!(pixels.len(), dw * dh * 3);
-            assert_eq!(sampling_factors(&frame.jpeg), [0x22, 0x11, 0x11], "{camera} {w}x{h}");
+            assert_eq!(
+                sampling_factors(&frame.jpeg),
+                [0x22, 0x11, 0x11],
+                "{camera} {w}x{h}"
+            );
         }
     }
 }
@@ -177,14 +248,34 @@ fn bad_camera_names_and_configs_are_typed_errors() {
     }
     let bad = |config: SimConfig| SimRobot::new(aloha(), config).err();
     let base = SimConfig::default();
-    assert!(matches!(bad(SimConfig { width: 0, ..base }), Some(SimError::Resolution { .. })));
-    assert!(matches!(bad(SimConfig { height: 5000, ..base }), Some(SimError::Resolution { .. })));
-    assert!(matches!(bad(SimConfig { jpeg_quality: 0, ..base }), Some(SimError::Quality(0))));
+    assert!(matches!(
+        bad(SimConfig { width: 0, ..base }),
+        Some(SimError::Resolution { .. })
+    ));
+    assert!(matches!(
+        bad(SimConfig {
+            height: 5000,
+            ..base
+        }),
+        Some(SimError::Resolution { .. })
+    ));
+    assert!(matches!(
+        bad(SimConfig {
+            jpeg_quality: 0,
+            ..base
+        }),
+        Some(SimError::Quality(0))
+    ));
     let mut embodiment = aloha();
     embodiment.cameras[0] = "overhead".into();
-    assert!(matches!(SimRobot::new(embodiment, base).err(), Some(SimError::Camera { .. })));
+    assert!(matches!(
+        SimRobot::new(embodiment, base).err(),
+        Some(SimError::Camera { .. })
+    ));
     let single = schemas::embodiment::Embodiment::builtin("single_arm_6dof").unwrap();
-    let err = SimRobot::new(single, base).err().expect("a one-arm embodiment cannot drive two arms");
+    let err = SimRobot::new(single, base)
+        .err()
+        .expect("a one-arm embodiment cannot drive two arms");
     assert!(err.to_string().contains("left_arm_joint_0_pos"), "{err}");
 }
 
@@ -197,7 +288,9 @@ fn cameras_capture_from_other_threads_while_the_control_thread_commands() {
         .map(|camera| {
             let s = Arc::clone(&s);
             std::thread::spawn(move || {
-                (0..5).map(|_| decode(&s.capture(&camera).unwrap()).1).collect::<Vec<_>>()
+                (0..5)
+                    .map(|_| decode(&s.capture(&camera).unwrap()).1)
+                    .collect::<Vec<_>>()
             })
         })
         .collect();
@@ -205,5 +298,7 @@ fn cameras_capture_from_other_threads_while_the_control_thread_commands() {
     for handle in cameras {
         assert_eq!(handle.join().unwrap(), vec![640; 5]);
     }
-    assert!(s.with_world(|w| w.cube(CubeColor::Red).unwrap().pose.translation.vector != Vector3::zeros()));
+    assert!(s.with_world(
+        |w| w.cube(CubeColor::Red).unwrap().pose.translation.vector != Vector3::zeros()
+    ));
 }

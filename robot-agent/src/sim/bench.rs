@@ -63,7 +63,11 @@ pub enum BenchError {
 
 /// Renders and encodes every camera `frames` times on the calling thread, stepping the sim one
 /// control tick between frames with the task's expert driving.
-pub fn render_three(embodiment: &Embodiment, config: SimConfig, frames: usize) -> Result<RenderBench, BenchError> {
+pub fn render_three(
+    embodiment: &Embodiment,
+    config: SimConfig,
+    frames: usize,
+) -> Result<RenderBench, BenchError> {
     let sim = SimRobot::new(embodiment.clone(), config)?;
     let mut expert = Expert::new(config.task, embodiment);
     let dt = Duration::from_secs_f64(1.0 / embodiment.control_hz);
@@ -96,5 +100,11 @@ pub fn render_three(embodiment: &Embodiment, config: SimConfig, frames: usize) -
             mean_jpeg_bytes: bytes[i] / frames.max(1),
         })
         .collect();
-    Ok(RenderBench { width: config.width, height: config.height, frames, cameras, all_cameras: Stats::of(&all) })
+    Ok(RenderBench {
+        width: config.width,
+        height: config.height,
+        frames,
+        cameras,
+        all_cameras: Stats::of(&all),
+    })
 }

@@ -61,11 +61,23 @@ const FAR: f32 = 20.0;
 
 impl CameraView {
     /// A camera at `eye` looking at `target`, vertical field of view in degrees.
-    pub fn look_at(eye: Vec3, target: Vec3, up: Vec3, fov_y_deg: f32, (width, height): (u32, u32), near: f32) -> Self {
+    pub fn look_at(
+        eye: Vec3,
+        target: Vec3,
+        up: Vec3,
+        fov_y_deg: f32,
+        (width, height): (u32, u32),
+        near: f32,
+    ) -> Self {
         let view = rh::view::look_at_mat4(eye, target, up);
         let aspect = width as f32 / height.max(1) as f32;
         let proj = rh::proj::directx::perspective(fov_y_deg.to_radians(), aspect, near, FAR);
-        Self { eye, view_proj: proj * view, width, height }
+        Self {
+            eye,
+            view_proj: proj * view,
+            width,
+            height,
+        }
     }
 
     /// Pixel coordinates (x right, y down, pixel centres at +0.5) of a world point, or `None`
@@ -76,8 +88,12 @@ impl CameraView {
             return None;
         }
         let ndc = clip.xyz() / clip.w;
-        let px = Vec2::new((ndc.x * 0.5 + 0.5) * self.width as f32, (0.5 - ndc.y * 0.5) * self.height as f32);
-        let inside = px.x >= 0.0 && px.y >= 0.0 && px.x < self.width as f32 && px.y < self.height as f32;
+        let px = Vec2::new(
+            (ndc.x * 0.5 + 0.5) * self.width as f32,
+            (0.5 - ndc.y * 0.5) * self.height as f32,
+        );
+        let inside =
+            px.x >= 0.0 && px.y >= 0.0 && px.x < self.width as f32 && px.y < self.height as f32;
         inside.then_some(px)
     }
 }

@@ -84,7 +84,11 @@ pub struct Expert {
 
 impl Expert {
     pub fn new(task: Task, embodiment: &Embodiment) -> Self {
-        let idle = Goal { pose: Isometry3::identity(), joints: None, gripper: 0.0 };
+        let idle = Goal {
+            pose: Isometry3::identity(),
+            joints: None,
+            gripper: 0.0,
+        };
         Self {
             task,
             embodiment: embodiment.clone(),
@@ -130,8 +134,16 @@ impl Expert {
         if let Some(next) = self.transition(world, &plans) {
             self.enter(next, world, &plans);
         }
-        let state = world.native_vector([&plans[0].joints, &plans[1].joints], [plans[0].gripper, plans[1].gripper]);
-        self.embodiment.joints.iter().zip(state).map(|(j, v)| j.state_to_command(v)).collect()
+        let state = world.native_vector(
+            [&plans[0].joints, &plans[1].joints],
+            [plans[0].gripper, plans[1].gripper],
+        );
+        self.embodiment
+            .joints
+            .iter()
+            .zip(state)
+            .map(|(j, v)| j.state_to_command(v))
+            .collect()
     }
 
     /// The arm that picks the red cube from the table.
@@ -145,9 +157,11 @@ impl Expert {
     /// One tick of motion toward `goal`: a joint-space line, or a Cartesian setpoint step.
     fn track(&self, world: &World, side: Side, plan: ArmPlan, goal: &Goal) -> ArmPlan {
         let arm = world.arm(side);
-        let step_limits: [f64; ARM_DOF] = std::array::from_fn(|k| VELOCITY_MARGIN * arm.velocity_max()[k] * self.dt);
+        let step_limits: [f64; ARM_DOF] =
+            std::array::from_fn(|k| VELOCITY_MARGIN * arm.velocity_max()[k] * self.dt);
         let gripper_limit = VELOCITY_MARGIN * arm.gripper_velocity_max() * self.dt;
-        let gripper = plan.gripper + (goal.gripper - plan.gripper).clamp(-gripper_limit, gripper_limit);
+        let gripper =
+            plan.gripper + (goal.gripper - plan.gripper).clamp(-gripper_limit, gripper_limit);
         let joints = match goal.joints {
             Some(target) => {
                 // All joints arrive together: scale the step by the joint that needs longest.
@@ -157,20 +171,38 @@ impl Expert {
                 std::array::from_fn(|k| plan.joints[k] + (target[k] - plan.joints[k]) / ticks)
             }
             None => {
-                let setpoint =
-                    step_toward(&plan.setpoint, &goal.pose, LINEAR_SPEED * self.dt, ANGULAR_SPEED * self.dt);
+                let setpoint = step_toward(
+                    &plan.setpoint,
+                    &goal.pose,
+                    LINEAR_SPEED * self.dt,
+                    ANGULAR_SPEED * self.dt,
+                );
                 let local = arm.base.inverse() * setpoint;
-                let opts = IkOptions { max_iterations: 30, ..IkOptions::default() };
-                let solution = world.model().solve_ik(&local, &plan.joints, arm.limits(), &opts);
+                let opts = IkOptions {
+                    max_iterations: 30,
+                    ..IkOptions::default()
+                };
+                let solution = world
+                    .model()
+                    .solve_ik(&local, &plan.joints, arm.limits(), &opts);
                 let mut joints = plan.joints;
                 for k in 0..ARM_DOF {
-                    joints[k] += (solution.joints[k] - plan.joints[k]).clamp(-step_limits[k], step_limits[k]);
+                    joints[k] += (solution.joints[k] - plan.joints[k])
+                        .clamp(-step_limits[k], step_limits[k]);
                 }
-                return ArmPlan { joints, gripper, setpoint };
+                return ArmPlan {
+                    joints,
+                    gripper,
+                    setpoint,
+                };
             }
         };
         let setpoint = arm.base * world.model().forward(&joints).tool;
-        ArmPlan { joints, gripper, setpoint }
+        ArmPlan {
+            joints,
+            gripper,
+            setpoint,
+        }
     }
 
     /// Whether both arms' commands are at their goals and the measured tools have arrived.
@@ -184,7 +216,8 @@ impl Expert {
             };
             let actual = world.tool_pose(s);
             commanded
-                && (actual.translation.vector - goal.pose.translation.vector).norm() < POSITION_TOLERANCE
+                && (actual.translation.vector - goal.pose.translation.vector).norm()
+                    < POSITION_TOLERANCE
                 && actual.rotation.angle_to(&goal.pose.rotation) < ORIENTATION_TOLERANCE
                 && plan.gripper == goal.gripper
         })
@@ -213,12 +246,16 @@ impl Expert {
             Phase::Present if reached => Some(Phase::LeftApproach),
             Phase::LeftApproach if reached => Some(Phase::LeftInsert),
             Phase::LeftInsert if reached => Some(Phase::LeftClose),
-            Phase::LeftClose if red.held_by(Side::Left) && self.phase_ticks >= 5 => Some(Phase::RightOpen),
+            Phase::LeftClose if red.held_by(Side::Left) && self.phase_ticks >= 5 => {
+                Some(Phase::RightOpen)
+            }
             Phase::LeftClose if self.phase_ticks > GRASP_TIMEOUT_TICKS => {
                 self.retries += 1;
                 Some(Phase::LeftApproach)
             }
-            Phase::RightOpen if !red.held_by(Side::Right) && world.arm(Side::Right).gap() > 1.5 * CUBE_SIZE => {
+            Phase::RightOpen
+                if !red.held_by(Side::Right) && world.arm(Side::Right).gap() > 1.5 * CUBE_SIZE =>
+            {
                 Some(Phase::RightRetreat)
             }
             Phase::RightRetreat if reached => Some(Phase::Hold),
@@ -236,7 +273,11 @@ impl Expert {
         };
         let cube = red.pose.translation.vector;
         let open = |s: Side| world.arm(s).gripper_max();
-        let hold = |s: Side| Goal { pose: plans[s.index()].setpoint, joints: None, gripper: plans[s.index()].gripper };
+        let hold = |s: Side| Goal {
+            pose: plans[s.index()].setpoint,
+            joints: None,
+            gripper: plans[s.index()].gripper,
+        };
         let picker = self.picker();
         let previous = self.goals;
         let mut goals = Side::BOTH.map(hold);
@@ -250,7 +291,10 @@ impl Expert {
         match phase {
             Phase::Approach => {
                 let pre = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT);
-                let candidates: Vec<Candidate> = top_down_grasps(&red.pose).into_iter().map(|r| (pre, cube, r)).collect();
+                let candidates: Vec<Candidate> = top_down_grasps(&red.pose)
+                    .into_iter()
+                    .map(|r| (pre, cube, r))
+                    .collect();
                 goals[p] = joint_goal(world, picker, &plans[p], &candidates, open(picker));
             }
             Phase::Descend => goals[p] = linear(&previous[p], cube, open(picker)),
@@ -261,7 +305,8 @@ impl Expert {
             }
             Phase::Present => {
                 let at = Vector3::from(HANDOVER_POINT);
-                let candidates: Vec<Candidate> = presentations().into_iter().map(|r| (at, at, r)).collect();
+                let candidates: Vec<Candidate> =
+                    presentations().into_iter().map(|r| (at, at, r)).collect();
                 goals[r] = joint_goal(world, Side::Right, &plans[r], &candidates, 0.0);
             }
             Phase::LeftApproach => {
@@ -294,11 +339,22 @@ type Candidate = (Vector3<f64>, Vector3<f64>, UnitQuaternion<f64>);
 /// `pre` seeded from the one at `at` so they lie on one IK branch) whose `pre` configuration is
 /// nearest the arm's current command. Falls back to the least-bad solution when none converges,
 /// so the arm still moves toward the target.
-fn joint_goal(world: &World, side: Side, plan: &ArmPlan, candidates: &[Candidate], gripper: f64) -> Goal {
+fn joint_goal(
+    world: &World,
+    side: Side,
+    plan: &ArmPlan,
+    candidates: &[Candidate],
+    gripper: f64,
+) -> Goal {
     let arm = world.arm(side);
-    let opts = IkOptions { max_iterations: 300, ..IkOptions::default() };
+    let opts = IkOptions {
+        max_iterations: 300,
+        ..IkOptions::default()
+    };
     let model = world.model();
-    let local = |p: &Vector3<f64>, r: &UnitQuaternion<f64>| arm.base.inverse() * Isometry3::from_parts((*p).into(), *r);
+    let local = |p: &Vector3<f64>, r: &UnitQuaternion<f64>| {
+        arm.base.inverse() * Isometry3::from_parts((*p).into(), *r)
+    };
     // (both converged, joint distance or miss, joints at `pre`); smaller is better after `true`.
     let mut best: Option<(bool, f64, ArmJoints)> = None;
     for (pre, at, rotation) in candidates {
@@ -308,9 +364,13 @@ fn joint_goal(world: &World, side: Side, plan: &ArmPlan, candidates: &[Candidate
             let start = model.solve_ik(&local(pre, rotation), &end.joints, arm.limits(), &opts);
             let ok = end.converged && start.converged;
             let score = if ok {
-                (0..ARM_DOF).map(|k| (start.joints[k] - plan.joints[k]).powi(2)).sum()
+                (0..ARM_DOF)
+                    .map(|k| (start.joints[k] - plan.joints[k]).powi(2))
+                    .sum()
             } else {
-                end.position_error + start.position_error + opts.orientation_weight * (end.orientation_error + start.orientation_error)
+                end.position_error
+                    + start.position_error
+                    + opts.orientation_weight * (end.orientation_error + start.orientation_error)
             };
             let better = match &best {
                 None => true,
@@ -323,7 +383,11 @@ fn joint_goal(world: &World, side: Side, plan: &ArmPlan, candidates: &[Candidate
     }
     let joints = best.map_or(plan.joints, |(_, _, j)| j);
     let pose = arm.base * model.forward(&joints).tool;
-    Goal { pose, joints: Some(joints), gripper }
+    Goal {
+        pose,
+        joints: Some(joints),
+        gripper,
+    }
 }
 
 /// IK starting points: the current command, and "ready" poses facing the target with the
@@ -354,7 +418,9 @@ fn top_down(yaw: f64) -> UnitQuaternion<f64> {
 fn top_down_grasps(cube: &Isometry3<f64>) -> Vec<UnitQuaternion<f64>> {
     let x = cube.rotation * Vector3::x();
     let yaw = x.y.atan2(x.x);
-    (0..4).map(|k| top_down(yaw + k as f64 * FRAC_PI_2)).collect()
+    (0..4)
+        .map(|k| top_down(yaw + k as f64 * FRAC_PI_2))
+        .collect()
 }
 
 /// Orientations the right arm may hold the cube up in for the handover: fingers roughly along
@@ -380,7 +446,10 @@ fn presentations() -> Vec<UnitQuaternion<f64>> {
 /// Orientations the left gripper may take a cube from the right gripper in: fingers on one of
 /// the two face pairs the right fingers leave free, approaching from any direction around that
 /// axis that keeps the left palm clear of the right fingers and of the right palm.
-fn handover_grasps(cube: &Isometry3<f64>, right_tool: &UnitQuaternion<f64>) -> Vec<UnitQuaternion<f64>> {
+fn handover_grasps(
+    cube: &Isometry3<f64>,
+    right_tool: &UnitQuaternion<f64>,
+) -> Vec<UnitQuaternion<f64>> {
     let right_fingers = right_tool * Vector3::y();
     let right_approach = right_tool * Vector3::z();
     let axes = [Vector3::x(), Vector3::y(), Vector3::z()].map(|a| cube.rotation * a);
@@ -407,15 +476,26 @@ fn frame(x: Vector3<f64>, y: Vector3<f64>, z: Vector3<f64>) -> UnitQuaternion<f6
 }
 
 /// Moves `from` toward `to` by at most `max_linear` metres and `max_angular` radians.
-fn step_toward(from: &Isometry3<f64>, to: &Isometry3<f64>, max_linear: f64, max_angular: f64) -> Isometry3<f64> {
+fn step_toward(
+    from: &Isometry3<f64>,
+    to: &Isometry3<f64>,
+    max_linear: f64,
+    max_angular: f64,
+) -> Isometry3<f64> {
     let d = to.translation.vector - from.translation.vector;
     let dist = d.norm();
-    let translation = if dist <= max_linear { to.translation.vector } else { from.translation.vector + d * (max_linear / dist) };
+    let translation = if dist <= max_linear {
+        to.translation.vector
+    } else {
+        from.translation.vector + d * (max_linear / dist)
+    };
     let angle = from.rotation.angle_to(&to.rotation);
     let rotation = if angle <= max_angular {
         to.rotation
     } else {
-        from.rotation.try_slerp(&to.rotation, max_angular / angle, 1e-9).unwrap_or(to.rotation)
+        from.rotation
+            .try_slerp(&to.rotation, max_angular / angle, 1e-9)
+            .unwrap_or(to.rotation)
     };
     Isometry3::from_parts(translation.into(), rotation)
 }

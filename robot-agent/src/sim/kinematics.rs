@@ -250,9 +250,15 @@ mod tests {
         let m = ArmModel::piper();
         let f = m.forward(&[0.0; 6]);
         let flange = f.joints[5].translation.vector;
-        assert!((flange - Vector3::new(0.056_128, 0.0, 0.213_266)).norm() < 1e-3, "{flange}");
+        assert!(
+            (flange - Vector3::new(0.056_128, 0.0, 0.213_266)).norm() < 1e-3,
+            "{flange}"
+        );
         let approach = f.joints[5].rotation * Vector3::z();
-        assert!((approach.z.asin().to_degrees() - 5.0).abs() < 0.5, "{approach}");
+        assert!(
+            (approach.z.asin().to_degrees() - 5.0).abs() < 0.5,
+            "{approach}"
+        );
     }
 
     #[test]
@@ -294,8 +300,16 @@ mod tests {
     fn ik_out_of_reach_returns_nearest_without_converging() {
         let m = ArmModel::piper();
         let target = Isometry3::translation(2.0, 0.0, 0.2);
-        let sol = m.solve_ik(&target, &[0.0, 1.0, -1.0, 0.0, 0.5, 0.0], &limits(), &IkOptions::default());
+        let sol = m.solve_ik(
+            &target,
+            &[0.0, 1.0, -1.0, 0.0, 0.5, 0.0],
+            &limits(),
+            &IkOptions::default(),
+        );
         assert!(!sol.converged);
-        assert!(sol.position_error > 1.0 && sol.position_error < 1.6, "{sol:?}");
+        assert!(
+            sol.position_error > 1.0 && sol.position_error < 1.6,
+            "{sol:?}"
+        );
     }
 }

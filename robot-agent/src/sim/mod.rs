@@ -65,7 +65,14 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { task: Task::LiftRedLeft, seed: 0, width: 640, height: 480, jpeg_quality: 90, clock: SimClock::Wall }
+        Self {
+            task: Task::LiftRedLeft,
+            seed: 0,
+            width: 640,
+            height: 480,
+            jpeg_quality: 90,
+            clock: SimClock::Wall,
+        }
     }
 }
 
@@ -110,7 +117,10 @@ impl SimRobot {
     pub fn new(embodiment: Embodiment, config: SimConfig) -> Result<Self, SimError> {
         let side_ok = |v: u32| (16..=4096).contains(&v);
         if !side_ok(config.width) || !side_ok(config.height) {
-            return Err(SimError::Resolution { width: config.width, height: config.height });
+            return Err(SimError::Resolution {
+                width: config.width,
+                height: config.height,
+            });
         }
         if !(1..=100).contains(&config.jpeg_quality) {
             return Err(SimError::Quality(config.jpeg_quality));
@@ -136,7 +146,12 @@ impl SimRobot {
                 })
             })
             .collect::<Result<Vec<_>, SimError>>()?;
-        Ok(Self { embodiment, config, world: Mutex::new(world), cameras })
+        Ok(Self {
+            embodiment,
+            config,
+            world: Mutex::new(world),
+            cameras,
+        })
     }
 
     pub fn config(&self) -> &SimConfig {
@@ -181,10 +196,13 @@ impl SimRobot {
     }
 
     fn camera(&self, name: &str) -> Result<&SimCamera, RobotError> {
-        self.cameras.iter().find(|c| c.name == name).ok_or_else(|| RobotError::UnknownCamera {
-            camera: name.to_string(),
-            known: self.embodiment.cameras.join(", "),
-        })
+        self.cameras
+            .iter()
+            .find(|c| c.name == name)
+            .ok_or_else(|| RobotError::UnknownCamera {
+                camera: name.to_string(),
+                known: self.embodiment.cameras.join(", "),
+            })
     }
 
     fn stamp(&self, elapsed_ns: u64) -> u64 {
@@ -198,18 +216,28 @@ impl SimRobot {
     pub fn capture_timed(&self, camera: &str) -> Result<(CameraFrame, CaptureTimings), RobotError> {
         let cam = self.camera(camera)?;
         let mut scratch = lock(&cam.scratch);
-        let CameraScratch { solids, raster, jpeg } = &mut *scratch;
+        let CameraScratch {
+            solids,
+            raster,
+            jpeg,
+        } = &mut *scratch;
         let t0 = Instant::now();
         let (view, stamp_ns) = {
             let world = lock(&self.world);
             world.solids(solids);
-            (cam.mount.view(&world, self.config.width, self.config.height), self.stamp(world.elapsed_ns))
+            (
+                cam.mount
+                    .view(&world, self.config.width, self.config.height),
+                self.stamp(world.elapsed_ns),
+            )
         };
         let t1 = Instant::now();
         raster.render(&view, solids);
         let t2 = Instant::now();
-        encode_jpeg(raster, self.config.jpeg_quality, jpeg)
-            .map_err(|e| RobotError::Encode { camera: camera.to_string(), message: e.to_string() })?;
+        encode_jpeg(raster, self.config.jpeg_quality, jpeg).map_err(|e| RobotError::Encode {
+            camera: camera.to_string(),
+            message: e.to_string(),
+        })?;
         let t3 = Instant::now();
         let frame = CameraFrame {
             camera: cam.name.clone(),
@@ -218,7 +246,14 @@ impl SimRobot {
             height: self.config.height,
             stamp_ns,
         };
-        Ok((frame, CaptureTimings { snapshot: t1 - t0, render: t2 - t1, encode: t3 - t2 }))
+        Ok((
+            frame,
+            CaptureTimings {
+                snapshot: t1 - t0,
+                render: t2 - t1,
+                encode: t3 - t2,
+            },
+        ))
     }
 }
 
@@ -239,12 +274,22 @@ impl Robot for SimRobot {
     fn command(&self, targets: &[f32]) -> Result<(), RobotError> {
         let joints = &self.embodiment.joints;
         if targets.len() != joints.len() {
-            return Err(RobotError::CommandLength { expected: joints.len(), got: targets.len() });
+            return Err(RobotError::CommandLength {
+                expected: joints.len(),
+                got: targets.len(),
+            });
         }
         if let Some((j, &value)) = joints.iter().zip(targets).find(|(_, v)| !v.is_finite()) {
-            return Err(RobotError::NonFinite { joint: j.name.clone(), value });
+            return Err(RobotError::NonFinite {
+                joint: j.name.clone(),
+                value,
+            });
         }
-        let state: Vec<f32> = joints.iter().zip(targets).map(|(j, &c)| j.command_to_state(c)).collect();
+        let state: Vec<f32> = joints
+            .iter()
+            .zip(targets)
+            .map(|(j, &c)| j.command_to_state(c))
+            .collect();
         lock(&self.world).set_targets(&state);
         Ok(())
     }

@@ -33,7 +33,12 @@ impl Solid {
         let helper = if z.x.abs() < 0.9 { Vec3::X } else { Vec3::Y };
         let x = helper.cross(z).normalize();
         let y = z.cross(x);
-        let rotation = Mat4::from_cols(x.extend(0.0), y.extend(0.0), z.extend(0.0), ((a + b) * 0.5).extend(1.0));
+        let rotation = Mat4::from_cols(
+            x.extend(0.0),
+            y.extend(0.0),
+            z.extend(0.0),
+            ((a + b) * 0.5).extend(1.0),
+        );
         let transform = rotation * Mat4::from_scale(Vec3::new(thickness, thickness, length));
         Self { transform, color }
     }
@@ -48,7 +53,11 @@ const SKY_BOTTOM: [f32; 3] = [0.62, 0.64, 0.68];
 
 /// Corner `i` of the unit cube has x, y, z = bits 0, 1, 2 of `i`.
 const fn corner(i: usize) -> Vec3 {
-    Vec3::new((i & 1) as f32 - 0.5, ((i >> 1) & 1) as f32 - 0.5, ((i >> 2) & 1) as f32 - 0.5)
+    Vec3::new(
+        (i & 1) as f32 - 0.5,
+        ((i >> 1) & 1) as f32 - 0.5,
+        ((i >> 2) & 1) as f32 - 0.5,
+    )
 }
 
 /// Faces as (outward local normal, corner cycle).
@@ -82,7 +91,12 @@ impl Raster {
     /// Sized as JPEG allows (at most 65535 a side).
     pub fn new(width: u16, height: u16) -> Self {
         let n = width as usize * height as usize;
-        Self { width: width.into(), height: height.into(), rgb: vec![0; n * 3], depth: vec![f32::INFINITY; n] }
+        Self {
+            width: width.into(),
+            height: height.into(),
+            rgb: vec![0; n * 3],
+            depth: vec![f32::INFINITY; n],
+        }
     }
 
     pub fn width(&self) -> u32 {
@@ -104,17 +118,26 @@ impl Raster {
         self.clear();
         let light = LIGHT.normalize();
         for solid in solids {
-            let world: [Vec3; 8] = std::array::from_fn(|i| solid.transform.transform_point3(corner(i)));
+            let world: [Vec3; 8] =
+                std::array::from_fn(|i| solid.transform.transform_point3(corner(i)));
             let clip: [Vec4; 8] = std::array::from_fn(|i| camera.view_proj * world[i].extend(1.0));
             for (normal, quad) in FACES {
-                let n = solid.transform.transform_vector3(normal).normalize_or_zero();
+                let n = solid
+                    .transform
+                    .transform_vector3(normal)
+                    .normalize_or_zero();
                 let centre = (world[quad[0]] + world[quad[2]]) * 0.5;
                 if n.dot(camera.eye - centre) <= 0.0 {
                     continue;
                 }
                 let shade = AMBIENT + (1.0 - AMBIENT) * n.dot(light).max(0.0);
-                let color = solid.color.map(|c| (c * shade * 255.0).clamp(0.0, 255.0) as u8);
-                self.draw_quad([clip[quad[0]], clip[quad[1]], clip[quad[2]], clip[quad[3]]], color);
+                let color = solid
+                    .color
+                    .map(|c| (c * shade * 255.0).clamp(0.0, 255.0) as u8);
+                self.draw_quad(
+                    [clip[quad[0]], clip[quad[1]], clip[quad[2]], clip[quad[3]]],
+                    color,
+                );
             }
         }
     }
@@ -125,7 +148,9 @@ impl Raster {
         let h = self.height.max(1) as f32;
         for (y, row) in self.rgb.chunks_exact_mut(w * 3).enumerate() {
             let t = y as f32 / h;
-            let c: [u8; 3] = std::array::from_fn(|k| ((SKY_TOP[k] * (1.0 - t) + SKY_BOTTOM[k] * t) * 255.0) as u8);
+            let c: [u8; 3] = std::array::from_fn(|k| {
+                ((SKY_TOP[k] * (1.0 - t) + SKY_BOTTOM[k] * t) * 255.0) as u8
+            });
             for px in row.chunks_exact_mut(3) {
                 px.copy_from_slice(&c);
             }
@@ -158,14 +183,24 @@ impl Raster {
         let screen: [ScreenVertex; 8] = std::array::from_fn(|i| {
             let c = poly[i];
             let inv_w = 1.0 / c.w.max(1e-9);
-            ScreenVertex { x: (c.x * inv_w * 0.5 + 0.5) * w, y: (0.5 - c.y * inv_w * 0.5) * h, z: c.z * inv_w }
+            ScreenVertex {
+                x: (c.x * inv_w * 0.5 + 0.5) * w,
+                y: (0.5 - c.y * inv_w * 0.5) * h,
+                z: c.z * inv_w,
+            }
         });
         for i in 1..n - 1 {
             self.fill_triangle(screen[0], screen[i], screen[i + 1], color);
         }
     }
 
-    fn fill_triangle(&mut self, v0: ScreenVertex, mut v1: ScreenVertex, mut v2: ScreenVertex, color: [u8; 3]) {
+    fn fill_triangle(
+        &mut self,
+        v0: ScreenVertex,
+        mut v1: ScreenVertex,
+        mut v2: ScreenVertex,
+        color: [u8; 3],
+    ) {
         let mut area = edge(&v0, &v1, v2.x, v2.y);
         if !area.is_finite() || area.abs() < 1e-6 {
             return;
@@ -237,7 +272,12 @@ pub fn encode_jpeg(raster: &Raster, quality: u8, out: &mut Vec<u8>) -> Result<()
     out.clear();
     let mut encoder = Encoder::new(&mut *out, quality);
     encoder.set_sampling_factor(SamplingFactor::F_2_2);
-    encoder.encode(&raster.rgb, raster.width as u16, raster.height as u16, ColorType::Rgb)
+    encoder.encode(
+        &raster.rgb,
+        raster.width as u16,
+        raster.height as u16,
+        ColorType::Rgb,
+    )
 }
 
 #[cfg(test)]
@@ -245,23 +285,44 @@ mod tests {
     use super::*;
 
     fn camera(w: u32, h: u32) -> CameraView {
-        CameraView::look_at(Vec3::new(0.0, -2.0, 0.0), Vec3::ZERO, Vec3::Z, 60.0, (w, h), 0.05)
+        CameraView::look_at(
+            Vec3::new(0.0, -2.0, 0.0),
+            Vec3::ZERO,
+            Vec3::Z,
+            60.0,
+            (w, h),
+            0.05,
+        )
     }
 
     #[test]
     fn a_box_in_front_covers_the_centre_and_not_the_corners() {
         let mut r = Raster::new(64, 48);
         let cam = camera(64, 48);
-        r.render(&cam, &[Solid::aabb(Vec3::splat(-0.2), Vec3::splat(0.2), [1.0, 0.0, 0.0])]);
+        r.render(
+            &cam,
+            &[Solid::aabb(
+                Vec3::splat(-0.2),
+                Vec3::splat(0.2),
+                [1.0, 0.0, 0.0],
+            )],
+        );
         let px = |x: usize, y: usize| &r.rgb()[(y * 64 + x) * 3..(y * 64 + x) * 3 + 3];
         let centre = px(32, 24);
-        assert!(centre[0] > 80 && centre[1] == 0 && centre[2] == 0, "{centre:?}");
+        assert!(
+            centre[0] > 80 && centre[1] == 0 && centre[2] == 0,
+            "{centre:?}"
+        );
         assert_ne!(px(0, 0), centre);
     }
 
     #[test]
     fn the_nearer_box_wins_whatever_the_draw_order() {
-        let near = Solid::aabb(Vec3::new(-0.1, -0.6, -0.1), Vec3::new(0.1, -0.4, 0.1), [0.0, 1.0, 0.0]);
+        let near = Solid::aabb(
+            Vec3::new(-0.1, -0.6, -0.1),
+            Vec3::new(0.1, -0.4, 0.1),
+            [0.0, 1.0, 0.0],
+        );
         let far = Solid::aabb(Vec3::splat(-0.3), Vec3::splat(0.3), [0.0, 0.0, 1.0]);
         for order in [[near, far], [far, near]] {
             let mut r = Raster::new(64, 48);
@@ -275,7 +336,11 @@ mod tests {
     fn geometry_through_the_near_plane_is_clipped_not_dropped() {
         // A floor passing under and behind the camera still fills the lower half.
         let mut r = Raster::new(64, 48);
-        let floor = Solid::aabb(Vec3::new(-5.0, -5.0, -0.6), Vec3::new(5.0, 5.0, -0.5), [0.5, 0.5, 0.5]);
+        let floor = Solid::aabb(
+            Vec3::new(-5.0, -5.0, -0.6),
+            Vec3::new(5.0, 5.0, -0.5),
+            [0.5, 0.5, 0.5],
+        );
         r.render(&camera(64, 48), &[floor]);
         let bottom = &r.rgb()[(47 * 64 + 32) * 3..(47 * 64 + 32) * 3 + 3];
         assert_eq!(bottom[0], bottom[1]);

@@ -124,7 +124,10 @@ impl ArmSpec {
             if embodiment.joints[index].kind != kind {
                 return Err(SimError::Embodiment {
                     name: embodiment.name.clone(),
-                    message: format!("joint {} ({slot_name}) is not a {kind:?} joint", embodiment.joints[index].name),
+                    message: format!(
+                        "joint {} ({slot_name}) is not a {kind:?} joint",
+                        embodiment.joints[index].name
+                    ),
                 });
             }
             Ok(index)
@@ -140,7 +143,10 @@ impl ArmSpec {
         if g.position_min != 0.0 {
             return Err(SimError::Embodiment {
                 name: embodiment.name.clone(),
-                message: format!("gripper {} must close at 0, its range starts at {}", g.name, g.position_min),
+                message: format!(
+                    "gripper {} must close at 0, its range starts at {}",
+                    g.name, g.position_min
+                ),
             });
         }
         Ok(Self {
@@ -289,7 +295,10 @@ impl World {
             model: ArmModel::piper(),
             dims: embodiment.dims(),
             arms: [arm(Side::Left, LEFT_BASE)?, arm(Side::Right, RIGHT_BASE)?],
-            cubes: placements.iter().map(|p| Cube::resting(p.color, p.x, p.y, p.yaw)).collect(),
+            cubes: placements
+                .iter()
+                .map(|p| Cube::resting(p.color, p.x, p.y, p.yaw))
+                .collect(),
             velocities: vec![0.0; embodiment.dims()],
             elapsed_ns: 0,
         })
@@ -331,13 +340,17 @@ impl World {
                 let (lo, hi) = arm.spec.limits[k];
                 arm.q_target[k] = (state_targets[arm.spec.joints[k]] as f64).clamp(lo, hi);
             }
-            arm.gripper_target = (state_targets[arm.spec.gripper] as f64).clamp(0.0, arm.spec.gripper_max);
+            arm.gripper_target =
+                (state_targets[arm.spec.gripper] as f64).clamp(0.0, arm.spec.gripper_max);
         }
     }
 
     /// Joint positions, native order, state units.
     pub fn positions(&self) -> Vec<f32> {
-        self.native_vector([&self.arms[0].q, &self.arms[1].q], [self.arms[0].gripper, self.arms[1].gripper])
+        self.native_vector(
+            [&self.arms[0].q, &self.arms[1].q],
+            [self.arms[0].gripper, self.arms[1].gripper],
+        )
     }
 
     /// Per-arm joint angles and gripper positions (state units) laid out in the embodiment's
@@ -405,7 +418,12 @@ impl World {
             let arm = &self.arms[i];
             let gap_before = arm.gap();
             let to_gap = GRIPPER_MAX_GAP / arm.spec.gripper_max;
-            let mut gripper = track(arm.gripper, arm.gripper_target, arm.spec.gripper_velocity_max, h);
+            let mut gripper = track(
+                arm.gripper,
+                arm.gripper_target,
+                arm.spec.gripper_velocity_max,
+                h,
+            );
             let finger_axis = tools[i].rotation * Vector3::y();
             match self.cubes.iter().position(|c| c.held_by(side)) {
                 Some(k) => {
@@ -420,7 +438,8 @@ impl World {
                     let gap_after = gripper * to_gap;
                     let caught = self.cubes.iter().position(|c| {
                         let span = c.span_along(&finger_axis);
-                        let local = tools[i].inverse_transform_point(&Point3::from(c.pose.translation.vector));
+                        let local = tools[i]
+                            .inverse_transform_point(&Point3::from(c.pose.translation.vector));
                         span <= MAX_GRIP_SPAN * CUBE_SIZE
                             && gap_before > span
                             && gap_after <= span
@@ -527,7 +546,11 @@ impl World {
         for sign in [-1.0_f32, 1.0] {
             out.push(Solid {
                 transform: tool
-                    * Mat4::from_translation(Vec3::new(0.0, sign * (half_gap + 0.005), (palm + 0.02) / 2.0))
+                    * Mat4::from_translation(Vec3::new(
+                        0.0,
+                        sign * (half_gap + 0.005),
+                        (palm + 0.02) / 2.0,
+                    ))
                     * Mat4::from_scale(Vec3::new(0.018, 0.01, 0.02 - palm)),
                 color: FINGER,
             });

@@ -23,7 +23,11 @@ pub enum Task {
 }
 
 impl Task {
-    pub const ALL: [Task; 3] = [Task::LiftRedLeft, Task::LiftRedRight, Task::HandoverRightToLeft];
+    pub const ALL: [Task; 3] = [
+        Task::LiftRedLeft,
+        Task::LiftRedRight,
+        Task::HandoverRightToLeft,
+    ];
 
     /// The name used in configs and on the command line.
     pub fn name(self) -> &'static str {
@@ -39,7 +43,9 @@ impl Task {
         match self {
             Task::LiftRedLeft => "lift the red cube with the left arm",
             Task::LiftRedRight => "lift the red cube with the right arm",
-            Task::HandoverRightToLeft => "pick up the red cube with the right arm and hand it to the left arm",
+            Task::HandoverRightToLeft => {
+                "pick up the red cube with the right arm and hand it to the left arm"
+            }
         }
     }
 
@@ -63,7 +69,12 @@ impl Task {
             };
             // Rejection sampling; the regions are roomy enough that this ends within a few
             // draws, and the bounded loop keeps a pathological seed from hanging.
-            let mut candidate = CubePlacement { color, x: x0, y: y0, yaw: 0.0 };
+            let mut candidate = CubePlacement {
+                color,
+                x: x0,
+                y: y0,
+                yaw: 0.0,
+            };
             for _ in 0..1000 {
                 candidate = CubePlacement {
                     color,
@@ -71,7 +82,9 @@ impl Task {
                     y: rng.random_range(y0..y1),
                     yaw: rng.random_range(-FRAC_PI_4..FRAC_PI_4),
                 };
-                let clear = placed.iter().all(|p| (p.x - candidate.x).hypot(p.y - candidate.y) >= MIN_SEPARATION);
+                let clear = placed
+                    .iter()
+                    .all(|p| (p.x - candidate.x).hypot(p.y - candidate.y) >= MIN_SEPARATION);
                 if clear {
                     break;
                 }
@@ -108,10 +121,13 @@ impl std::str::FromStr for Task {
     type Err = SimError;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Task::ALL.into_iter().find(|t| t.name() == s).ok_or_else(|| SimError::UnknownTask {
-            name: s.to_string(),
-            known: Task::ALL.map(Task::name).join(", "),
-        })
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| SimError::UnknownTask {
+                name: s.to_string(),
+                known: Task::ALL.map(Task::name).join(", "),
+            })
     }
 }
 
@@ -131,7 +147,10 @@ mod tests {
                 assert!(red.x >= x0 && red.x < x1 && red.y >= y0 && red.y < y1);
                 for (i, p) in a.iter().enumerate() {
                     for q in &a[i + 1..] {
-                        assert!((p.x - q.x).hypot(p.y - q.y) >= MIN_SEPARATION, "{task} seed {seed}");
+                        assert!(
+                            (p.x - q.x).hypot(p.y - q.y) >= MIN_SEPARATION,
+                            "{task} seed {seed}"
+                        );
                     }
                 }
             }
@@ -145,6 +164,9 @@ mod tests {
             assert!(!task.instruction().is_empty());
         }
         let err = "lift_blue".parse::<Task>().unwrap_err().to_string();
-        assert!(err.contains("lift_blue") && err.contains("handover_right_to_left"), "{err}");
+        assert!(
+            err.contains("lift_blue") && err.contains("handover_right_to_left"),
+            "{err}"
+        );
     }
 }

@@ -21,7 +21,9 @@ pub fn sim_sized(task: Task, seed: u64, width: u32, height: u32) -> SimRobot {
         seed,
         width,
         height,
-        clock: SimClock::Simulated { start_ns: 1_700_000_000_000_000_000 },
+        clock: SimClock::Simulated {
+            start_ns: 1_700_000_000_000_000_000,
+        },
         ..SimConfig::default()
     };
     SimRobot::new(aloha(), config).expect("sim config is valid")
@@ -38,7 +40,8 @@ pub fn run_expert(sim: &SimRobot, ticks: usize, stop_on_success: bool) -> (Optio
     let mut first_success = None;
     for t in 0..ticks {
         let command = sim.with_world(|w| expert.next_command(w));
-        sim.command(&command).expect("expert commands are well formed");
+        sim.command(&command)
+            .expect("expert commands are well formed");
         sim.advance(TICK);
         if first_success.is_none() && sim.success() {
             first_success = Some(t + 1);
