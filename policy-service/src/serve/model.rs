@@ -565,3 +565,58 @@ fn load_language(
     };
     Ok(encoder)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[cfg(not(feature = "cuda"))]
+    fn cuda_without_the_feature_is_a_clear_error() {
+        let mut cfg = ServeConfig::random("t", small::NAME);
+        cfg.model.device = "cuda:0".into();
+        let err = ModelStack::load(&cfg).err().expect("no CUDA in this build");
+        assert!(matches!(err, ModelError::CudaNotBuilt(_)), "{err}");
+        assert!(err.to_string().contains("--features cuda"), "{err}");
+    }
+
+    #[test]
+    fn seeded_noise_is_what_the_runner_draws_for_a_seed() {
+        let stack = ModelStack::load(&ServeConfig::random("t", small::NAME)).unwrap();
+        let cfg = stack.runner.config().clone();
+        let (h, d) = (cfg.model.horizon, cfg.model.output_dim);
+        let b = 1;
+        let t = |noise| Conditions {
+            lang_tokens: Tensor::ones((b, 3, cfg.lang_token_dim), DType::F32, &Device::Cpu)
+                .unwrap(),
+            lang_mask: None,
+            images: ImageInput::Tokens(
+                Tensor::zeros(
+                    (b, cfg.model.img_cond_len, cfg.img_token_dim),
+                    DType::F32,
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            ),
+            state: Tensor::zeros((b, 1, 128), DType::F32, &Device::Cpu).unwrap(),
+            action_mask: Tensor::ones((b, 1, 128), DType::F32, &Device::Cpu).unwrap(),
+            ctrl_freqs: Tensor::new(&[25f32], &Device::Cpu).unwrap(),
+            noise,
+        };
+        let by_seed = stack.runner.predict(&t(InitialNoise::Seed(42))).unwrap();
+        let ours = Tensor::from_vec(seeded_noise(42, h * d), (1, h, d), &Device::Cpu).unwrap();
+        let by_tensor = stack
+            .runner
+            .predict(&t(InitialNoise::Tensor(ours)))
+            .unwrap();
+        let diff = (by_seed - by_tensor)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(diff, 0.0);
+    }
+}
