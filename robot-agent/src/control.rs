@@ -142,6 +142,10 @@ pub struct ControlLoop {
     period: Duration,
     last_command: Vec<f32>,
     last_reading: Option<JointReading>,
+    /// Whether this tick's joint reading succeeded.
+    state_ok: bool,
+    /// Whether `last_command` has been set from a measured pose (never command before).
+    holding_measured: bool,
     episode_id: u64,
     instruction_id: u64,
     instruction: Option<String>,
@@ -184,6 +188,8 @@ impl ControlLoop {
             mode: Mode::Idle,
             period,
             last_reading: None,
+            state_ok: false,
+            holding_measured: false,
             episode_id: 0,
             instruction_id: 0,
             instruction,
@@ -221,14 +227,24 @@ impl ControlLoop {
     }
 
     /// Holds where the arm is now: the reference for every later velocity clamp.
+    /// Without a reading there is nothing safe to hold: the loop does not command at all
+    /// until the first one arrives.
     fn hold_measured(&mut self) {
-        let measured = self.measured_command();
-        self.last_command = self.safety.clamp_pose(&measured);
+        if self.last_reading.is_some() {
+            let measured = self.measured_command();
+            self.last_command = self.safety.clamp_pose(&measured);
+            self.holding_measured = true;
+        }
     }
 
+    /// Reads the joints; `state_ok` says whether this tick has a fresh reading.
     fn read_state(&mut self) {
+        self.state_ok = false;
         match self.robot.read_state() {
-            Ok(r) if r.positions.len() == self.embodiment.dims() => self.last_reading = Some(r),
+            Ok(r) if r.positions.len() == self.embodiment.dims() => {
+                self.last_reading = Some(r);
+                self.state_ok = true;
+            }
             Ok(r) => {
                 self.links.counters.incr("robot_error.state_length");
                 self.event(
@@ -309,8 +325,21 @@ impl ControlLoop {
         self.read_state();
         let now_ns = self.clock.now_ns();
         self.drain_inbound(now_ns);
+        if !self.holding_measured {
+            self.hold_measured();
+        }
+        if !self.holding_measured {
+            self.links.counters.incr("tick_without_state");
+            self.update_context(now_ns);
+            return;
+        }
         let measured = self.measured_command();
-        let (target, source, request_id) = self.choose_target(now_ns);
+        // A tick without a fresh reading holds: chunk actions assume a known arm state.
+        let (target, source, request_id) = if self.state_ok || self.mode == Mode::Estop {
+            self.choose_target(now_ns)
+        } else {
+            (self.last_command.clone(), CommandSource::Hold, 0)
+        };
         let latched = self.safety.apply(
             &target,
             &self.last_command,
@@ -603,7 +632,7 @@ impl ControlLoop {
 
     fn update_context(&mut self, now_ns: u64) {
         let mut ctx = self.links.context.lock().unwrap_or_else(|p| p.into_inner());
-        ctx.running = self.mode == Mode::Running;
+        ctx.running = self.mode == Mode::Running && self.state_ok;
         ctx.queue_remaining = Duration::from_nanos(self.executor.remaining_ns(now_ns));
         if let Some(r) = &self.last_reading {
             ctx.state.clone_from(&r.positions);

@@ -300,8 +300,9 @@ impl Requester {
                 if !self.in_flight.contains_key(&id) {
                     return;
                 }
-                if encoding == Encoding::ZENOH_STRING && payload == b"Timeout" {
-                    // Zenoh's own query timeout (same limit as ours).
+                // Zenoh's own query timeout (same limit as ours): raised locally with a string
+                // encoding, or by the routing layer of a peer with the default encoding.
+                if encoding != codec::encoding::<ErrorReply>() && payload == b"Timeout" {
                     self.time_out(id);
                     return;
                 }
@@ -322,7 +323,10 @@ impl Requester {
                         self.fail(
                             id,
                             "policy_error",
-                            format!("request {id}: undecodable error reply: {e}"),
+                            format!(
+                                "request {id}: undecodable error reply ({encoding}, {:?}): {e}",
+                                String::from_utf8_lossy(&payload[..payload.len().min(80)])
+                            ),
                         );
                     }
                 }

@@ -472,7 +472,18 @@ fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
     std::thread::sleep(Duration::from_millis(800));
 
     assert_eq!(agent.counter("policy_error.overloaded"), 1);
-    assert!(agent.counter("request_timed_out") >= 1);
+    assert!(
+        agent.counter("request_timed_out") >= 1,
+        "{:?} {:?}",
+        agent.counters(),
+        watched
+            .lock()
+            .unwrap()
+            .events
+            .iter()
+            .map(|e| &e.message)
+            .collect::<Vec<_>>()
+    );
     let status = agent.status();
     assert!(
         status.requests_failed >= 1 && status.requests_timed_out >= 1,
@@ -505,5 +516,109 @@ fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
         .any(|e| e.kind == EventKind::Starvation as i32));
     assert!(seen.lock().unwrap().requests.len() >= 3);
     drop(w);
+    agent.stop();
+}
+
+/// A robot whose joints cannot be read at first (a driver still connecting).
+struct SlowStartRobot {
+    embodiment: Embodiment,
+    failures_left: Mutex<u32>,
+    pose: Vec<f32>,
+    commands: Mutex<Vec<(u32, Vec<f32>)>>,
+    reads: Mutex<u32>,
+}
+
+impl robot_agent::robot::Robot for SlowStartRobot {
+    fn embodiment(&self) -> &Embodiment {
+        &self.embodiment
+    }
+    fn read_state(
+        &self,
+    ) -> Result<robot_agent::robot::JointReading, robot_agent::robot::RobotError> {
+        *self.reads.lock().unwrap() += 1;
+        let mut left = self.failures_left.lock().unwrap();
+        if *left > 0 {
+            *left -= 1;
+            return Err(robot_agent::robot::RobotError::Hardware(
+                "CAN bus not up yet".into(),
+            ));
+        }
+        Ok(robot_agent::robot::JointReading {
+            positions: self.pose.clone(),
+            velocities: vec![0.0; 14],
+            stamp_ns: schemas::time::now_ns(),
+        })
+    }
+    fn command(&self, targets: &[f32]) -> Result<(), robot_agent::robot::RobotError> {
+        let reads = *self.reads.lock().unwrap();
+        self.commands
+            .lock()
+            .unwrap()
+            .push((reads, targets.to_vec()));
+        Ok(())
+    }
+    fn capture(
+        &self,
+        camera: &str,
+    ) -> Result<robot_agent::robot::CameraFrame, robot_agent::robot::RobotError> {
+        let raster = robot_agent::sim::render::Raster::new(32, 24);
+        let mut jpeg = Vec::new();
+        robot_agent::sim::render::encode_jpeg(&raster, 80, &mut jpeg).unwrap();
+        Ok(robot_agent::robot::CameraFrame {
+            camera: camera.to_string(),
+            jpeg,
+            width: 32,
+            height: 24,
+            stamp_ns: schemas::time::now_ns(),
+        })
+    }
+}
+
+#[test]
+fn a_robot_is_never_commanded_before_its_joints_are_read() {
+    let port = free_port();
+    let embodiment = Embodiment::builtin("agilex_aloha").unwrap();
+    // Away from home, so a command toward home would show.
+    let mut pose = embodiment.home_state();
+    pose[0] = 0.4;
+    pose[8] = 1.0;
+    let robot = Arc::new(SlowStartRobot {
+        embodiment,
+        failures_left: Mutex::new(10),
+        pose: pose.clone(),
+        commands: Mutex::new(Vec::new()),
+        reads: Mutex::new(0),
+    });
+    let text = "robot_id = \"zt_slow\"\nautostart = true\n[backend]\nkind = \"sim\"\n";
+    let mut config = AgentConfig::from_toml(text, "test.toml", Path::new(".")).unwrap();
+    config.zenoh = ZenohSettings::loopback(Some(port), &[]);
+    let agent =
+        Agent::start_with_backend(config, robot_agent::backend::Backend::Robot(robot.clone()))
+            .unwrap();
+    wait_for("commands", Duration::from_secs(10), || {
+        robot.commands.lock().unwrap().len() >= 10
+    });
+    assert_eq!(agent.counter("robot_error.read_state"), 10);
+    // Two of the failed reads happen before the first tick (start-up and autostart).
+    assert!(
+        agent.counter("tick_without_state") >= 7,
+        "{:?}",
+        agent.counters()
+    );
+    let commands = robot.commands.lock().unwrap().clone();
+    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let held: Vec<f32> = e
+        .joints
+        .iter()
+        .zip(&pose)
+        .map(|(j, &p)| j.state_to_command(p))
+        .collect();
+    for (reads, c) in &commands {
+        assert!(
+            *reads > 10,
+            "commanded after only {reads} reads (10 failed)"
+        );
+        assert_eq!(c, &held, "the first commands hold the measured pose");
+    }
     agent.stop();
 }
