@@ -30,3 +30,18 @@ fn encoders_match_golden() {
         "some encoder checks failed"
     );
 }
+
+#[test]
+fn other_golden_kinds_and_non_safetensors_are_typed_errors() {
+    use policy_service::encoders::EncoderError;
+    let forward = golden_path().with_file_name("rdt_tiny_forward.safetensors");
+    assert!(matches!(
+        golden::verify(&forward),
+        Err(EncoderError::Golden { .. })
+    ));
+    let readme = golden_path().with_file_name("README.md");
+    assert!(matches!(
+        golden::verify(&readme),
+        Err(EncoderError::File { .. })
+    ));
+}

@@ -492,3 +492,45 @@ impl T5Encoder {
         self.dtype
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Buckets at the log-range edges (distance 16, 32, 64 land exactly on 2, 4, 6 in HF's f32
+    /// formula) and the clamp at 128; values from `_relative_position_bucket` evaluated in f32.
+    #[test]
+    fn relative_buckets_match_hf_at_the_edges() {
+        let mut cfg = T5Config::t5_v1_1_xxl();
+        (
+            cfg.vocab_size,
+            cfg.d_model,
+            cfg.d_kv,
+            cfg.d_ff,
+            cfg.num_layers,
+            cfg.num_heads,
+        ) = (8, 4, 2, 4, 1, 2);
+        let enc = T5Encoder::random(&cfg, 0, &Device::Cpu, DType::F32).unwrap();
+        let l = 140;
+        let b = enc.buckets(l);
+        let at = |q: usize, k: usize| b[q * l + k];
+        for (d, want) in [
+            (0, 0),
+            (1, 1),
+            (7, 7),
+            (8, 8),
+            (15, 9),
+            (16, 10),
+            (31, 11),
+            (32, 12),
+            (64, 14),
+            (127, 15),
+            (139, 15),
+        ] {
+            assert_eq!(at(d, 0), want, "key {d} before the query");
+            if d > 0 {
+                assert_eq!(at(0, d), want + 16, "key {d} after the query");
+            }
+        }
+    }
+}
