@@ -5,7 +5,7 @@
 //! J2 lifts the upper arm forward, negative J3 unfolds the elbow. Joint *limits* are not here:
 //! they come from the embodiment file and are passed in by the caller.
 
-use nalgebra::{Isometry3, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Isometry3, Matrix6, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// Number of revolute joints of one arm.
 pub const ARM_DOF: usize = 6;
@@ -215,18 +215,6 @@ fn pose_error(target: &Isometry3<f64>, current: &Isometry3<f64>, weight: f64) ->
     let dp = target.translation.vector - current.translation.vector;
     let dr = (target.rotation * current.rotation.inverse()).scaled_axis() * weight;
     Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
-}
-
-/// The points a drawn arm passes through, base to flange, skipping coincident joint origins.
-pub fn skeleton(frames: &ArmFrames) -> Vec<Point3<f64>> {
-    let mut points = vec![Point3::origin()];
-    for f in &frames.joints {
-        let p = Point3::from(f.translation.vector);
-        if points.last().is_none_or(|last| (p - last).norm() > 1e-4) {
-            points.push(p);
-        }
-    }
-    points
 }
 
 #[cfg(test)]

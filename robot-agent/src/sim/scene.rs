@@ -4,7 +4,7 @@
 //! +x), y to the robot's left. Lengths in metres, joint angles in radians; gripper positions in
 //! the embodiment's state units (0 = closed, `position_max` = open by [`GRIPPER_MAX_GAP`]).
 
-use super::kinematics::{skeleton, ArmFrames, ArmJoints, ArmModel, ARM_DOF};
+use super::kinematics::{ArmFrames, ArmJoints, ArmModel, ARM_DOF};
 use super::render::Solid;
 use super::SimError;
 use glam::{Mat4, Vec3};
@@ -526,10 +526,23 @@ impl World {
                 * Mat4::from_scale(Vec3::new(0.09, 0.09, shoulder)),
             color: BODY,
         });
-        let points: Vec<Point3<f64>> = skeleton(&f).into_iter().map(|p| base * p).collect();
-        for (i, w) in points.windows(2).enumerate() {
-            let thickness = [0.07, 0.065, 0.055, 0.05, 0.045][i.min(4)];
-            out.push(Solid::beam(to_vec3(&w[0]), to_vec3(&w[1]), thickness, LINK));
+        // Links as beams from the base through each distinct joint origin to the flange,
+        // thinner toward the wrist.
+        let mut from = Point3::origin();
+        let mut link = 0;
+        for frame in &f.joints {
+            let to = Point3::from(frame.translation.vector);
+            if (to - from).norm() > 1e-4 {
+                let thickness = [0.07, 0.065, 0.055, 0.05, 0.045][link.min(4)];
+                out.push(Solid::beam(
+                    to_vec3(&(base * from)),
+                    to_vec3(&(base * to)),
+                    thickness,
+                    LINK,
+                ));
+                link += 1;
+                from = to;
+            }
         }
         // Gripper in the tool frame: the flange sits at z = -tool_offset, the palm face at
         // z = -0.035, finger pads span z in [-0.035, 0.02] either side of the gap.
