@@ -160,6 +160,9 @@ pub struct ControlLoop {
     h_state: HeaderSource,
     h_command: HeaderSource,
     h_status: HeaderSource,
+    /// Accepted chunks are republished under the agent's own header (its clock, its sequence),
+    /// so a recording measures their round trip on one clock.
+    h_chunk: HeaderSource,
 }
 
 impl ControlLoop {
@@ -203,6 +206,7 @@ impl ControlLoop {
             interventions: Vec::new(),
             h_state: HeaderSource::new(id.clone()),
             h_command: HeaderSource::new(id.clone()),
+            h_chunk: HeaderSource::new(id.clone()),
             h_status: HeaderSource::new(id),
             settings,
         }
@@ -517,7 +521,9 @@ impl ControlLoop {
                     .counters
                     .add("chunk_steps_dropped_late", a.dropped_past as u64);
                 self.last_timings = d.chunk.timings;
-                self.links.outbox.send(Outgoing::Chunk(d.chunk));
+                let mut chunk = d.chunk;
+                chunk.header = Some(self.h_chunk.next());
+                self.links.outbox.send(Outgoing::Chunk(chunk));
             }
             Err(e) => reject(
                 self,
