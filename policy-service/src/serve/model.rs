@@ -6,7 +6,7 @@
 //! by content, so a request gets the same chunk alone or in a batch (to float rounding).
 
 use super::config::{parse_device, DeviceName, LanguageKind, ServeConfig};
-use super::request::PreparedRequest;
+use super::request::{FramePixels, PreparedRequest};
 use super::small;
 use super::status::CacheCounts;
 use crate::encoders::{
@@ -263,7 +263,10 @@ impl ModelStack {
             .map(|f| {
                 f.as_ref().map(|f| ImageFrame {
                     key: Some(f.key),
-                    source: FrameSource::Rgb(&f.image),
+                    source: match &f.pixels {
+                        FramePixels::Resized(img) => FrameSource::Rgb(img),
+                        FramePixels::Jpeg(bytes) => FrameSource::Jpeg(bytes),
+                    },
                 })
             })
             .collect();

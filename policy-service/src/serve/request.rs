@@ -5,7 +5,7 @@
 //! is a [`RequestError`] with the wire [`ErrorKind`] it is answered with.
 
 use super::config::Limits;
-use crate::encoders::{FrameKey, ImagePreprocessor, RgbImage};
+use crate::encoders::{CacheStats, FrameKey, ImagePreprocessor, LruCache, RgbImage};
 use schemas::codec::{self, DecodeError};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{ErrorKind, InferenceRequest};
@@ -110,9 +110,18 @@ impl Embodiments {
 pub struct PreparedFrame {
     /// Content key for the image-feature cache.
     pub key: FrameKey,
-    /// The decoded frame, already padded to a square and resized to the vision tower's input
-    /// (RDT's `expand2square` + bicubic), so the inference thread only normalises it.
-    pub image: RgbImage,
+    pub pixels: FramePixels,
+}
+
+/// A valid frame's pixels, in the form the image encoder takes them.
+#[derive(Debug, Clone)]
+pub enum FramePixels {
+    /// Decoded here, padded to a square and resized to the vision tower's input (RDT's
+    /// `expand2square` + bicubic), so the inference thread only normalises it.
+    Resized(RgbImage),
+    /// A frame validated by an earlier request (the t-1 frame that was the previous t frame):
+    /// not decoded again; the encoder decodes it only if its features left the cache meanwhile.
+    Jpeg(Vec<u8>),
 }
 
 /// A request ready for the model: validated, in the unified action space, frames decoded.
@@ -169,66 +178,96 @@ pub fn request_id_of(payload: &[u8]) -> u64 {
         .unwrap_or(0)
 }
 
-/// Validates a decoded request against its embodiment and the limits, maps its state to the
-/// unified space, and decodes and resizes its frames for `images`.
-pub fn prepare(
-    req: InferenceRequest,
-    embodiments: &Embodiments,
-    limits: &Limits,
-    images: &ImagePreprocessor,
-    fallback_seed: u64,
-    decode_ns: u64,
-) -> Result<PreparedRequest, RequestError> {
-    let started = Instant::now();
-    let embodiment = embodiments.get(&req.embodiment).cloned().ok_or_else(|| {
-        RequestError::new(
-            ErrorKind::UnknownEmbodiment,
-            format!(
-                "embodiment {:?} is not served here; known: {}",
-                req.embodiment,
-                embodiments.names().join(", ")
-            ),
-        )
-    })?;
-    let (unified, mask) = embodiment.state_to_unified(&req.state).map_err(|e| {
-        RequestError::new(
-            ErrorKind::BadState,
-            format!("state for {}: {e}", embodiment.name),
-        )
-    })?;
-    check_state_range(&embodiment, &req.state, limits.state_limit_margin)?;
-    if req.instruction.len() > limits.max_instruction_bytes {
-        return Err(RequestError::new(
-            ErrorKind::TooLarge,
-            format!(
-                "instruction of {} bytes exceeds the {}-byte limit",
-                req.instruction.len(),
-                limits.max_instruction_bytes
-            ),
-        ));
+/// Turns decoded requests into model inputs for one service: its embodiments, limits and image
+/// input size, and a memo of the frames already found valid.
+pub struct Preparer {
+    pub embodiments: Embodiments,
+    pub limits: Limits,
+    pub images: ImagePreprocessor,
+    validated: LruCache<FrameKey, ()>,
+}
+
+impl Preparer {
+    /// `validated_frames` bounds the memo of valid frames (0 decodes every frame every time).
+    pub fn new(
+        embodiments: Embodiments,
+        limits: Limits,
+        images: ImagePreprocessor,
+        validated_frames: usize,
+    ) -> Self {
+        Preparer {
+            embodiments,
+            limits,
+            images,
+            validated: LruCache::new(validated_frames),
+        }
     }
-    let frames = prepare_frames(&req, &embodiment, limits, images)?;
-    let header = req.header.unwrap_or_default();
-    Ok(PreparedRequest {
-        request_id: req.request_id,
-        robot_id: header.robot_id,
-        embodiment,
-        unified_state: unified.to_vec(),
-        mask: mask.to_vec(),
-        control_hz: req.control_hz,
-        instruction: req.instruction,
-        instruction_id: req.instruction_id,
-        episode_id: req.episode_id,
-        state_stamp_ns: req.state_stamp_ns,
-        noise_seed: if req.noise_seed == 0 {
-            fallback_seed.max(1)
-        } else {
-            req.noise_seed
-        },
-        frames,
-        decode_ns,
-        preprocess_ns: started.elapsed().as_nanos() as u64,
-    })
+
+    /// Hits and misses of the valid-frame memo.
+    pub fn validated_stats(&self) -> CacheStats {
+        self.validated.stats()
+    }
+
+    /// Validates a decoded request against its embodiment and the limits, maps its state to the
+    /// unified space, and decodes and resizes the frames it has not seen before.
+    pub fn prepare(
+        &self,
+        mut req: InferenceRequest,
+        fallback_seed: u64,
+        decode_ns: u64,
+    ) -> Result<PreparedRequest, RequestError> {
+        let started = Instant::now();
+        let (embodiments, limits) = (&self.embodiments, &self.limits);
+        let embodiment = embodiments.get(&req.embodiment).cloned().ok_or_else(|| {
+            RequestError::new(
+                ErrorKind::UnknownEmbodiment,
+                format!(
+                    "embodiment {:?} is not served here; known: {}",
+                    req.embodiment,
+                    embodiments.names().join(", ")
+                ),
+            )
+        })?;
+        let (unified, mask) = embodiment.state_to_unified(&req.state).map_err(|e| {
+            RequestError::new(
+                ErrorKind::BadState,
+                format!("state for {}: {e}", embodiment.name),
+            )
+        })?;
+        check_state_range(&embodiment, &req.state, limits.state_limit_margin)?;
+        if req.instruction.len() > limits.max_instruction_bytes {
+            return Err(RequestError::new(
+                ErrorKind::TooLarge,
+                format!(
+                    "instruction of {} bytes exceeds the {}-byte limit",
+                    req.instruction.len(),
+                    limits.max_instruction_bytes
+                ),
+            ));
+        }
+        let frames = self.prepare_frames(&mut req, &embodiment)?;
+        let header = req.header.unwrap_or_default();
+        Ok(PreparedRequest {
+            request_id: req.request_id,
+            robot_id: header.robot_id,
+            embodiment,
+            unified_state: unified.to_vec(),
+            mask: mask.to_vec(),
+            control_hz: req.control_hz,
+            instruction: req.instruction,
+            instruction_id: req.instruction_id,
+            episode_id: req.episode_id,
+            state_stamp_ns: req.state_stamp_ns,
+            noise_seed: if req.noise_seed == 0 {
+                fallback_seed.max(1)
+            } else {
+                req.noise_seed
+            },
+            frames,
+            decode_ns,
+            preprocess_ns: started.elapsed().as_nanos() as u64,
+        })
+    }
 }
 
 /// Refuses states far outside the joint limits (wrong units or wrong joint order); states just
@@ -253,104 +292,121 @@ fn check_state_range(
     Ok(())
 }
 
-/// Checks that each camera of the embodiment has exactly one entry per history slot (a frame or
-/// a `missing` mark) and decodes the frames, in RDT's order.
-fn prepare_frames(
-    req: &InferenceRequest,
-    embodiment: &Embodiment,
-    limits: &Limits,
-    images: &ImagePreprocessor,
-) -> Result<Vec<Option<PreparedFrame>>, RequestError> {
-    let cams = &embodiment.cameras;
-    let mut slots: Vec<Option<usize>> = vec![None; 2 * cams.len()];
-    for (i, img) in req.images.iter().enumerate() {
-        let c = cams.iter().position(|c| *c == img.camera).ok_or_else(|| {
-            RequestError::new(
-                ErrorKind::BadImage,
-                format!(
-                    "images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}",
-                    img.camera, embodiment.name
-                ),
-            )
-        })?;
-        let slot = img.history_index as usize * cams.len() + c;
-        if slots[slot].replace(i).is_some() {
-            return Err(RequestError::new(
-                ErrorKind::BadImage,
-                format!(
-                    "images[{i}]: a second entry for camera {:?} at history index {}",
-                    img.camera, img.history_index
-                ),
-            ));
+impl Preparer {
+    /// Checks that each camera of the embodiment has exactly one entry per history slot (a frame
+    /// or a `missing` mark) and decodes the new frames, in RDT's order. Takes the JPEG bytes
+    /// out of the request.
+    fn prepare_frames(
+        &self,
+        req: &mut InferenceRequest,
+        embodiment: &Embodiment,
+    ) -> Result<Vec<Option<PreparedFrame>>, RequestError> {
+        let cams = &embodiment.cameras;
+        let mut slots: Vec<Option<usize>> = vec![None; 2 * cams.len()];
+        for (i, img) in req.images.iter().enumerate() {
+            let c = cams.iter().position(|c| *c == img.camera).ok_or_else(|| {
+                RequestError::new(
+                    ErrorKind::BadImage,
+                    format!(
+                        "images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}",
+                        img.camera, embodiment.name
+                    ),
+                )
+            })?;
+            let slot = img.history_index as usize * cams.len() + c;
+            if slots[slot].replace(i).is_some() {
+                return Err(RequestError::new(
+                    ErrorKind::BadImage,
+                    format!(
+                        "images[{i}]: a second entry for camera {:?} at history index {}",
+                        img.camera, img.history_index
+                    ),
+                ));
+            }
         }
+        let mut frames = Vec::with_capacity(slots.len());
+        for (slot, entry) in slots.into_iter().enumerate() {
+            let camera = &cams[slot % cams.len()];
+            let when = if slot < cams.len() {
+                "t-1 (history_index 0)"
+            } else {
+                "t (history_index 1)"
+            };
+            let Some(i) = entry else {
+                return Err(RequestError::new(
+                    ErrorKind::MissingCamera,
+                    format!("camera {camera:?} frame {when} is neither sent nor marked missing"),
+                ));
+            };
+            let img = &mut req.images[i];
+            if img.missing {
+                frames.push(None);
+                continue;
+            }
+            let at = format!("images[{i}] ({camera} at {when})");
+            let data = std::mem::take(&mut img.data);
+            let (key, pixels) = self
+                .check_frame(camera, &img.format, data)
+                .map_err(|(kind, m)| RequestError::new(kind, format!("{at}: {m}")))?;
+            frames.push(Some(PreparedFrame { key, pixels }));
+        }
+        Ok(frames)
     }
-    let mut frames = Vec::with_capacity(slots.len());
-    for (slot, entry) in slots.into_iter().enumerate() {
-        let camera = &cams[slot % cams.len()];
-        let when = if slot < cams.len() {
-            "t-1 (history_index 0)"
-        } else {
-            "t (history_index 1)"
-        };
-        let Some(i) = entry else {
-            return Err(RequestError::new(
-                ErrorKind::MissingCamera,
-                format!("camera {camera:?} frame {when} is neither sent nor marked missing"),
-            ));
-        };
-        let img = &req.images[i];
-        if img.missing {
-            frames.push(None);
-            continue;
-        }
-        let at = format!("images[{i}] ({camera} at {when})");
-        if !img.format.eq_ignore_ascii_case("jpeg") {
-            return Err(RequestError::new(
+
+    /// One frame's checks: format, size, dimensions, and (unless it was seen before) a full
+    /// decode and resize.
+    fn check_frame(
+        &self,
+        camera: &str,
+        format: &str,
+        data: Vec<u8>,
+    ) -> Result<(FrameKey, FramePixels), (ErrorKind, String)> {
+        let limits = &self.limits;
+        if !format.eq_ignore_ascii_case("jpeg") {
+            return Err((
                 ErrorKind::BadImage,
-                format!("{at}: format {:?}; only \"jpeg\" is accepted", img.format),
+                format!("format {format:?}; only \"jpeg\" is accepted"),
             ));
         }
-        if img.data.is_empty() {
-            return Err(RequestError::new(
+        if data.is_empty() {
+            return Err((
                 ErrorKind::BadImage,
-                format!("{at}: no image bytes and not marked missing"),
+                "no image bytes and not marked missing".into(),
             ));
         }
-        if img.data.len() > limits.max_image_bytes {
-            return Err(RequestError::new(
+        if data.len() > limits.max_image_bytes {
+            return Err((
                 ErrorKind::TooLarge,
                 format!(
-                    "{at}: {} bytes exceed the {}-byte image limit",
-                    img.data.len(),
+                    "{} bytes exceed the {}-byte image limit",
+                    data.len(),
                     limits.max_image_bytes
                 ),
             ));
         }
-        let (w, h) = jpeg_dimensions(&img.data)
-            .map_err(|m| RequestError::new(ErrorKind::BadImage, format!("{at}: {m}")))?;
+        let key = FrameKey::of_jpeg(camera, &data);
+        if self.validated.get(&key).is_some() {
+            return Ok((key, FramePixels::Jpeg(data)));
+        }
+        let (w, h) = jpeg_dimensions(&data).map_err(|m| (ErrorKind::BadImage, m))?;
         if w > limits.max_image_side || h > limits.max_image_side {
-            return Err(RequestError::new(
+            return Err((
                 ErrorKind::TooLarge,
                 format!(
-                    "{at}: {w}x{h} exceeds the {} pixel side limit",
+                    "{w}x{h} exceeds the {} pixel side limit",
                     limits.max_image_side
                 ),
             ));
         }
-        let bad = |e: crate::encoders::EncoderError| {
-            RequestError::new(ErrorKind::BadImage, format!("{at}: {e}"))
-        };
-        let image = RgbImage::from_jpeg(&img.data).map_err(bad)?;
+        let bad = |e: crate::encoders::EncoderError| (ErrorKind::BadImage, e.to_string());
+        let image = RgbImage::from_jpeg(&data).map_err(bad)?;
         let image = image
-            .expand_to_square(images.background)
-            .resize_bicubic(images.size, images.size)
+            .expand_to_square(self.images.background)
+            .resize_bicubic(self.images.size, self.images.size)
             .map_err(bad)?;
-        frames.push(Some(PreparedFrame {
-            key: FrameKey::of_jpeg(camera, &img.data),
-            image,
-        }));
+        self.validated.insert(key, ());
+        Ok((key, FramePixels::Resized(image)))
     }
-    Ok(frames)
 }
 
 /// Width and height from the JPEG headers, without decoding the pixels. Also refuses a stream
@@ -426,14 +482,55 @@ mod tests {
             Some(&codec::encoding::<InferenceRequest>()),
             &limits,
         )?;
-        prepare(
-            decoded,
-            &Embodiments::load(&[]).unwrap(),
-            &limits,
-            &ImagePreprocessor::rdt(16),
-            99,
+        Preparer::new(
+            Embodiments::load(&[]).unwrap(),
+            limits,
+            ImagePreprocessor::rdt(16),
             0,
         )
+        .prepare(decoded, 99, 0)
+    }
+
+    #[test]
+    fn frames_seen_before_are_not_decoded_again() {
+        let limits = Limits::default();
+        let preparer = Preparer::new(
+            Embodiments::load(&[]).unwrap(),
+            limits.clone(),
+            ImagePreprocessor::rdt(16),
+            16,
+        );
+        let enc = codec::encoding::<InferenceRequest>();
+        let bytes = codec::encode(&request());
+        let first = preparer
+            .prepare(decode(&bytes, Some(&enc), &limits).unwrap(), 1, 0)
+            .unwrap();
+        let second = preparer
+            .prepare(decode(&bytes, Some(&enc), &limits).unwrap(), 1, 0)
+            .unwrap();
+        let kinds = |p: &PreparedRequest| -> Vec<&str> {
+            p.frames
+                .iter()
+                .map(|f| match f.as_ref().map(|f| &f.pixels) {
+                    None => "missing",
+                    Some(FramePixels::Resized(img)) => {
+                        assert_eq!((img.width(), img.height()), (16, 16));
+                        "decoded"
+                    }
+                    Some(FramePixels::Jpeg(_)) => "seen",
+                })
+                .collect()
+        };
+        // One JPEG per camera is repeated at t-1 and t: decoded once, then recognised.
+        assert_eq!(
+            kinds(&first),
+            ["decoded", "decoded", "missing", "seen", "seen", "decoded"]
+        );
+        assert_eq!(
+            kinds(&second),
+            ["seen", "seen", "missing", "seen", "seen", "seen"]
+        );
+        assert_eq!(preparer.validated_stats().misses, 3);
     }
 
     #[test]

@@ -13,8 +13,10 @@
 use super::batcher::{BatchQueue, PushError, Queued};
 use super::config::{ConfigError, ServeConfig};
 use super::model::{ModelError, ModelStack};
-use super::request::{self, EmbodimentFileError, Embodiments, PreparedRequest, RequestError};
-use super::status::{policy_status, ServiceInfo, ServiceStats, StatsSnapshot};
+use super::request::{
+    self, EmbodimentFileError, Embodiments, PreparedRequest, Preparer, RequestError,
+};
+use super::status::{policy_status, CacheCounts, ServiceInfo, ServiceStats, StatsSnapshot};
 use schemas::codec;
 use schemas::messages::HeaderSource;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
@@ -73,7 +75,7 @@ struct Shared {
     config: ServeConfig,
     info: ServiceInfo,
     stats: ServiceStats,
-    embodiments: Embodiments,
+    preparer: Preparer,
     model: ModelStack,
     intake: BatchQueue<Incoming>,
     batches: BatchQueue<Job>,
@@ -92,12 +94,16 @@ impl Shared {
 
     fn status(&self) -> PolicyStatus {
         let snap = self.stats.snapshot(self.queue_depth());
-        policy_status(
-            self.status_headers.next(),
-            &self.info,
-            &snap,
-            &self.model.cache_counts(),
-        )
+        let mut caches = self.model.cache_counts();
+        let v = self.preparer.validated_stats();
+        caches.push((
+            "frames_validated",
+            CacheCounts {
+                hits: v.hits,
+                misses: v.misses,
+            },
+        ));
+        policy_status(self.status_headers.next(), &self.info, &snap, &caches)
     }
 
     /// Answers a query with an ErrorReply and counts it.
@@ -166,14 +172,7 @@ impl Shared {
         let prepared = decoded.and_then(|req| {
             request_id = req.request_id;
             let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
-            request::prepare(
-                req,
-                &self.embodiments,
-                limits,
-                self.model.image_preprocessor(),
-                seed,
-                decode_ns,
-            )
+            self.preparer.prepare(req, seed, decode_ns)
         });
         match prepared {
             Ok(request) => {
@@ -386,6 +385,12 @@ impl Service {
         config.validate("config")?;
         let embodiments = Embodiments::load(&config.embodiments)?;
         let model = ModelStack::load(&config)?;
+        let preparer = Preparer::new(
+            embodiments,
+            config.limits.clone(),
+            model.image_preprocessor().clone(),
+            config.caches.frames,
+        );
         let info = ServiceInfo {
             service_id: config.service_id.clone(),
             model_id: config.model_id(),
@@ -414,7 +419,7 @@ impl Service {
         let shared = Arc::new(Shared {
             info,
             stats: ServiceStats::new(),
-            embodiments,
+            preparer,
             model,
             intake: BatchQueue::new(capacity),
             batches: BatchQueue::new(capacity),
