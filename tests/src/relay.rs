@@ -223,8 +223,11 @@ enum Segment {
     Eof { due: Instant },
 }
 
-/// Forwards `from` -> `to` with delays. When either side fails, both sockets are shut down so
-/// the other direction ends too.
+/// Forwards `from` -> `to` with delays. If writing to `to` fails (its peer is gone), the pump
+/// keeps reading `from` and drops the bytes until `from` ends, so the other direction's
+/// segments still in flight are delivered, as they would be on a real path, and `from` is never
+/// closed with unread data (which would make the kernel reset it and discard what its peer had
+/// not read yet).
 fn spawn_pump(
     mut from: TcpStream,
     mut to: TcpStream,
@@ -235,7 +238,6 @@ fn spawn_pump(
     let (tx, rx): (SyncSender<Segment>, Receiver<Segment>) =
         mpsc::sync_channel(model.max_queued_segments.max(1));
     let stats_r = stats.clone();
-    let from_shut = from.try_clone();
     let reader = thread::spawn(move || {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut last_due = Instant::now();
@@ -244,6 +246,7 @@ fn spawn_pump(
             let n = match from.read(&mut buf) {
                 Ok(n) => n,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                // A reset ends the stream like a close does.
                 Err(_) => 0,
             };
             let now = Instant::now();
@@ -270,7 +273,14 @@ fn spawn_pump(
         }
     });
     let writer = thread::spawn(move || {
+        let mut broken = false;
         for seg in rx {
+            if broken {
+                if let Segment::Eof { .. } = seg {
+                    return;
+                }
+                continue;
+            }
             let due = match &seg {
                 Segment::Data { due, .. } | Segment::Eof { due } => *due,
             };
@@ -279,21 +289,12 @@ fn spawn_pump(
                 thread::sleep(due - now);
             }
             match seg {
-                Segment::Data { bytes, .. } => {
-                    if to.write_all(&bytes).is_err() {
-                        break;
-                    }
-                }
+                Segment::Data { bytes, .. } => broken = to.write_all(&bytes).is_err(),
                 Segment::Eof { .. } => {
                     let _ = to.shutdown(Shutdown::Write);
                     return;
                 }
             }
-        }
-        // The writer failed (or the reader vanished): end both directions.
-        let _ = to.shutdown(Shutdown::Both);
-        if let Ok(f) = from_shut {
-            let _ = f.shutdown(Shutdown::Both);
         }
     });
     Pump { reader, writer }
@@ -378,6 +379,41 @@ mod tests {
             mean_applied >= Duration::from_millis(15),
             "{mean_applied:?}"
         );
+    }
+
+    /// A client that sends a last message and vanishes (its socket reset while the server is
+    /// still talking to it) must not lose that message: it is already on the "wire".
+    #[test]
+    fn data_in_flight_survives_the_other_direction_breaking() {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let target = l.local_addr().unwrap();
+        let (got_tx, got_rx) = mpsc::channel();
+        thread::spawn(move || {
+            let (mut s, _) = l.accept().unwrap();
+            let mut w = s.try_clone().unwrap();
+            // Keep talking to the client so the relay's write towards it fails once it is gone.
+            thread::spawn(move || while w.write_all(&[0u8; 1024]).is_ok() {});
+            let mut got = Vec::new();
+            let _ = s.read_to_end(&mut got);
+            let _ = got_tx.send(got);
+        });
+        let relay = Relay::start(
+            &[Route {
+                listen: "127.0.0.1:0".parse().unwrap(),
+                target,
+            }],
+            DelayModel::default(),
+            3,
+        )
+        .unwrap();
+        let mut c = TcpStream::connect(relay.local_addrs()[0]).unwrap();
+        let mut first = [0u8; 1024];
+        c.read_exact(&mut first).unwrap();
+        c.write_all(b"LAST WORDS").unwrap();
+        // Unread data in our buffer: closing now sends a reset, not a FIN.
+        drop(c);
+        let got = got_rx.recv_timeout(Duration::from_secs(5)).unwrap();
+        assert_eq!(got, b"LAST WORDS");
     }
 
     #[test]

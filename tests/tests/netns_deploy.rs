@@ -28,6 +28,15 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+/// Prints a line that CI logs show even for passing tests: the harness captures `print!` and
+/// `eprint!`, not writes to the stderr handle itself.
+macro_rules! report {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 /// The tests share two cores: run them one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -59,7 +68,24 @@ fn bins() -> Result<Bins, HarnessError> {
 }
 
 fn skip(test: &str, why: &str) {
-    println!("netns_deploy::{test}: SKIPPED: {why}");
+    report!("netns_deploy::{test}: SKIPPED: {why}");
+}
+
+/// Whether this machine can run the namespace tests at all; prints SKIPPED if not.
+fn preflight(test: &str) -> bool {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        skip(
+            test,
+            "not root, so no network namespaces (run as root to include this test)",
+        );
+        return false;
+    }
+    if Command::new("ip").arg("-V").output().is_err() {
+        skip(test, "the `ip` command (iproute2) is missing");
+        return false;
+    }
+    true
 }
 
 fn work_dir(test: &str) -> PathBuf {
@@ -91,7 +117,7 @@ fn topology(test: &str, bins: &Bins, dir: &Path) -> Result<Option<Topology>, Net
     };
     match Topology::create(&spec) {
         Ok(t) => {
-            println!(
+            report!(
                 "netns_deploy::{test}: delay by {}",
                 match t.method {
                     DelayMethod::Netem => "tc netem (20ms 5ms) on each host's veth",
@@ -635,7 +661,7 @@ fn attack_suite(
     );
     assert!(rogue_connected, "the rogue certificate (right CA) should get a TLS session, so that the ACL is what stops it");
     assert!(gpu_connected, "the gpu certificate should get a session");
-    println!(
+    report!(
         "netns_deploy::{test}: control attacks refused ({} statuses all RUNNING): intruder (other CA): no session; \
          rogue (CN rogue): session, {} puts, no effect; gpu cert: session, no effect; \
          operator-console with each: {}",
@@ -704,7 +730,7 @@ fn attack_suite(
         during.accepted, before.accepted,
         "chunks were accepted with no legitimate service"
     );
-    println!(
+    report!(
         "netns_deploy::{test}: inference impostors refused: {} requests sent while only impostors \
          (CN rogue, CN console) served; they got 0 queries, 0 chunks executed",
         during.sent - before.sent
@@ -718,7 +744,7 @@ fn attack_suite(
         .watcher
         .wait_mode(MODE_ESTOP, Duration::from_secs(5))?;
     assert!(s.estop);
-    println!("netns_deploy::{test}: the legitimate console's e-stop latched the agent");
+    report!("netns_deploy::{test}: the legitimate console's e-stop latched the agent");
     Ok(())
 }
 
@@ -726,6 +752,9 @@ fn attack_suite(
 fn peer_tcp_over_delayed_links() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "peer_tcp_over_delayed_links";
+    if !preflight(test) {
+        return Ok(());
+    }
     let bins = bins()?;
     let dir = work_dir(test);
     let Some(topo) = topology(test, &bins, &dir)? else {
@@ -759,7 +788,7 @@ fn peer_tcp_over_delayed_links() -> TestResult {
         }
         None => String::new(),
     };
-    println!(
+    report!(
         "netns_deploy::{test}: agent executed {} chunks over the delayed links, round trip p50 {:.0} ms, \
          {} starved ticks (first chunk included){relay_note}",
         s.accepted, s.rtt_p50_ms, s.starved
@@ -778,13 +807,13 @@ fn peer_tcp_over_delayed_links() -> TestResult {
     stack
         .watcher
         .wait_chunks("evil-open", 1, Duration::from_secs(20))?;
-    println!(
+    report!(
         "netns_deploy::{test}: control experiment: with no access control an impostor's chunk was executed \
          ({} queries answered)",
         evil.lines().iter().filter(|l| l.starts_with("replied")).count()
     );
     drop(evil);
-    println!(
+    report!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
     );
@@ -795,6 +824,9 @@ fn peer_tcp_over_delayed_links() -> TestResult {
 fn peer_tls_access_control() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "peer_tls_access_control";
+    if !preflight(test) {
+        return Ok(());
+    }
     let bins = bins()?;
     let dir = work_dir(test);
     let Some(topo) = topology(test, &bins, &dir)? else {
@@ -812,12 +844,12 @@ fn peer_tls_access_control() -> TestResult {
         .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
     assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
     check_no_bypass(&topo)?;
-    println!(
+    report!(
         "netns_deploy::{test}: over mTLS + ACL the agent executed {} chunks, round trip p50 {:.0} ms",
         s.accepted, s.rtt_p50_ms
     );
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
-    println!(
+    report!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
     );
@@ -828,6 +860,9 @@ fn peer_tls_access_control() -> TestResult {
 fn router_tls_access_control() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "router_tls_access_control";
+    if !preflight(test) {
+        return Ok(());
+    }
     let bins = bins()?;
     let dir = work_dir(test);
     let Some(topo) = topology(test, &bins, &dir)? else {
@@ -855,14 +890,14 @@ fn router_tls_access_control() -> TestResult {
         .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
     assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
     check_no_bypass(&topo)?;
-    println!(
+    report!(
         "netns_deploy::{test}: through the router the agent executed {} chunks, round trip p50 {:.0} ms",
         s.accepted, s.rtt_p50_ms
     );
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
     drop(stack);
     drop(router);
-    println!(
+    report!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
     );
@@ -886,5 +921,5 @@ fn deploy_configs_parse() {
         }
     }
     assert!(n >= 10, "only {n} configs found");
-    println!("netns_deploy::deploy_configs_parse: RAN ({n} configs)");
+    report!("netns_deploy::deploy_configs_parse: RAN ({n} configs)");
 }
