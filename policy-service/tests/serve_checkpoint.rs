@@ -5,7 +5,7 @@
 
 mod serve_common;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use policy_service::encoders::siglip;
 use policy_service::rdt::RdtRunner;
 use policy_service::serve::bench_serve::SimulatedRobot;

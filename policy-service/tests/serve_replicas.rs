@@ -99,7 +99,7 @@ fn served_by_status(
 
 #[test]
 fn one_replica_answers_each_query_and_the_other_takes_over_when_it_dies() {
-    let mut replicas = vec![
+    let mut replicas = [
         Replica::spawn("replica-a", PORT_A),
         Replica::spawn("replica-b", PORT_B),
     ];
