@@ -601,7 +601,7 @@ fn t5_instruction_encoder_tokenizes_encodes_and_caches() {
     let model = T5Encoder::random(&cfg, 3, &Device::Cpu, DType::F32).unwrap();
     let text = "pour water into the cup until one-third full";
     let ids = tok.encode(text).unwrap();
-    let direct = model.forward(&[ids.clone()], None).unwrap();
+    let direct = model.forward(std::slice::from_ref(&ids), None).unwrap();
     let enc = CachedInstructionEncoder::new(
         InstructionEncoder::T5 {
             model: Box::new(model),
