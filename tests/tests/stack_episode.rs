@@ -202,7 +202,7 @@ fn sixty_second_episode_three_processes() -> TestResult {
         "{chunks_between} chunks recorded between statuses, the agent accepted {agent_between}"
     );
 
-    eprintln!(
+    report(&format!(
         "stack_episode: 60 s episode: first chunk after {first_chunk_s:.1} s, warm-up = first chunk + 5 s; \
          chunks accepted {} rejected {} (by reason: {}), requests sent {} failed {} timed out {}; \
          starved ticks {} in all, {starved_after_warm} after warm-up, HOLD commands after warm-up {hold_after_warm}; \
@@ -223,6 +223,6 @@ fn sixty_second_episode_three_processes() -> TestResult {
         limits.commands,
         limits.steps_checked,
         msgs.len(),
-    );
+    ));
     Ok(())
 }

@@ -91,6 +91,12 @@ pub fn addr(port: u16) -> SocketAddr {
     SocketAddr::from(([127, 0, 0, 1], port))
 }
 
+/// Prints a summary line that shows in CI logs even for passing tests (the test harness
+/// captures `print!`/`eprint!`, not writes to the stderr handle itself).
+pub fn report(line: &str) {
+    let _ = writeln!(io::stderr(), "{line}");
+}
+
 /// Nanoseconds since the UNIX epoch (the clock every header and MCAP log time uses).
 pub fn now_ns() -> u64 {
     schemas::time::now_ns()
