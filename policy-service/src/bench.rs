@@ -12,7 +12,10 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 
 use crate::rdt::linear::Linear;
-use crate::rdt::{Conditions, Frame, FrameId, Gemm, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig, RunnerOptions};
+use crate::rdt::{
+    Conditions, Frame, FrameId, Gemm, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
+    RunnerOptions,
+};
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -31,6 +34,8 @@ pub struct BenchOptions {
     pub linear_rows: bool,
     /// Seed of the random weights and inputs.
     pub seed: u64,
+    /// Runs per measurement; rows report the fastest.
+    pub repeat: usize,
 }
 
 impl Default for BenchOptions {
@@ -43,6 +48,7 @@ impl Default for BenchOptions {
             lang_tokens: 32,
             linear_rows: true,
             seed: 0,
+            repeat: 1,
         }
     }
 }
@@ -115,7 +121,15 @@ impl Emitter<'_> {
             writeln!(
                 self.out,
                 "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>13} {:>8} {:>12}",
-                "model", "op", "gemm", "dtype", "seconds", "peak_rss_mib", "official_s", "speedup", "max_abs_f32"
+                "model",
+                "op",
+                "gemm",
+                "dtype",
+                "seconds",
+                "peak_rss_mib",
+                "official_s",
+                "speedup",
+                "max_abs_f32"
             )?;
         }
         Ok(())
@@ -123,11 +137,19 @@ impl Emitter<'_> {
 
     fn emit(&mut self, row: BenchRow) -> std::io::Result<()> {
         if self.json {
-            writeln!(self.out, "{}", serde_json::to_string(&row).map_err(std::io::Error::other)?)?;
+            writeln!(
+                self.out,
+                "{}",
+                serde_json::to_string(&row).map_err(std::io::Error::other)?
+            )?;
         } else {
-            let off = row
-                .official_seconds
-                .map_or("-".into(), |(a, b)| if a == b { format!("{a:.1}") } else { format!("{a:.1}-{b:.1}") });
+            let off = row.official_seconds.map_or("-".into(), |(a, b)| {
+                if a == b {
+                    format!("{a:.1}")
+                } else {
+                    format!("{a:.1}-{b:.1}")
+                }
+            });
             writeln!(
                 self.out,
                 "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>13} {:>8} {:>12}",
@@ -138,8 +160,10 @@ impl Emitter<'_> {
                 row.seconds,
                 row.peak_rss_mib,
                 off,
-                row.speedup_vs_official.map_or("-".into(), |s| format!("{s:.2}x")),
-                row.max_abs_vs_f32.map_or("-".into(), |e| format!("{e:.2e}")),
+                row.speedup_vs_official
+                    .map_or("-".into(), |s| format!("{s:.2}x")),
+                row.max_abs_vs_f32
+                    .map_or("-".into(), |e| format!("{e:.2e}")),
             )?;
         }
         self.out.flush()?;
@@ -165,6 +189,21 @@ fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), Bench
     Ok((v, t0.elapsed().as_secs_f64()))
 }
 
+/// Runs `f` `repeat` times (at least once); the last value and the fastest time. The minimum is
+/// the least disturbed by other work on a shared machine.
+fn best_of<T>(
+    repeat: usize,
+    mut f: impl FnMut(usize) -> Result<T, BenchError>,
+) -> Result<(T, f64), BenchError> {
+    let (mut v, mut best) = timed(|| f(0))?;
+    for i in 1..repeat.max(1) {
+        let (vi, s) = timed(|| f(i))?;
+        v = vi;
+        best = best.min(s);
+    }
+    Ok((v, best))
+}
+
 /// Random request inputs of batch 1 at the config's real token counts.
 struct Inputs {
     lang: Tensor,
@@ -180,8 +219,22 @@ impl Inputs {
         let s = cfg.state_token_dim;
         let mask: Vec<f32> = (0..s).map(|i| if i < 14 { 1.0 } else { 0.0 }).collect();
         Ok(Inputs {
-            lang: Tensor::randn(0f32, 1., (1, lang_tokens.min(cfg.model.max_lang_cond_len), cfg.lang_token_dim), &dev)?,
-            img: Tensor::randn(0f32, 1., (1, cfg.model.img_cond_len, cfg.img_token_dim), &dev)?,
+            lang: Tensor::randn(
+                0f32,
+                1.,
+                (
+                    1,
+                    lang_tokens.min(cfg.model.max_lang_cond_len),
+                    cfg.lang_token_dim,
+                ),
+                &dev,
+            )?,
+            img: Tensor::randn(
+                0f32,
+                1.,
+                (1, cfg.model.img_cond_len, cfg.img_token_dim),
+                &dev,
+            )?,
             state: Tensor::randn(0f32, 1., (1, 1, s), &dev)?,
             mask: Tensor::from_vec(mask, (1, 1, s), &dev)?,
             freqs: Tensor::new(&[25f32], &dev)?,
@@ -202,8 +255,16 @@ impl Inputs {
 }
 
 /// Runs the benchmark, writing a table (or JSON lines) to `out` as rows complete.
-pub fn run(opts: &BenchOptions, json: bool, out: &mut dyn Write) -> Result<Vec<BenchRow>, BenchError> {
-    let mut em = Emitter { out, json, rows: Vec::new() };
+pub fn run(
+    opts: &BenchOptions,
+    json: bool,
+    out: &mut dyn Write,
+) -> Result<Vec<BenchRow>, BenchError> {
+    let mut em = Emitter {
+        out,
+        json,
+        rows: Vec::new(),
+    };
     em.header()?;
     if opts.linear_rows {
         linear_rows(opts, &mut em)?;
@@ -215,15 +276,35 @@ pub fn run(opts: &BenchOptions, json: bool, out: &mut dyn Write) -> Result<Vec<B
         let mut f32_action: Option<Tensor> = None;
         for &gemm in &opts.gemms {
             reset_peak_rss();
-            let runner = RdtRunner::random_with(cfg.clone(), opts.seed, &Device::Cpu, DType::F32, RunnerOptions { gemm, ..Default::default() })?;
-            let action = model_rows(name, &runner, &inputs, gemm, &mut em)?;
+            let runner = RdtRunner::random_with(
+                cfg.clone(),
+                opts.seed,
+                &Device::Cpu,
+                DType::F32,
+                RunnerOptions {
+                    gemm,
+                    ..Default::default()
+                },
+            )?;
+            let action = model_rows(name, &runner, &inputs, gemm, opts.repeat, &mut em)?;
             f32_action.get_or_insert(action);
         }
         if opts.bf16 {
             reset_peak_rss();
             let gemm = Gemm::Candle;
-            let runner = RdtRunner::random_with(cfg.clone(), opts.seed, &Device::Cpu, DType::BF16, RunnerOptions { gemm, ..Default::default() })?;
-            let (action, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?))?;
+            let runner = RdtRunner::random_with(
+                cfg.clone(),
+                opts.seed,
+                &Device::Cpu,
+                DType::BF16,
+                RunnerOptions {
+                    gemm,
+                    ..Default::default()
+                },
+            )?;
+            let (action, secs) = timed(|| {
+                Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?)
+            })?;
             let err = match &f32_action {
                 Some(a) => Some(
                     (action.to_dtype(DType::F32)? - a)?
@@ -240,7 +321,14 @@ pub fn run(opts: &BenchOptions, json: bool, out: &mut dyn Write) -> Result<Vec<B
     Ok(em.rows)
 }
 
-fn row(model: &str, op: &str, gemm: Gemm, dtype: DType, seconds: f64, err: Option<f64>) -> BenchRow {
+fn row(
+    model: &str,
+    op: &str,
+    gemm: Gemm,
+    dtype: DType,
+    seconds: f64,
+    err: Option<f64>,
+) -> BenchRow {
     let official_seconds = official(model, op);
     BenchRow {
         model: model.into(),
@@ -256,7 +344,14 @@ fn row(model: &str, op: &str, gemm: Gemm, dtype: DType, seconds: f64, err: Optio
 }
 
 /// forward, predict and predict_steady for one runner; returns the predicted actions.
-fn model_rows(name: &str, runner: &RdtRunner, inputs: &Inputs, gemm: Gemm, em: &mut Emitter) -> Result<Tensor, BenchError> {
+fn model_rows(
+    name: &str,
+    runner: &RdtRunner,
+    inputs: &Inputs,
+    gemm: Gemm,
+    repeat: usize,
+    em: &mut Emitter,
+) -> Result<Tensor, BenchError> {
     let cfg = runner.config().clone();
     let m = runner.model();
     let h = cfg.model.hidden_size;
@@ -266,34 +361,58 @@ fn model_rows(name: &str, runner: &RdtRunner, inputs: &Inputs, gemm: Gemm, em: &
     let lang_c = Tensor::randn(0f32, 1., (1, inputs.lang.dims()[1], h), &dev)?;
     let img_c = Tensor::randn(0f32, 1., (1, cfg.model.img_cond_len, h), &dev)?;
     let t = Tensor::new(&[999f32], &dev)?;
-    let (_, secs) = timed(|| Ok(m.forward(&x, &inputs.freqs, &t, &lang_c, &img_c, None, None)?))?;
+    let rep = repeat;
+    let (_, secs) = best_of(rep, |_| {
+        Ok(m.forward(&x, &inputs.freqs, &t, &lang_c, &img_c, None, None)?)
+    })?;
     em.emit(row(name, "forward", gemm, DType::F32, secs, None))?;
+    // Its two halves: the condition K/V (once per chunk) and the 67-token pass (once per step).
+    let (cond, secs) = best_of(rep, |_| Ok(m.prepare(&lang_c, None, &img_c)?))?;
+    em.emit(row(name, "forward.cond_kv", gemm, DType::F32, secs, None))?;
+    let (_, secs) = best_of(rep, |_| {
+        Ok(m.forward_prepared(&x, &inputs.freqs, &t, &cond, None)?)
+    })?;
+    em.emit(row(name, "forward.step", gemm, DType::F32, secs, None))?;
+    drop(cond);
 
-    let (action, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?))?;
+    let tokens = || inputs.conditions(ImageInput::Tokens(inputs.img.clone()));
+    let (action, secs) = best_of(rep, |_| Ok(runner.predict(&tokens())?))?;
     em.emit(row(name, "predict", gemm, DType::F32, secs, None))?;
 
-    // Steady state: frames 0..S fill the cache (plus the one-time positional K/V), then a request
-    // whose t-1 slots are the previous request's t frames.
+    // Steady state: a first request fills the cache (after the one-time positional K/V), then
+    // each request's t-1 slots are the previous request's t frames, and only its t frames are new.
     let (per, slots) = cfg.model.frame_layout();
     let cams = slots / 2;
-    let frame = |i: u128| -> Result<Frame, BenchError> {
+    let frame = |i: u64| -> Result<Frame, BenchError> {
         Ok(Frame {
             id: Some(FrameId(i)),
             tokens: Tensor::randn(0f32, 1., (per, cfg.img_token_dim), &dev)?,
         })
     };
-    let (_, secs) = timed(|| {
-        runner.warm_frame_cache()?;
-        Ok(())
-    })?;
-    em.emit(row(name, "warm_frame_cache (once)", gemm, DType::F32, secs, None))?;
-    let first: Vec<Frame> = (0..slots as u128).map(frame).collect::<Result<_, _>>()?;
-    runner.predict(&inputs.conditions(ImageInput::Frames(vec![first.clone()])))?;
-    let mut next: Vec<Frame> = first[slots - cams..].to_vec();
-    for i in 0..cams as u128 {
-        next.push(frame(100 + i)?);
+    let (_, secs) = timed(|| Ok(runner.warm_frame_cache()?))?;
+    em.emit(row(
+        name,
+        "warm_frame_cache (once)",
+        gemm,
+        DType::F32,
+        secs,
+        None,
+    ))?;
+    let mut frames: Vec<Frame> = (0..slots as u64).map(frame).collect::<Result<_, _>>()?;
+    runner.predict(&inputs.conditions(ImageInput::Frames(vec![frames.clone()])))?;
+    let mut next_id = slots as u64;
+    let mut secs = f64::INFINITY;
+    for _ in 0..rep.max(1) {
+        let mut next: Vec<Frame> = frames[slots - cams..].to_vec();
+        for _ in 0..cams {
+            next.push(frame(next_id)?);
+            next_id += 1;
+        }
+        frames = next.clone();
+        let (_, s) =
+            timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Frames(vec![next])))?))?;
+        secs = secs.min(s);
     }
-    let (_, secs) = timed(|| Ok(runner.predict(&inputs.conditions(ImageInput::Frames(vec![next])))?))?;
     em.emit(row(name, "predict_steady", gemm, DType::F32, secs, None))?;
     Ok(action)
 }
@@ -301,24 +420,29 @@ fn model_rows(name: &str, runner: &RdtRunner, inputs: &Inputs, gemm: Gemm, em: &
 /// The big linear layers alone, per backend (rdt-1b widths).
 fn linear_rows(opts: &BenchOptions, em: &mut Emitter) -> Result<(), BenchError> {
     let dev = Device::Cpu;
-    let shapes = [(4374usize, 2048usize, 4096usize), (4374, 1152, 2048), (67, 2048, 2048), (67, 2048, 6144)];
+    let shapes = [
+        (4374usize, 2048usize, 4096usize),
+        (4374, 1152, 2048),
+        (67, 2048, 2048),
+        (67, 2048, 6144),
+    ];
     for (m, k, n) in shapes {
         let x = Tensor::randn(0f32, 1., (m, k), &dev)?;
         let w = Tensor::randn(0f32, 1., (n, k), &dev)?;
         let b = Tensor::randn(0f32, 1., n, &dev)?;
         for &gemm in &opts.gemms {
-            let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm);
+            let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm)?;
             l.forward(&x)?;
-            let reps = 3;
-            let (_, secs) = timed(|| {
-                for _ in 0..reps {
-                    l.forward(&x)?;
-                }
-                Ok(())
-            })?;
-            let secs = secs / reps as f64;
+            let (_, secs) = best_of(opts.repeat.max(3), |_| Ok(l.forward(&x)?))?;
             let gflops = 2.0 * (m * k * n) as f64 / secs / 1e9;
-            em.emit(row("linear", &format!("{m}x{k}->{n} ({gflops:.0} GFLOP/s)"), gemm, DType::F32, secs, None))?;
+            em.emit(row(
+                "linear",
+                &format!("{m}x{k}->{n} ({gflops:.0} GFLOP/s)"),
+                gemm,
+                DType::F32,
+                secs,
+                None,
+            ))?;
         }
     }
     Ok(())

@@ -55,11 +55,18 @@ enum Command {
         /// Skip the single-layer GEMM rows.
         #[arg(long)]
         no_linear: bool,
+        /// Runs per measurement; each row reports the fastest (robust to a busy machine).
+        #[arg(long, default_value_t = 1)]
+        repeat: usize,
     },
     /// Serve action chunks on rdt/policy/<service>/infer until interrupted.
     Serve {
         /// A policy.toml (see policy-service/configs/).
-        #[arg(long, required_unless_present = "random_weights", conflicts_with = "random_weights")]
+        #[arg(
+            long,
+            required_unless_present = "random_weights",
+            conflicts_with = "random_weights"
+        )]
         config: Option<PathBuf>,
         /// Serve seeded random weights of this model instead (small, rdt-170m, rdt-1b or a
         /// config.json): for demos and tests; every chunk is marked untrained.
@@ -107,13 +114,22 @@ fn main() -> anyhow::Result<ExitCode> {
         Command::Verify { golden } => {
             let mut ok = true;
             for path in &golden {
-                let checks = verify::verify_file(path).with_context(|| format!("verifying {}", path.display()))?;
+                let checks = verify::verify_file(path)
+                    .with_context(|| format!("verifying {}", path.display()))?;
                 let passed = checks.iter().filter(|c| c.passed).count();
-                println!("{}: {passed}/{} checks passed", path.display(), checks.len());
+                println!(
+                    "{}: {passed}/{} checks passed",
+                    path.display(),
+                    checks.len()
+                );
                 print!("{}", verify::format_checks(&checks));
                 ok &= passed == checks.len() && !checks.is_empty();
             }
-            Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+            Ok(if ok {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            })
         }
         Command::InitWeights { model, seed, out } => {
             let cfg = RunnerConfig::from_name_or_path(&model)?;
@@ -128,13 +144,16 @@ fn main() -> anyhow::Result<ExitCode> {
             bf16,
             steps,
             no_linear,
+            repeat,
         } => {
             let gemms = if gemm.is_empty() {
                 Gemm::built()
             } else {
                 let mut v = Vec::new();
                 for g in &gemm {
-                    let Some(b) = Gemm::parse(g) else { bail!("unknown GEMM backend `{g}` (candle, openblas)") };
+                    let Some(b) = Gemm::parse(g) else {
+                        bail!("unknown GEMM backend `{g}` (candle, openblas)")
+                    };
                     b.ensure_built()?;
                     v.push(b);
                 }
@@ -146,6 +165,7 @@ fn main() -> anyhow::Result<ExitCode> {
                 bf16,
                 steps,
                 linear_rows: !no_linear,
+                repeat,
                 ..BenchOptions::default()
             };
             bench::run(&opts, json, &mut std::io::stdout().lock())?;
@@ -162,7 +182,9 @@ fn main() -> anyhow::Result<ExitCode> {
             init_logging();
             let mut cfg = match (&config, &random_weights) {
                 (Some(path), _) => ServeConfig::load(path)?,
-                (None, Some(model)) => ServeConfig::random(service_id.as_deref().unwrap_or("demo"), model),
+                (None, Some(model)) => {
+                    ServeConfig::random(service_id.as_deref().unwrap_or("demo"), model)
+                }
                 (None, None) => bail!("give --config <policy.toml> or --random-weights <model>"),
             };
             if let Some(id) = service_id {
@@ -203,13 +225,20 @@ fn main() -> anyhow::Result<ExitCode> {
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info`.
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 /// Blocks until SIGINT (Ctrl-C) or SIGTERM.
 fn wait_for_shutdown_signal() -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
     rt.block_on(async {
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {

@@ -28,13 +28,19 @@ pub struct Check {
 
 impl Check {
     /// Compares two equally long slices element-wise (numpy `allclose` rule).
-    pub fn compare(name: impl Into<String>, ours: &[f32], golden: &[f32], atol: f32, rtol: f32) -> Check {
+    pub fn compare(
+        name: impl Into<String>,
+        ours: &[f32],
+        golden: &[f32],
+        atol: f32,
+        rtol: f32,
+    ) -> Check {
         let mut max_abs = 0f32;
         let mut max_rel = 0f32;
         let mut passed = ours.len() == golden.len();
         for (&a, &g) in ours.iter().zip(golden) {
             let d = (a - g).abs();
-            if !(d <= atol + rtol * g.abs()) {
+            if d.is_nan() || d > atol + rtol * g.abs() {
                 passed = false;
             }
             if d.is_nan() {
@@ -48,14 +54,34 @@ impl Check {
         let mean_abs = if ours.is_empty() {
             0.0
         } else {
-            (ours.iter().zip(golden).map(|(&a, &g)| f64::from((a - g).abs())).sum::<f64>() / ours.len() as f64) as f32
+            (ours
+                .iter()
+                .zip(golden)
+                .map(|(&a, &g)| f64::from((a - g).abs()))
+                .sum::<f64>()
+                / ours.len() as f64) as f32
         };
-        Check { name: name.into(), max_abs, max_rel, atol, rtol, passed, mean_abs, mean_atol: None }
+        Check {
+            name: name.into(),
+            max_abs,
+            max_rel,
+            atol,
+            rtol,
+            passed,
+            mean_abs,
+            mean_atol: None,
+        }
     }
 
     /// Passes when mean |ours - golden| <= `mean_atol` and max |ours - golden| <= `max_atol`
     /// (`f32::INFINITY` for no element-wise bound).
-    pub fn compare_mean(name: impl Into<String>, ours: &[f32], golden: &[f32], mean_atol: f32, max_atol: f32) -> Check {
+    pub fn compare_mean(
+        name: impl Into<String>,
+        ours: &[f32],
+        golden: &[f32],
+        mean_atol: f32,
+        max_atol: f32,
+    ) -> Check {
         let mut c = Check::compare(name, ours, golden, max_atol, 0.0);
         c.passed = c.passed && c.mean_abs <= mean_atol;
         c.mean_atol = Some(mean_atol);
@@ -83,13 +109,13 @@ pub enum VerifyError {
     Rdt {
         path: String,
         #[source]
-        source: crate::rdt::RdtError,
+        source: Box<crate::rdt::RdtError>,
     },
     #[error("{path}: encoders: {source}")]
     Encoders {
         path: String,
         #[source]
-        source: crate::encoders::EncoderError,
+        source: Box<crate::encoders::EncoderError>,
     },
 }
 
@@ -104,14 +130,24 @@ impl GoldenFile {
     /// Reads the whole file.
     pub fn open(path: &std::path::Path) -> Result<GoldenFile, VerifyError> {
         let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| VerifyError::Io { path: p.clone(), source })?;
-        let format = |reason: String| VerifyError::Format { path: p.clone(), reason };
+        let bytes = std::fs::read(path).map_err(|source| VerifyError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        let format = |reason: String| VerifyError::Format {
+            path: p.clone(),
+            reason,
+        };
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
             .map_err(|e| format(format!("not a safetensors file: {e}")))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
         let tensors = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
             .map_err(|e| format(format!("cannot load tensors: {e}")))?;
-        Ok(GoldenFile { path: p, metadata, tensors })
+        Ok(GoldenFile {
+            path: p,
+            metadata,
+            tensors,
+        })
     }
 
     /// The `kind` metadata entry.
@@ -120,11 +156,17 @@ impl GoldenFile {
     }
 
     fn format_err(&self, reason: impl Into<String>) -> VerifyError {
-        VerifyError::Format { path: self.path.clone(), reason: reason.into() }
+        VerifyError::Format {
+            path: self.path.clone(),
+            reason: reason.into(),
+        }
     }
 
     fn rdt_err(&self, source: impl Into<crate::rdt::RdtError>) -> VerifyError {
-        VerifyError::Rdt { path: self.path.clone(), source: source.into() }
+        VerifyError::Rdt {
+            path: self.path.clone(),
+            source: Box::new(source.into()),
+        }
     }
 
     fn meta(&self, key: &str) -> Result<&str, VerifyError> {
@@ -135,24 +177,39 @@ impl GoldenFile {
     }
 
     fn tensor(&self, name: &str) -> Result<&candle_core::Tensor, VerifyError> {
-        self.tensors.get(name).ok_or_else(|| self.format_err(format!("no tensor `{name}`")))
+        self.tensors
+            .get(name)
+            .ok_or_else(|| self.format_err(format!("no tensor `{name}`")))
     }
 
     /// Weights under `weights.`, as a state dict.
     fn weights(&self) -> crate::rdt::StateDict {
-        crate::rdt::StateDict::from_tensors(self.path.clone(), self.tensors.clone()).with_prefix("weights.")
+        crate::rdt::StateDict::from_tensors(self.path.clone(), self.tensors.clone())
+            .with_prefix("weights.")
     }
 
     /// Compares `ours` with every golden tensor named `prefix + name` for the names in `ours`,
     /// and reports golden tensors under `prefix` that we did not produce as failures.
-    fn compare_all(&self, prefix: &str, ours: &[(String, candle_core::Tensor)], checks: &mut Vec<Check>) -> Result<(), VerifyError> {
-        let mut names: Vec<&String> = self.tensors.keys().filter(|n| n.starts_with(prefix)).collect();
+    fn compare_all(
+        &self,
+        prefix: &str,
+        ours: &[(String, candle_core::Tensor)],
+        checks: &mut Vec<Check>,
+    ) -> Result<(), VerifyError> {
+        let mut names: Vec<&String> = self
+            .tensors
+            .keys()
+            .filter(|n| n.starts_with(prefix))
+            .collect();
         names.sort();
         for full in names {
             let short = &full[prefix.len()..];
             let golden = &self.tensors[full];
             match ours.iter().rev().find(|(n, _)| n == short) {
-                Some((_, t)) => checks.push(compare_tensors(full, t, golden, MODEL_TOL, MODEL_TOL).map_err(|e| self.rdt_err(e))?),
+                Some((_, t)) => checks.push(
+                    compare_tensors(full, t, golden, MODEL_TOL, MODEL_TOL)
+                        .map_err(|e| self.rdt_err(e))?,
+                ),
                 None => checks.push(Check::failed(full, "not produced")),
             }
         }
@@ -185,10 +242,23 @@ pub fn compare_tensors(
     rtol: f32,
 ) -> Result<Check, candle_core::Error> {
     if ours.dims() != golden.dims() {
-        return Ok(Check::failed(name, &format!("shape {:?}, golden {:?}", ours.dims(), golden.dims())));
+        return Ok(Check::failed(
+            name,
+            &format!("shape {:?}, golden {:?}", ours.dims(), golden.dims()),
+        ));
     }
-    let flat = |t: &candle_core::Tensor| t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>();
-    Ok(Check::compare(name, &flat(ours)?, &flat(golden)?, atol, rtol))
+    let flat = |t: &candle_core::Tensor| {
+        t.to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()
+    };
+    Ok(Check::compare(
+        name,
+        &flat(ours)?,
+        &flat(golden)?,
+        atol,
+        rtol,
+    ))
 }
 
 /// Runs every check of the golden file at `path`, whatever its kind.
@@ -198,18 +268,24 @@ pub fn verify_file(path: &std::path::Path) -> Result<Vec<Check>, VerifyError> {
         "rdt_forward" => verify_forward(&g),
         "rdt_runner_predict_action" => verify_runner(&g),
         "dpm_solver_multistep" => verify_scheduler(&g),
-        "encoders" => crate::encoders::golden::verify(path).map_err(|source| VerifyError::Encoders {
+        "encoders" => {
+            crate::encoders::golden::verify(path).map_err(|source| VerifyError::Encoders {
+                path: g.path.clone(),
+                source: Box::new(source),
+            })
+        }
+        other => Err(VerifyError::UnknownKind {
             path: g.path.clone(),
-            source,
+            kind: other.to_string(),
         }),
-        other => Err(VerifyError::UnknownKind { path: g.path.clone(), kind: other.to_string() }),
     }
 }
 
 /// `RDT.forward` against `outputs.out` and the `trace.*` hooks.
 fn verify_forward(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
     use crate::rdt::{weights::VarStore, Gemm, Rdt, RdtConfig, Trace};
-    let cfg = RdtConfig::from_golden_json(g.meta("rdt_config")?, &format!("{} rdt_config", g.path)).map_err(|e| g.rdt_err(e))?;
+    let cfg = RdtConfig::from_golden_json(g.meta("rdt_config")?, &format!("{} rdt_config", g.path))
+        .map_err(|e| g.rdt_err(e))?;
     let dev = candle_core::Device::Cpu;
     let vs = VarStore::from_dict(g.weights(), candle_core::DType::F32, &dev);
     let model = Rdt::new(&vs.root(), &cfg, Gemm::default()).map_err(|e| g.rdt_err(e))?;
@@ -235,7 +311,8 @@ fn verify_forward(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
 
 /// Rejects scheduler settings other than the ones implemented (diffusers defaults as RDT uses them).
 fn check_scheduler_config(g: &GoldenFile, key: &str) -> Result<serde_json::Value, VerifyError> {
-    let v: serde_json::Value = serde_json::from_str(g.meta(key)?).map_err(|e| g.format_err(format!("metadata `{key}`: {e}")))?;
+    let v: serde_json::Value = serde_json::from_str(g.meta(key)?)
+        .map_err(|e| g.format_err(format!("metadata `{key}`: {e}")))?;
     let expect = [
         ("solver_order", serde_json::json!(2)),
         ("algorithm_type", serde_json::json!("dpmsolver++")),
@@ -255,7 +332,9 @@ fn check_scheduler_config(g: &GoldenFile, key: &str) -> Result<serde_json::Value
     for (k, want) in expect {
         if let Some(got) = v.get(k) {
             if *got != want {
-                return Err(g.format_err(format!("scheduler `{k}` = {got}: only {want} is implemented")));
+                return Err(g.format_err(format!(
+                    "scheduler `{k}` = {got}: only {want} is implemented"
+                )));
             }
         }
     }
@@ -264,11 +343,23 @@ fn check_scheduler_config(g: &GoldenFile, key: &str) -> Result<serde_json::Value
 
 /// `RDTRunner.predict_action` against `outputs.action` and the `trace.*` hooks.
 fn verify_runner(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
-    use crate::rdt::{Conditions, ImageInput, InitialNoise, RdtRunner, RunnerConfig, RunnerOptions, Trace};
+    use crate::rdt::{
+        Conditions, ImageInput, InitialNoise, RdtRunner, RunnerConfig, RunnerOptions, Trace,
+    };
     check_scheduler_config(g, "scheduler_config")?;
-    let cfg = RunnerConfig::from_json_str(g.meta("runner_config")?, &format!("{} runner_config", g.path)).map_err(|e| g.rdt_err(e))?;
-    let runner = RdtRunner::from_state_dict(cfg, g.weights(), &candle_core::Device::Cpu, candle_core::DType::F32, RunnerOptions::default())
-        .map_err(|e| g.rdt_err(e))?;
+    let cfg = RunnerConfig::from_json_str(
+        g.meta("runner_config")?,
+        &format!("{} runner_config", g.path),
+    )
+    .map_err(|e| g.rdt_err(e))?;
+    let runner = RdtRunner::from_state_dict(
+        cfg,
+        g.weights(),
+        &candle_core::Device::Cpu,
+        candle_core::DType::F32,
+        RunnerOptions::default(),
+    )
+    .map_err(|e| g.rdt_err(e))?;
     let c = Conditions {
         lang_tokens: g.tensor("inputs.lang_tokens")?.clone(),
         lang_mask: g.tensors.get("inputs.lang_attn_mask").cloned(),
@@ -279,7 +370,9 @@ fn verify_runner(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
         noise: InitialNoise::Tensor(g.tensor("inputs.noise")?.clone()),
     };
     let mut trace = Trace::new();
-    let action = runner.predict_traced(&c, Some(&mut trace)).map_err(|e| g.rdt_err(e))?;
+    let action = runner
+        .predict_traced(&c, Some(&mut trace))
+        .map_err(|e| g.rdt_err(e))?;
     let mut checks = Vec::new();
     g.compare_all("outputs.", &[("action".to_string(), action)], &mut checks)?;
     g.compare_all("trace.", trace.entries(), &mut checks)?;
@@ -290,7 +383,10 @@ fn verify_runner(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
 fn verify_scheduler(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
     use crate::rdt::scheduler::{DpmSolver, NoiseSchedule};
     let cfg = check_scheduler_config(g, "config")?;
-    let train = cfg.get("num_train_timesteps").and_then(|v| v.as_u64()).unwrap_or(1000) as usize;
+    let train = cfg
+        .get("num_train_timesteps")
+        .and_then(|v| v.as_u64())
+        .unwrap_or(1000) as usize;
     let steps: usize = g
         .meta("num_inference_steps")?
         .trim()
@@ -299,15 +395,22 @@ fn verify_scheduler(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
     let sched = NoiseSchedule::squaredcos_cap_v2(train).map_err(|e| g.rdt_err(e))?;
     let solver = DpmSolver::new(&sched, steps).map_err(|e| g.rdt_err(e))?;
     let dev = candle_core::Device::Cpu;
-    let vec_t = |v: Vec<f32>| candle_core::Tensor::new(v.as_slice(), &dev).map_err(|e| g.rdt_err(e));
+    let vec_t =
+        |v: Vec<f32>| candle_core::Tensor::new(v.as_slice(), &dev).map_err(|e| g.rdt_err(e));
     let mut ours = vec![
         ("betas".to_string(), vec_t(sched.betas().to_vec())?),
-        ("alphas_cumprod".to_string(), vec_t(sched.alphas_cumprod().to_vec())?),
+        (
+            "alphas_cumprod".to_string(),
+            vec_t(sched.alphas_cumprod().to_vec())?,
+        ),
         ("sigmas".to_string(), vec_t(solver.sigmas().to_vec())?),
     ];
     let ts: Vec<f32> = solver.timesteps().iter().map(|&t| t as f32).collect();
     let mut checks = Vec::new();
-    checks.push(compare_tensors("timesteps", &vec_t(ts)?, g.tensor("timesteps")?, 0.0, 0.0).map_err(|e| g.rdt_err(e))?);
+    checks.push(
+        compare_tensors("timesteps", &vec_t(ts)?, g.tensor("timesteps")?, 0.0, 0.0)
+            .map_err(|e| g.rdt_err(e))?,
+    );
     // Chained as in the file: step 0 starts from its sample, later steps from our own output.
     let mut sampler = solver.start();
     let mut sample = g.tensor("step0.sample")?.clone();
@@ -318,7 +421,9 @@ fn verify_scheduler(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
     }
     for (name, t) in &ours {
         match g.tensors.get(name) {
-            Some(golden) => checks.push(compare_tensors(name, t, golden, MODEL_TOL, MODEL_TOL).map_err(|e| g.rdt_err(e))?),
+            Some(golden) => checks.push(
+                compare_tensors(name, t, golden, MODEL_TOL, MODEL_TOL).map_err(|e| g.rdt_err(e))?,
+            ),
             None => return Err(g.format_err(format!("no tensor `{name}`"))),
         }
     }
@@ -328,8 +433,16 @@ fn verify_scheduler(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
 /// A table of the checks, one row each.
 pub fn format_checks(checks: &[Check]) -> String {
     use std::fmt::Write as _;
-    let w = checks.iter().map(|c| c.name.len()).max().unwrap_or(4).max(6);
-    let mut s = format!("{:<w$}  {:>11}  {:>11}  {:>19}  result\n", "tensor", "max abs", "max rel", "tolerance");
+    let w = checks
+        .iter()
+        .map(|c| c.name.len())
+        .max()
+        .unwrap_or(4)
+        .max(6);
+    let mut s = format!(
+        "{:<w$}  {:>11}  {:>11}  {:>19}  result\n",
+        "tensor", "max abs", "max rel", "tolerance"
+    );
     for c in checks {
         let tol = match c.mean_atol {
             Some(m) => format!("mean<={m:.0e} max<={:.0e}", c.atol),

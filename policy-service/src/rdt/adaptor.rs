@@ -5,7 +5,7 @@ use candle_core::Tensor;
 
 use super::config::AdaptorKind;
 use super::error::Result;
-use super::linear::{Gemm, Linear};
+use super::linear::{Act, Gemm, Linear};
 use super::weights::VarPath;
 
 /// `nn.Linear`, or `nn.Sequential(Linear, GELU(tanh), Linear, ...)` with Linear at indices 0, 2, 4...
@@ -16,7 +16,13 @@ pub struct Adaptor {
 
 impl Adaptor {
     /// Loads the adaptor under `vp` (e.g. `img_adaptor`).
-    pub fn new(vp: &VarPath, kind: AdaptorKind, in_dim: usize, out_dim: usize, gemm: Gemm) -> Result<Adaptor> {
+    pub fn new(
+        vp: &VarPath,
+        kind: AdaptorKind,
+        in_dim: usize,
+        out_dim: usize,
+        gemm: Gemm,
+    ) -> Result<Adaptor> {
         let layers = match kind {
             AdaptorKind::Linear => vec![Linear::new(vp, in_dim, out_dim, true, gemm)?],
             AdaptorKind::MlpGelu(n) => (0..n)
@@ -31,9 +37,12 @@ impl Adaptor {
 
     /// Applies the adaptor to the last dimension of `x`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut y = self.layers[0].forward(x)?;
-        for l in &self.layers[1..] {
-            y = l.forward(&y.gelu()?)?;
+        // GELU follows every layer but the last: fuse it into the layer before it.
+        let last = self.layers.len() - 1;
+        let mut y = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            let act = if i < last { Act::Gelu } else { Act::Identity };
+            y = l.forward_fused(&y, act, None)?;
         }
         Ok(y)
     }

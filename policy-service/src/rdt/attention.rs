@@ -7,33 +7,72 @@
 use candle_core::{DType, Tensor};
 
 use super::config::RdtConfig;
+use super::cpu::{self, Heads, Segment};
 use super::error::Result;
-use super::linear::{Gemm, Linear};
+use super::linear::{Act, Gemm, Linear};
 use super::norm::RmsNorm;
 use super::weights::VarPath;
 
-/// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors.
-fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+/// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors, with candle ops.
+fn attend_generic(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    bias: Option<&Tensor>,
+    scale: f64,
+) -> Result<Tensor> {
     let q = (q * scale)?;
     let att = q.matmul(&k.t()?)?;
     let att = match bias {
-        Some(b) => att.broadcast_add(b)?,
+        Some(b) => {
+            let (bsz, l) = b.dims2()?;
+            att.broadcast_add(&b.reshape((bsz, 1, 1, l))?.to_dtype(att.dtype())?)?
+        }
         None => att,
     };
     let att = candle_nn::ops::softmax_last_dim(&att)?;
     Ok(att.matmul(v)?)
 }
 
-/// (B, N, heads*hd) -> (B, heads, N, hd), contiguous.
-fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
-    let (b, n, c) = x.dims3()?;
-    Ok(x.reshape((b, n, heads, c / heads))?.transpose(1, 2)?.contiguous()?)
+/// Columns `[col, col + heads*hd)` of (B, T, W) as (B, heads, T, hd), contiguous.
+fn heads_generic(x: &Tensor, col: usize, heads: usize, hd: usize) -> Result<Tensor> {
+    let (b, t, _) = x.dims3()?;
+    Ok(x.narrow(2, col, heads * hd)?
+        .reshape((b, t, heads, hd))?
+        .transpose(1, 2)?
+        .contiguous()?)
 }
 
 /// (B, heads, N, hd) -> (B, N, heads*hd).
 fn merge_heads(x: &Tensor) -> Result<Tensor> {
     let (b, h, n, d) = x.dims4()?;
     Ok(x.transpose(1, 2)?.reshape((b, n, h * d))?)
+}
+
+/// Per-head norm of columns `[col, col + width)` of (B, T, W), other columns unchanged.
+fn head_norm_generic(
+    x: &Tensor,
+    col: usize,
+    width: usize,
+    hd: usize,
+    norm: &RmsNorm,
+) -> Result<Tensor> {
+    let (b, t, w) = x.dims3()?;
+    let part = x.narrow(2, col, width)?.reshape((b, t, width / hd, hd))?;
+    let normed = norm.forward_generic(&part)?.reshape((b, t, width))?;
+    let mut pieces = Vec::new();
+    if col > 0 {
+        pieces.push(x.narrow(2, 0, col)?);
+    }
+    pieces.push(normed);
+    if col + width < w {
+        pieces.push(x.narrow(2, col + width, w - col - width)?);
+    }
+    Ok(Tensor::cat(&pieces, 2)?)
+}
+
+fn scale(hd: usize) -> f64 {
+    (hd as f64).powf(-0.5)
 }
 
 /// timm 1.0.3 `Attention(dim, heads, qkv_bias=True, qk_norm=True, norm_layer=RmsNorm)`.
@@ -60,56 +99,98 @@ impl SelfAttention {
         })
     }
 
-    /// Unmasked attention over the tokens of `x` (B, N, H).
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// Unmasked attention over the tokens of `x` (B, N, H), plus `residual` if given.
+    pub fn forward(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
-        let hd = c / self.heads;
-        // qkv(x).reshape(B, N, 3, heads, hd).permute(2, 0, 3, 1, 4)
-        let qkv = self
-            .qkv
-            .forward(x)?
-            .reshape((b, n, 3, self.heads, hd))?
-            .permute((2, 0, 3, 1, 4))?;
-        let q = self.q_norm.forward(&qkv.get(0)?.contiguous()?)?;
-        let k = self.k_norm.forward(&qkv.get(1)?.contiguous()?)?;
-        let v = qkv.get(2)?.contiguous()?;
-        let y = attend(&q, &k, &v, None, (hd as f64).powf(-0.5))?;
-        self.proj.forward(&merge_heads(&y)?)
+        let (heads, hd) = (self.heads, c / self.heads);
+        // qkv(x) is [q | k | v], each head-major: reshape(B, N, 3, heads, hd).
+        let qkv = self.qkv.forward(x)?;
+        let fast = cpu::with_f32(&[&qkv, self.q_norm.weight(), self.k_norm.weight()], |s| {
+            let segs = [
+                Segment {
+                    start: 0,
+                    end: c,
+                    chunk: hd,
+                    weight: s[1],
+                },
+                Segment {
+                    start: c,
+                    end: 2 * c,
+                    chunk: hd,
+                    weight: s[2],
+                },
+            ];
+            let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kind(), None);
+            let at = |col| Heads {
+                data: &normed,
+                row_stride: 3 * c,
+                col,
+            };
+            cpu::attention(
+                at(0),
+                at(c),
+                at(2 * c),
+                b,
+                n,
+                n,
+                heads,
+                hd,
+                None,
+                scale(hd) as f32,
+            )
+        });
+        let y = match fast {
+            Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
+            None => {
+                let q = self
+                    .q_norm
+                    .forward_generic(&heads_generic(&qkv, 0, heads, hd)?)?;
+                let k = self
+                    .k_norm
+                    .forward_generic(&heads_generic(&qkv, c, heads, hd)?)?;
+                let v = heads_generic(&qkv, 2 * c, heads, hd)?;
+                merge_heads(&attend_generic(&q, &k, &v, None, scale(hd))?)?
+            }
+        };
+        self.proj.forward_fused(&y, Act::Identity, residual)
     }
 }
 
-/// Keys, values and key mask of one condition sequence, ready for every denoising step.
+/// Keys and values of one condition sequence, ready for every denoising step.
 #[derive(Debug, Clone)]
 pub struct CondKv {
-    /// (B, heads, L, hd), after `k_norm`.
-    pub k: Tensor,
-    /// (B, heads, L, hd).
-    pub v: Tensor,
-    /// (B, 1, 1, L): 0 for valid keys, -inf for padding; `None` attends to all keys.
+    /// (B, L, 2H): `k_norm`-ed keys in columns [0, H), values in [H, 2H) (the `kv` layout).
+    pub kv: Tensor,
+    /// (B, L) f32 additive key bias: 0 for valid keys, -inf for padding; `None` attends to all.
     pub bias: Option<Tensor>,
 }
 
 impl CondKv {
     /// Number of condition tokens.
     pub fn len(&self) -> usize {
-        self.k.dims()[2]
+        self.kv.dims()[1]
     }
 
     /// Whether there are no condition tokens.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Batch size.
+    pub fn batch(&self) -> usize {
+        self.kv.dims()[0]
+    }
 }
 
-/// Additive attention bias from a (B, L) mask (non-zero = attend).
-pub fn mask_bias(mask: &Tensor, dtype: DType) -> Result<Tensor> {
+/// Additive attention bias (B, L) from a (B, L) mask (non-zero = attend).
+pub fn mask_bias(mask: &Tensor) -> Result<Tensor> {
     let (b, l) = mask.dims2()?;
     let m = mask.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     let bias: Vec<f32> = m
         .iter()
         .map(|&v| if v != 0.0 { 0.0 } else { f32::NEG_INFINITY })
         .collect();
-    Ok(Tensor::from_vec(bias, (b, 1, 1, l), mask.device())?.to_dtype(dtype)?)
+    Ok(Tensor::from_vec(bias, (b, l), mask.device())?)
 }
 
 /// RDT's `CrossAttention(dim, heads, qkv_bias=True, qk_norm=True, norm_layer=RmsNorm)`.
@@ -146,30 +227,112 @@ impl CrossAttention {
     /// K/V of condition tokens `c` (B, L, H) with an optional (B, L) mask.
     pub fn cond_kv(&self, c: &Tensor, mask: Option<&Tensor>) -> Result<CondKv> {
         let projected = self.kv.forward(c)?;
-        let bias = mask.map(|m| mask_bias(m, c.dtype())).transpose()?;
-        self.cond_kv_from_projected(&projected, bias)
+        let bias = mask.map(mask_bias).transpose()?;
+        self.cond_kv_from_projected(&projected, None, bias)
     }
 
-    /// Finishes K/V from an already projected `kv(c)` of shape (B, L, 2H): splits `[k | v]` into
-    /// heads and applies `k_norm`.
-    pub fn cond_kv_from_projected(&self, projected: &Tensor, bias: Option<Tensor>) -> Result<CondKv> {
-        let (_, _, c2) = projected.dims3()?;
+    /// Finishes K/V from a projected `kv(c)` (B, L, 2H), adding `add` (L, 2H) to every batch item
+    /// first if given (the per-slot positional part of cached frames), then `k_norm` per head.
+    pub fn cond_kv_from_projected(
+        &self,
+        projected: &Tensor,
+        add: Option<&Tensor>,
+        bias: Option<Tensor>,
+    ) -> Result<CondKv> {
+        let (b, l, c2) = projected.dims3()?;
         let h = c2 / 2;
-        let k = split_heads(&projected.narrow(2, 0, h)?, self.heads)?;
-        let v = split_heads(&projected.narrow(2, h, h)?, self.heads)?;
-        Ok(CondKv {
-            k: self.k_norm.forward(&k)?,
-            v,
-            bias,
-        })
+        let hd = h / self.heads;
+        if let Some(a) = add {
+            if a.dims() != [l, c2] {
+                return Err(candle_core::Error::ShapeMismatchBinaryOp {
+                    lhs: projected.shape().clone(),
+                    rhs: a.shape().clone(),
+                    op: "cond_kv add",
+                }
+                .into());
+            }
+        }
+        let projected = projected.contiguous()?;
+        let add_c = add.map(Tensor::contiguous).transpose()?;
+        let mut ts = vec![&projected, self.k_norm.weight()];
+        ts.extend(add_c.as_ref());
+        let fast = cpu::with_f32(&ts, |s| {
+            let seg = [Segment {
+                start: 0,
+                end: h,
+                chunk: hd,
+                weight: s[1],
+            }];
+            let add = add_c.as_ref().map(|_| (s[2], l));
+            cpu::norm_segments(s[0], c2, &seg, self.k_norm.kind(), add)
+        });
+        let kv = match fast {
+            Some(v) => Tensor::from_vec(v, (b, l, c2), projected.device())?,
+            None => {
+                let p = match &add_c {
+                    Some(a) => projected.broadcast_add(a)?,
+                    None => projected,
+                };
+                head_norm_generic(&p, 0, h, hd, &self.k_norm)?
+            }
+        };
+        Ok(CondKv { kv, bias })
     }
 
-    /// Attends from `x` (B, N, H) to the prepared condition.
-    pub fn forward(&self, x: &Tensor, cond: &CondKv) -> Result<Tensor> {
-        let q = split_heads(&self.q.forward(x)?, self.heads)?;
-        let q = self.q_norm.forward(&q)?;
-        let hd = q.dims()[3];
-        let y = attend(&q, &cond.k, &cond.v, cond.bias.as_ref(), (hd as f64).powf(-0.5))?;
-        self.proj.forward(&merge_heads(&y)?)
+    /// Attends from `x` (B, N, H) to the prepared condition, plus `residual` if given.
+    pub fn forward(&self, x: &Tensor, cond: &CondKv, residual: Option<&Tensor>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let (heads, hd) = (self.heads, c / self.heads);
+        let l = cond.len();
+        let q = self.q.forward(x)?;
+        let kv = cond.kv.contiguous()?;
+        let mut ts = vec![&q, self.q_norm.weight(), &kv];
+        ts.extend(cond.bias.as_ref());
+        let fast = cpu::with_f32(&ts, |s| {
+            let seg = [Segment {
+                start: 0,
+                end: c,
+                chunk: hd,
+                weight: s[1],
+            }];
+            let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kind(), None);
+            let bias = cond.bias.as_ref().map(|_| s[3]);
+            cpu::attention(
+                Heads {
+                    data: &qn,
+                    row_stride: c,
+                    col: 0,
+                },
+                Heads {
+                    data: s[2],
+                    row_stride: 2 * c,
+                    col: 0,
+                },
+                Heads {
+                    data: s[2],
+                    row_stride: 2 * c,
+                    col: c,
+                },
+                b,
+                n,
+                l,
+                heads,
+                hd,
+                bias,
+                scale(hd) as f32,
+            )
+        });
+        let y = match fast {
+            Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
+            None => {
+                let q = self
+                    .q_norm
+                    .forward_generic(&heads_generic(&q, 0, heads, hd)?)?;
+                let k = heads_generic(&kv, 0, heads, hd)?;
+                let v = heads_generic(&kv, c, heads, hd)?;
+                merge_heads(&attend_generic(&q, &k, &v, cond.bias.as_ref(), scale(hd))?)?
+            }
+        };
+        self.proj.forward_fused(&y, Act::Identity, residual)
     }
 }

@@ -6,7 +6,7 @@ use candle_core::Tensor;
 use super::attention::{CondKv, CrossAttention, SelfAttention};
 use super::config::RdtConfig;
 use super::error::Result;
-use super::linear::{Gemm, Linear};
+use super::linear::{Act, Gemm, Linear};
 use super::norm::RmsNorm;
 use super::weights::VarPath;
 
@@ -27,9 +27,10 @@ impl Mlp {
         })
     }
 
-    /// fc2(gelu_tanh(fc1(x))).
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+    /// fc2(gelu_tanh(fc1(x))), plus `residual` if given.
+    pub fn forward(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
+        let h = self.fc1.forward_fused(x, Act::Gelu, None)?;
+        self.fc2.forward_fused(&h, Act::Identity, residual)
     }
 }
 
@@ -65,9 +66,11 @@ impl RdtBlock {
 
     /// x + attn(norm1 x), then + cross_attn(norm2 x, c), then + ffn(norm3 x).
     pub fn forward(&self, x: &Tensor, cond: &CondKv) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.norm1.forward(x)?)?)?;
-        let x = (&x + self.cross_attn.forward(&self.norm2.forward(&x)?, cond)?)?;
-        Ok((&x + self.ffn.forward(&self.norm3.forward(&x)?)?)?)
+        let x = self.attn.forward(&self.norm1.forward(x)?, Some(x))?;
+        let x = self
+            .cross_attn
+            .forward(&self.norm2.forward(&x)?, cond, Some(&x))?;
+        self.ffn.forward(&self.norm3.forward(&x)?, Some(&x))
     }
 }
 
@@ -90,6 +93,6 @@ impl FinalLayer {
 
     /// ffn_final(norm_final(x)).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.ffn_final.forward(&self.norm_final.forward(x)?)
+        self.ffn_final.forward(&self.norm_final.forward(x)?, None)
     }
 }

@@ -167,7 +167,7 @@ impl RdtConfig {
             {
                 if let Some(&last) = g.last() {
                     let per = last.unsigned_abs() as usize;
-                    if g.len() > 1 && per > 0 && self.img_cond_len % per == 0 {
+                    if g.len() > 1 && per > 0 && self.img_cond_len.is_multiple_of(per) {
                         return (per, self.img_cond_len / per);
                     }
                 }
@@ -196,18 +196,29 @@ impl RdtConfig {
                 return Err(bad(key, "must be positive".into()));
             }
         }
-        if self.hidden_size % self.num_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_heads) {
             return Err(bad(
                 "num_heads",
-                format!("{} does not divide hidden_size {}", self.num_heads, self.hidden_size),
+                format!(
+                    "{} does not divide hidden_size {}",
+                    self.num_heads, self.hidden_size
+                ),
             ));
         }
-        if self.hidden_size % 2 != 0 || self.head_dim() < 2 {
+        if !self.hidden_size.is_multiple_of(2) || self.head_dim() < 2 {
             return Err(bad("hidden_size", "must be even with head_dim >= 2".into()));
         }
         let checks = [
-            ("lang_pos_embed_config", &self.lang_pos_embed_config, self.max_lang_cond_len),
-            ("img_pos_embed_config", &self.img_pos_embed_config, self.img_cond_len),
+            (
+                "lang_pos_embed_config",
+                &self.lang_pos_embed_config,
+                self.max_lang_cond_len,
+            ),
+            (
+                "img_pos_embed_config",
+                &self.img_pos_embed_config,
+                self.img_cond_len,
+            ),
         ];
         for (key, cfg, expected) in checks {
             if let Some(entries) = cfg {
@@ -373,7 +384,9 @@ impl RunnerConfig {
                 "cond_pos_embed_type": "multimodal"
             }
         });
-        let obj = v.as_object_mut().expect("json! of an object literal is an object");
+        let obj = v
+            .as_object_mut()
+            .expect("json! of an object literal is an object");
         if let Some(c) = &m.img_pos_embed_config {
             obj.insert("img_pos_embed_config".into(), pos_to_json(c));
         }
@@ -428,7 +441,11 @@ fn pos_to_json(entries: &[PosEntry]) -> Value {
     )
 }
 
-fn as_object<'a>(v: &'a Value, origin: &str, key: &str) -> Result<&'a Map<String, Value>, ConfigError> {
+fn as_object<'a>(
+    v: &'a Value,
+    origin: &str,
+    key: &str,
+) -> Result<&'a Map<String, Value>, ConfigError> {
     v.as_object().ok_or_else(|| ConfigError::Invalid {
         origin: origin.into(),
         key: key.into(),
@@ -468,8 +485,12 @@ impl Parser<'_> {
         let s = v
             .as_str()
             .ok_or_else(|| self.invalid(key, "must be a string"))?;
-        AdaptorKind::parse(s)
-            .ok_or_else(|| self.invalid(key, format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)")))
+        AdaptorKind::parse(s).ok_or_else(|| {
+            self.invalid(
+                key,
+                format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)"),
+            )
+        })
     }
 
     fn norm(&self, obj: &Map<String, Value>) -> Result<NormKind, ConfigError> {
@@ -477,7 +498,10 @@ impl Parser<'_> {
             None => Ok(NormKind::TimmVar),
             Some(Value::String(s)) if s == "timm_var" => Ok(NormKind::TimmVar),
             Some(Value::String(s)) if s == "rms" => Ok(NormKind::TrueRms),
-            Some(v) => Err(self.invalid("rms_norm", format!("must be \"timm_var\" or \"rms\", got {v}"))),
+            Some(v) => Err(self.invalid(
+                "rms_norm",
+                format!("must be \"timm_var\" or \"rms\", got {v}"),
+            )),
         }
     }
 
@@ -508,7 +532,8 @@ impl Parser<'_> {
                 None => 5,
             },
         };
-        if cfg.num_inference_timesteps == 0 || cfg.num_inference_timesteps > cfg.num_train_timesteps {
+        if cfg.num_inference_timesteps == 0 || cfg.num_inference_timesteps > cfg.num_train_timesteps
+        {
             return Err(self.invalid(
                 "noise_scheduler.num_inference_timesteps",
                 format!("must be in 1..={}", cfg.num_train_timesteps),
@@ -517,12 +542,21 @@ impl Parser<'_> {
         Ok(cfg)
     }
 
-    fn pos_config(&self, obj: &Map<String, Value>, key: &str) -> Result<Option<Vec<PosEntry>>, ConfigError> {
+    fn pos_config(
+        &self,
+        obj: &Map<String, Value>,
+        key: &str,
+    ) -> Result<Option<Vec<PosEntry>>, ConfigError> {
         let v = match obj.get(key) {
             None | Some(Value::Null) => return Ok(None),
             Some(v) => v,
         };
-        let bad = || self.invalid(key, format!("must be a list of [name, size] pairs, got {v}"));
+        let bad = || {
+            self.invalid(
+                key,
+                format!("must be a list of [name, size] pairs, got {v}"),
+            )
+        };
         let list = v.as_array().ok_or_else(bad)?;
         let mut out = Vec::with_capacity(list.len());
         for e in list {
@@ -537,7 +571,8 @@ impl Parser<'_> {
                 ),
                 _ => return Err(bad()),
             };
-            if matches!(&size, PosSize::Grid(g) if g.is_empty()) || matches!(&size, PosSize::Len(0)) {
+            if matches!(&size, PosSize::Grid(g) if g.is_empty()) || matches!(&size, PosSize::Len(0))
+            {
                 return Err(bad());
             }
             out.push(PosEntry { modality, size });
@@ -564,8 +599,14 @@ mod tests {
         let c = RunnerConfig::from_json_str(HF_1B, "hf").unwrap();
         assert_eq!(c, RunnerConfig::rdt_1b());
         assert_eq!(c.model.frame_layout(), (729, 6));
-        let c170 = HF_1B.replace("\"hidden_size\":2048,\"depth\":28", "\"hidden_size\":1024,\"depth\":14");
-        assert_eq!(RunnerConfig::from_json_str(&c170, "hf").unwrap(), RunnerConfig::rdt_170m());
+        let c170 = HF_1B.replace(
+            "\"hidden_size\":2048,\"depth\":28",
+            "\"hidden_size\":1024,\"depth\":14",
+        );
+        assert_eq!(
+            RunnerConfig::from_json_str(&c170, "hf").unwrap(),
+            RunnerConfig::rdt_170m()
+        );
     }
 
     #[test]
@@ -579,13 +620,30 @@ mod tests {
     #[test]
     fn bad_configs_are_typed_errors() {
         let e = RunnerConfig::from_json_str(&HF_1B.replace("\"depth\":28,", ""), "x").unwrap_err();
-        assert!(matches!(e, ConfigError::Missing { ref key, .. } if key == "depth"), "{e}");
-        let e = RunnerConfig::from_json_str(&HF_1B.replace("mlp3x_gelu", "mlp3x_relu"), "x").unwrap_err();
-        assert!(matches!(e, ConfigError::Invalid { ref key, .. } if key == "state_adaptor"), "{e}");
-        let e = RunnerConfig::from_json_str(&HF_1B.replace("\"num_heads\":32", "\"num_heads\":30"), "x").unwrap_err();
-        assert!(matches!(e, ConfigError::Invalid { ref key, .. } if key == "num_heads"), "{e}");
+        assert!(
+            matches!(e, ConfigError::Missing { ref key, .. } if key == "depth"),
+            "{e}"
+        );
+        let e = RunnerConfig::from_json_str(&HF_1B.replace("mlp3x_gelu", "mlp3x_relu"), "x")
+            .unwrap_err();
+        assert!(
+            matches!(e, ConfigError::Invalid { ref key, .. } if key == "state_adaptor"),
+            "{e}"
+        );
+        let e = RunnerConfig::from_json_str(
+            &HF_1B.replace("\"num_heads\":32", "\"num_heads\":30"),
+            "x",
+        )
+        .unwrap_err();
+        assert!(
+            matches!(e, ConfigError::Invalid { ref key, .. } if key == "num_heads"),
+            "{e}"
+        );
         let e = RunnerConfig::from_json_str(&HF_1B.replace("4374", "4375"), "x").unwrap_err();
-        assert!(matches!(e, ConfigError::Invalid { ref key, .. } if key == "img_pos_embed_config"), "{e}");
+        assert!(
+            matches!(e, ConfigError::Invalid { ref key, .. } if key == "img_pos_embed_config"),
+            "{e}"
+        );
         assert!(RunnerConfig::from_json_str("{", "x").is_err());
         assert!(matches!(
             RunnerConfig::from_name_or_path("rdt-7b"),
@@ -595,7 +653,10 @@ mod tests {
 
     #[test]
     fn adaptor_names() {
-        assert_eq!(AdaptorKind::parse("mlp2x_gelu"), Some(AdaptorKind::MlpGelu(2)));
+        assert_eq!(
+            AdaptorKind::parse("mlp2x_gelu"),
+            Some(AdaptorKind::MlpGelu(2))
+        );
         assert_eq!(AdaptorKind::parse("linear"), Some(AdaptorKind::Linear));
         assert_eq!(AdaptorKind::parse("mlp0x_gelu"), None);
         assert_eq!(AdaptorKind::parse("mlpx_gelu"), None);

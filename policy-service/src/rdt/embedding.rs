@@ -34,7 +34,7 @@ impl TimestepEmbedder {
     /// Embeds `t` of shape (N,) (any float dtype) into (N, H).
     pub fn forward(&self, t: &Tensor) -> Result<Tensor> {
         let values = t.to_dtype(DType::F32)?.to_vec1::<f32>()?;
-        let emb = timestep_sinusoid(&values, t.device())?.to_dtype(self.fc1.weight().dtype())?;
+        let emb = timestep_sinusoid(&values, t.device())?.to_dtype(self.fc1.dtype())?;
         let h = self.fc1.forward(&emb)?.silu()?;
         self.fc2.forward(&h)
     }
@@ -45,7 +45,9 @@ impl TimestepEmbedder {
 pub fn timestep_sinusoid(t: &[f32], device: &Device) -> Result<Tensor> {
     let half = FREQ_EMBED_DIM / 2;
     let c = -(MAX_PERIOD.ln()) as f32;
-    let freqs: Vec<f32> = (0..half).map(|i| ((c * i as f32) / half as f32).exp()).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| ((c * i as f32) / half as f32).exp())
+        .collect();
     let mut out = Vec::with_capacity(t.len() * FREQ_EMBED_DIM);
     for &tv in t {
         out.extend(freqs.iter().map(|f| (tv * f).cos()));
@@ -74,7 +76,7 @@ fn sincos_nd(dim: usize, sizes: &[usize], coords: &[usize], out: &mut [f64]) {
         return;
     }
     let mut each = dim / valid;
-    if each % 2 != 0 {
+    if !each.is_multiple_of(2) {
         each -= 1;
     }
     let mut v = 0;
@@ -82,7 +84,11 @@ fn sincos_nd(dim: usize, sizes: &[usize], coords: &[usize], out: &mut [f64]) {
         if size <= 1 {
             continue;
         }
-        sincos_1d(each, coords[axis] as f64, &mut out[v * each..(v + 1) * each]);
+        sincos_1d(
+            each,
+            coords[axis] as f64,
+            &mut out[v * each..(v + 1) * each],
+        );
         v += 1;
     }
 }
@@ -102,7 +108,10 @@ pub fn multimodal_pos_embed(dim: usize, entries: &[PosEntry], embed_modality: bo
         match &e.size {
             PosSize::Grid(g) => {
                 let all: Vec<usize> = g.iter().map(|x| x.unsigned_abs() as usize).collect();
-                let embed: Vec<usize> = g.iter().map(|&x| if x > 0 { x as usize } else { 1 }).collect();
+                let embed: Vec<usize> = g
+                    .iter()
+                    .map(|&x| if x > 0 { x as usize } else { 1 })
+                    .collect();
                 let mut coords = vec![0usize; all.len()];
                 for tok in 0..n {
                     let mut rem = tok;
@@ -117,7 +126,11 @@ pub fn multimodal_pos_embed(dim: usize, entries: &[PosEntry], embed_modality: bo
             PosSize::Len(len) => {
                 for tok in 0..n {
                     let p = if *len > 0 { tok as f64 } else { 0.0 };
-                    sincos_1d(pos_dim, p, &mut block[tok * dim + dim - pos_dim..(tok + 1) * dim]);
+                    sincos_1d(
+                        pos_dim,
+                        p,
+                        &mut block[tok * dim + dim - pos_dim..(tok + 1) * dim],
+                    );
                 }
             }
         }
@@ -142,12 +155,20 @@ fn table(rows: Vec<f64>, dim: usize) -> Result<Tensor> {
 
 /// The official initial value of `x_pos_embed`: [timestep, ctrl_freq, state, action x horizon].
 pub fn x_pos_embed_init(cfg: &RdtConfig) -> Result<Tensor> {
-    let entries = [("timestep", 1), ("ctrl_freq", 1), ("state", 1), ("action", cfg.horizon as i64)]
-        .map(|(m, n)| PosEntry {
-            modality: m.into(),
-            size: PosSize::Len(n),
-        });
-    table(multimodal_pos_embed(cfg.hidden_size, &entries, true), cfg.hidden_size)
+    let entries = [
+        ("timestep", 1),
+        ("ctrl_freq", 1),
+        ("state", 1),
+        ("action", cfg.horizon as i64),
+    ]
+    .map(|(m, n)| PosEntry {
+        modality: m.into(),
+        size: PosSize::Len(n),
+    });
+    table(
+        multimodal_pos_embed(cfg.hidden_size, &entries, true),
+        cfg.hidden_size,
+    )
 }
 
 /// The official initial value of a condition position table (`lang_cond_pos_embed` or
@@ -171,7 +192,10 @@ mod tests {
 
     #[test]
     fn timestep_sinusoid_is_cos_then_sin() {
-        let e = timestep_sinusoid(&[0.0, 1.0], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
+        let e = timestep_sinusoid(&[0.0, 1.0], &Device::Cpu)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         assert!(e[0][..128].iter().all(|&v| v == 1.0) && e[0][128..].iter().all(|&v| v == 0.0));
         // frequency 0 is exp(0) = 1: cos(1), sin(1).
         assert_eq!(e[1][0], 1f32.cos());
@@ -184,7 +208,10 @@ mod tests {
             modality: "lang".into(),
             size: PosSize::Len(-3),
         }];
-        let t = cond_pos_embed_init(8, 3, Some(&e)).unwrap().to_vec3::<f32>().unwrap();
+        let t = cond_pos_embed_init(8, 3, Some(&e))
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         for row in &t[0] {
             assert_eq!(row, &vec![0., 0., 0., 0., 1., 1., 1., 1.]);
         }
@@ -196,7 +223,10 @@ mod tests {
             modality: "image".into(),
             size: PosSize::Grid(vec![2, 3, -4]),
         }];
-        let t = cond_pos_embed_init(8, 24, Some(&e)).unwrap().to_vec3::<f32>().unwrap();
+        let t = cond_pos_embed_init(8, 24, Some(&e))
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         let rows = &t[0];
         // All 4 patches of one frame share a row; frames differ.
         assert_eq!(rows[0], rows[3]);
@@ -204,7 +234,16 @@ mod tests {
         // Row of frame (h=1, c=2): first half sincos_4(1), second half sincos_4(2).
         let r = &rows[(3 + 2) * 4];
         let w1 = 1.0 / 10000f64.powf(0.5);
-        let want = [1f64.sin(), w1.sin(), 1f64.cos(), w1.cos(), 2f64.sin(), (2. * w1).sin(), 2f64.cos(), (2. * w1).cos()];
+        let want = [
+            1f64.sin(),
+            w1.sin(),
+            1f64.cos(),
+            w1.cos(),
+            2f64.sin(),
+            (2. * w1).sin(),
+            2f64.cos(),
+            (2. * w1).cos(),
+        ];
         for (a, b) in r.iter().zip(want) {
             assert!((*a as f64 - b).abs() < 1e-6);
         }

@@ -17,7 +17,9 @@ pub enum InputError {
         got: Vec<usize>,
     },
     /// Two inputs disagree on the batch size.
-    #[error("{what}: batch size {got} does not match the batch size {expected} of the language tokens")]
+    #[error(
+        "{what}: batch size {got} does not match the batch size {expected} of the language tokens"
+    )]
     BatchMismatch {
         what: &'static str,
         expected: usize,
@@ -69,9 +71,17 @@ pub enum RdtError {
 pub type Result<T, E = RdtError> = std::result::Result<T, E>;
 
 /// Checks that `t` has rank `expected.len()` and the given sizes (`None` = any), returning the dims.
-pub(crate) fn check_dims(t: &candle_core::Tensor, what: &'static str, expected: &[Option<usize>]) -> Result<Vec<usize>> {
+pub(crate) fn check_dims(
+    t: &candle_core::Tensor,
+    what: &'static str,
+    expected: &[Option<usize>],
+) -> Result<Vec<usize>> {
     let dims = t.dims();
-    let fits = dims.len() == expected.len() && dims.iter().zip(expected).all(|(d, e)| e.is_none_or(|e| e == *d));
+    let fits = dims.len() == expected.len()
+        && dims
+            .iter()
+            .zip(expected)
+            .all(|(d, e)| e.is_none_or(|e| e == *d));
     if fits {
         return Ok(dims.to_vec());
     }
@@ -94,8 +104,15 @@ pub(crate) fn check_dims(t: &candle_core::Tensor, what: &'static str, expected: 
 /// Checks that `t` is floating point and holds no NaN or infinity.
 pub(crate) fn check_finite(t: &candle_core::Tensor, what: &'static str) -> Result<()> {
     use candle_core::DType;
-    if !matches!(t.dtype(), DType::F32 | DType::F64 | DType::BF16 | DType::F16) {
-        return Err(InputError::DType { what, dtype: t.dtype() }.into());
+    if !matches!(
+        t.dtype(),
+        DType::F32 | DType::F64 | DType::BF16 | DType::F16
+    ) {
+        return Err(InputError::DType {
+            what,
+            dtype: t.dtype(),
+        }
+        .into());
     }
     let v = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
     if v.iter().all(|x| x.is_finite()) {

@@ -10,9 +10,9 @@ use std::collections::HashMap;
 use candle_core::Tensor;
 
 /// Caller-chosen identity of one camera frame's image tokens. It must change whenever the tokens
-/// change. It has the width of `encoders::FrameKey`, so the encoder cache key can be reused.
+/// change (e.g. derived from the encoders' `FrameKey` content hash).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub struct FrameId(pub u128);
+pub struct FrameId(pub u64);
 
 /// Hit and miss counters of the cache.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -112,7 +112,14 @@ mod tests {
         c.insert(FrameId(3), t());
         assert!(c.get(FrameId(2)).is_none());
         assert!(c.get(FrameId(1)).is_some() && c.get(FrameId(3)).is_some());
-        assert_eq!(c.stats(), FrameCacheStats { hits: 3, misses: 1, entries: 2 });
+        assert_eq!(
+            c.stats(),
+            FrameCacheStats {
+                hits: 3,
+                misses: 1,
+                entries: 2
+            }
+        );
         let mut off = FrameKvCache::new(0);
         off.insert(FrameId(1), t());
         assert!(off.get(FrameId(1)).is_none());

@@ -1,28 +1,39 @@
 //! `nn.Linear` with a choice of matrix-multiply backend.
 //!
 //! Almost all of RDT's arithmetic is in linear layers, so the GEMM decides the speed on a CPU.
-//! candle's own backend (the pure-Rust `gemm` crate, AVX-512 kernels enabled) is always there;
-//! OpenBLAS (`cblas_sgemm`, cargo feature `openblas`) is an alternative for f32 on the CPU.
+//! The default packs f32 weights once at load time for the AVX-512 kernel in `packed.rs`; the
+//! `gemm` crate that candle uses and OpenBLAS (cargo feature `openblas`) are the alternatives the
+//! benchmark compares. Other dtypes and devices go through candle's matmul.
+
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 
+pub use super::cpu::Act;
+use super::cpu::{self, WeightRef};
 use super::error::{RdtError, Result};
+use super::packed::{self, PackedWeights};
 use super::weights::{Init, VarPath};
 
-/// Matrix-multiply backend for the linear layers.
+/// Matrix-multiply backend for the linear layers (f32 on the CPU; other dtypes and devices use
+/// candle's matmul whatever is chosen).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Gemm {
-    /// candle's matmul (the `gemm` crate).
+    /// Weights packed at load time for our AVX-512 micro-kernel; the `gemm` crate on CPUs
+    /// without AVX-512.
     #[default]
+    Packed,
+    /// The pure-Rust `gemm` crate that candle's CPU matmul uses, on the plain weights.
     Candle,
-    /// OpenBLAS `cblas_sgemm`, for f32 tensors on the CPU (other dtypes fall back to candle).
+    /// OpenBLAS `cblas_sgemm` on the plain weights.
     OpenBlas,
 }
 
 impl Gemm {
-    /// Parses `candle` or `openblas`.
+    /// Parses `packed`, `candle` or `openblas`.
     pub fn parse(s: &str) -> Option<Gemm> {
         match s {
+            "packed" => Some(Gemm::Packed),
             "candle" => Some(Gemm::Candle),
             "openblas" => Some(Gemm::OpenBlas),
             _ => None,
@@ -32,6 +43,7 @@ impl Gemm {
     /// The name used on the command line and in benchmark rows.
     pub fn name(&self) -> &'static str {
         match self {
+            Gemm::Packed => "packed",
             Gemm::Candle => "candle",
             Gemm::OpenBlas => "openblas",
         }
@@ -40,7 +52,7 @@ impl Gemm {
     /// Whether this backend is compiled into the binary.
     pub fn is_built(&self) -> bool {
         match self {
-            Gemm::Candle => true,
+            Gemm::Packed | Gemm::Candle => true,
             Gemm::OpenBlas => cfg!(feature = "openblas"),
         }
     }
@@ -56,41 +68,93 @@ impl Gemm {
 
     /// Every backend compiled into this binary.
     pub fn built() -> Vec<Gemm> {
-        [Gemm::Candle, Gemm::OpenBlas]
+        [Gemm::Packed, Gemm::Candle, Gemm::OpenBlas]
             .into_iter()
             .filter(Gemm::is_built)
             .collect()
     }
 }
 
+#[derive(Debug, Clone)]
+enum Weight {
+    /// (out, in), as in the checkpoint.
+    Plain(Tensor),
+    /// f32 on the CPU, packed for the AVX-512 kernel.
+    Packed(Arc<PackedWeights>),
+}
+
 /// y = x W^T + b, with W stored as (out, in) like torch.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    weight: Tensor,
+    weight: Weight,
     bias: Option<Tensor>,
     gemm: Gemm,
+    in_dim: usize,
+    out_dim: usize,
 }
 
 impl Linear {
     /// Loads `weight` (out, in) and `bias` (out) under `vp`.
-    pub fn new(vp: &VarPath, in_dim: usize, out_dim: usize, bias: bool, gemm: Gemm) -> Result<Linear> {
+    pub fn new(
+        vp: &VarPath,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        gemm: Gemm,
+    ) -> Result<Linear> {
         let weight = vp.get("weight", &[out_dim, in_dim], Init::FanIn(in_dim))?;
         let bias = if bias {
             Some(vp.get("bias", &[out_dim], Init::Bias)?)
         } else {
             None
         };
-        Ok(Linear { weight, bias, gemm })
+        Linear::from_tensors(weight, bias, gemm)
     }
 
-    /// Builds from tensors already at hand.
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, gemm: Gemm) -> Linear {
-        Linear { weight, bias, gemm }
+    /// Builds from tensors at hand: weight (out, in), bias (out).
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, gemm: Gemm) -> Result<Linear> {
+        let (out_dim, in_dim) = weight.dims2()?;
+        let pack = gemm == Gemm::Packed
+            && weight.dtype() == DType::F32
+            && matches!(weight.device(), Device::Cpu)
+            && packed::available();
+        let weight = if pack {
+            let w = weight.contiguous()?;
+            let packed = cpu::with_f32(&[&w], |s| PackedWeights::pack(s[0], out_dim, in_dim))
+                .ok_or_else(|| {
+                    candle_core::Error::Msg("packing a weight that is not f32 on the CPU".into())
+                })?;
+            Weight::Packed(Arc::new(packed))
+        } else {
+            Weight::Plain(weight)
+        };
+        Ok(Linear {
+            weight,
+            bias,
+            gemm,
+            in_dim,
+            out_dim,
+        })
     }
 
-    /// The (out, in) weight.
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The (out, in) weight (unpacked into a new tensor when it is held packed).
+    pub fn weight(&self) -> Result<Tensor> {
+        match &self.weight {
+            Weight::Plain(t) => Ok(t.clone()),
+            Weight::Packed(p) => Ok(Tensor::from_vec(
+                p.unpack(),
+                (self.out_dim, self.in_dim),
+                &Device::Cpu,
+            )?),
+        }
+    }
+
+    /// The weight dtype.
+    pub fn dtype(&self) -> DType {
+        match &self.weight {
+            Weight::Plain(t) => t.dtype(),
+            Weight::Packed(_) => DType::F32,
+        }
     }
 
     /// The bias, if any.
@@ -100,168 +164,102 @@ impl Linear {
 
     /// Output features.
     pub fn out_dim(&self) -> usize {
-        self.weight.dims()[0]
+        self.out_dim
+    }
+
+    /// Input features.
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
     }
 
     /// Applies the layer to the last dimension of `x`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, self.bias.as_ref())
+        self.forward_fused(x, Act::Identity, None)
     }
 
     /// x W^T without the bias (the per-frame image K/V cache stores this part).
     pub fn forward_no_bias(&self, x: &Tensor) -> Result<Tensor> {
-        self.apply(x, None)
+        self.apply(x, None, Act::Identity, None)
     }
 
-    fn apply(&self, x: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    /// `act(x W^T + b) + residual`, fused into one pass around the GEMM on the CPU.
+    pub fn forward_fused(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
+        self.apply(x, self.bias.as_ref(), act, residual)
+    }
+
+    fn apply(
+        &self,
+        x: &Tensor,
+        bias: Option<&Tensor>,
+        act: Act,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let dims = x.dims();
-        let in_dim = *dims.last().ok_or_else(|| candle_core::Error::Msg("linear on a scalar".into()))?;
-        let rows = x.elem_count() / in_dim.max(1);
-        let x2 = x.contiguous()?.reshape((rows, in_dim))?;
-        let y = if self.gemm == Gemm::OpenBlas
-            && x.dtype() == DType::F32
-            && self.weight.dtype() == DType::F32
-            && matches!(x.device(), Device::Cpu)
-        {
-            blas::linear(&x2, &self.weight, bias)?
-        } else {
-            let y = x2.matmul(&self.weight.t()?)?;
-            match bias {
-                Some(b) => y.broadcast_add(b)?,
-                None => y,
-            }
+        let (n, k) = (self.out_dim, self.in_dim);
+        let mismatch = |lhs: &Tensor, op| {
+            RdtError::from(candle_core::Error::ShapeMismatchBinaryOp {
+                lhs: lhs.shape().clone(),
+                rhs: (n, k).into(),
+                op,
+            })
         };
+        if dims.last() != Some(&k) {
+            return Err(mismatch(x, "linear"));
+        }
+        let rows = x.elem_count() / k.max(1);
         let mut out_dims = dims.to_vec();
-        *out_dims.last_mut().expect("dims is non-empty") = self.out_dim();
-        Ok(y.reshape(out_dims)?)
-    }
-}
-
-#[cfg(feature = "openblas")]
-mod blas {
-    use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
-
-    use crate::rdt::error::Result;
-
-    mod ffi {
-        pub const ROW_MAJOR: i32 = 101;
-        pub const NO_TRANS: i32 = 111;
-        pub const TRANS: i32 = 112;
-        #[link(name = "openblas")]
-        extern "C" {
-            #[allow(clippy::too_many_arguments)]
-            pub fn cblas_sgemm(
-                order: i32,
-                trans_a: i32,
-                trans_b: i32,
-                m: i32,
-                n: i32,
-                k: i32,
-                alpha: f32,
-                a: *const f32,
-                lda: i32,
-                b: *const f32,
-                ldb: i32,
-                beta: f32,
-                c: *mut f32,
-                ldc: i32,
-            );
+        *out_dims.last_mut().expect("dims is non-empty") = n;
+        if let Some(r) = residual {
+            if r.dims() != out_dims.as_slice() {
+                return Err(mismatch(r, "linear residual"));
+            }
         }
-    }
-
-    /// x (m, k) times w (n, k) transposed, plus b (n): the bias is written first and sgemm
-    /// accumulates onto it (beta = 1), so there is no separate pass over the output.
-    struct Sgemm;
-
-    fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-        let data = match s {
-            CpuStorage::F32(v) => v.as_slice(),
-            _ => candle_core::bail!("openblas linear: {what} must be f32"),
+        let x = x.contiguous()?;
+        let residual = residual.map(Tensor::contiguous).transpose()?;
+        let plain = match &self.weight {
+            Weight::Plain(w) => Some(w.contiguous()?),
+            Weight::Packed(_) => None,
         };
-        match l.contiguous_offsets() {
-            Some((a, b)) => Ok(&data[a..b]),
-            None => candle_core::bail!("openblas linear: {what} must be contiguous"),
+        let mut ts: Vec<&Tensor> = vec![&x];
+        ts.extend(plain.as_ref());
+        ts.extend(bias);
+        ts.extend(residual.as_ref());
+        let fast = cpu::with_f32(&ts, |s| {
+            let mut it = s[1..].iter();
+            let w = match &self.weight {
+                Weight::Plain(_) => WeightRef::Plain(it.next().expect("weight slice")),
+                Weight::Packed(p) => WeightRef::Packed(p),
+            };
+            let b = bias.and_then(|_| it.next().copied());
+            let r = residual.as_ref().and_then(|_| it.next().copied());
+            cpu::linear(self.gemm, w, s[0], rows, k, n, b, r, act)
+        });
+        if let Some(y) = fast {
+            return Ok(Tensor::from_vec(y, out_dims, x.device())?);
         }
-    }
-
-    impl CustomOp3 for Sgemm {
-        fn name(&self) -> &'static str {
-            "openblas-sgemm-linear"
-        }
-
-        fn cpu_fwd(
-            &self,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-            s3: &CpuStorage,
-            l3: &Layout,
-        ) -> candle_core::Result<(CpuStorage, Shape)> {
-            let (m, k) = l1.shape().dims2()?;
-            let (n, k2) = l2.shape().dims2()?;
-            if k != k2 || l3.shape().dims1()? != n {
-                candle_core::bail!("openblas linear: shapes {:?} {:?} {:?}", l1.dims(), l2.dims(), l3.dims());
-            }
-            let too_big = |v: usize| i32::try_from(v).is_err();
-            if too_big(m) || too_big(n) || too_big(k) {
-                candle_core::bail!("openblas linear: dimensions exceed i32");
-            }
-            let x = slice(s1, l1, "input")?;
-            let w = slice(s2, l2, "weight")?;
-            let b = slice(s3, l3, "bias")?;
-            let mut out = Vec::with_capacity(m * n);
-            for _ in 0..m {
-                out.extend_from_slice(b);
-            }
-            if m > 0 && n > 0 {
-                // SAFETY: the slices hold exactly m*k, n*k and m*n f32 values in row-major order,
-                // matching the leading dimensions passed; OpenBLAS reads a and b and writes only c.
-                unsafe {
-                    ffi::cblas_sgemm(
-                        ffi::ROW_MAJOR,
-                        ffi::NO_TRANS,
-                        ffi::TRANS,
-                        m as i32,
-                        n as i32,
-                        k as i32,
-                        1.0,
-                        x.as_ptr(),
-                        k.max(1) as i32,
-                        w.as_ptr(),
-                        k.max(1) as i32,
-                        1.0,
-                        out.as_mut_ptr(),
-                        n as i32,
-                    );
-                }
-            }
-            Ok((CpuStorage::F32(out), Shape::from((m, n))))
-        }
-    }
-
-    pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-        let w = w.contiguous()?;
-        let zeros;
-        let b = match bias {
-            Some(b) => b.contiguous()?,
+        let w = match plain {
+            Some(w) => w,
             None => {
-                zeros = Tensor::zeros(w.dims()[0], candle_core::DType::F32, w.device())?;
-                zeros
+                return Err(RdtError::Input(super::error::InputError::DType {
+                    what: "linear input (packed f32 weights)",
+                    dtype: x.dtype(),
+                }))
             }
         };
-        Ok(x.apply_op3_no_bwd(&w, &b, &Sgemm)?)
-    }
-}
-
-#[cfg(not(feature = "openblas"))]
-mod blas {
-    use candle_core::Tensor;
-
-    use crate::rdt::error::{RdtError, Result};
-
-    pub fn linear(_: &Tensor, _: &Tensor, _: Option<&Tensor>) -> Result<Tensor> {
-        Err(RdtError::BackendNotBuilt("openblas"))
+        let y = x.reshape((rows, k))?.matmul(&w.t()?)?;
+        let y = match bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let y = match act {
+            Act::Identity => y,
+            Act::Gelu => y.gelu()?,
+        };
+        let y = y.reshape(out_dims)?;
+        Ok(match residual {
+            Some(r) => (y + r)?,
+            None => y,
+        })
     }
 }
 
@@ -276,7 +274,7 @@ mod tests {
         let b = Tensor::new(&[0.5f32, -1.], &dev).unwrap();
         let x = Tensor::new(&[[[1f32, 0., -1.], [2., 1., 0.]]], &dev).unwrap();
         for gemm in Gemm::built() {
-            let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm);
+            let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm).unwrap();
             let y = l.forward(&x).unwrap().to_vec3::<f32>().unwrap();
             assert_eq!(y, vec![vec![vec![-1.5, -3.], vec![4.5, 12.]]], "{gemm:?}");
             let y = l.forward_no_bias(&x).unwrap().to_vec3::<f32>().unwrap();
@@ -291,15 +289,29 @@ mod tests {
         let w = Tensor::randn(0f32, 1., (33, 129), &dev).unwrap();
         let b = Tensor::randn(0f32, 1., 33, &dev).unwrap();
         let reference = Linear::from_tensors(w.clone(), Some(b.clone()), Gemm::Candle)
+            .unwrap()
             .forward(&x)
             .unwrap();
         for gemm in Gemm::built() {
-            let y = Linear::from_tensors(w.clone(), Some(b.clone()), gemm).forward(&x).unwrap();
-            let d = (y - &reference).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let y = Linear::from_tensors(w.clone(), Some(b.clone()), gemm)
+                .unwrap()
+                .forward(&x)
+                .unwrap();
+            let d = (y - &reference)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-4, "{gemm:?}: {d}");
         }
         if !Gemm::OpenBlas.is_built() {
-            assert!(matches!(Gemm::OpenBlas.ensure_built(), Err(RdtError::BackendNotBuilt(_))));
+            assert!(matches!(
+                Gemm::OpenBlas.ensure_built(),
+                Err(RdtError::BackendNotBuilt(_))
+            ));
         }
     }
 }

@@ -26,7 +26,7 @@ pub enum CondKind {
 impl CondKind {
     /// Even blocks: language; odd blocks: images.
     pub fn of_block(i: usize) -> CondKind {
-        if i % 2 == 0 {
+        if i.is_multiple_of(2) {
             CondKind::Language
         } else {
             CondKind::Image
@@ -71,7 +71,7 @@ impl PreparedConditions {
 
     /// Batch size of the prepared conditions.
     pub fn batch(&self) -> Option<usize> {
-        self.per_block.first().map(|kv| kv.k.dims()[0])
+        self.per_block.first().map(CondKv::batch)
     }
 }
 
@@ -104,12 +104,20 @@ impl Rdt {
             lang_cond_pos_embed: vp.get(
                 "lang_cond_pos_embed",
                 &lang_pos,
-                Init::Value(cond_pos_embed_init(h, cfg.max_lang_cond_len, cfg.lang_pos_embed_config.as_deref())?),
+                Init::Value(cond_pos_embed_init(
+                    h,
+                    cfg.max_lang_cond_len,
+                    cfg.lang_pos_embed_config.as_deref(),
+                )?),
             )?,
             img_cond_pos_embed: vp.get(
                 "img_cond_pos_embed",
                 &img_pos,
-                Init::Value(cond_pos_embed_init(h, cfg.img_cond_len, cfg.img_pos_embed_config.as_deref())?),
+                Init::Value(cond_pos_embed_init(
+                    h,
+                    cfg.img_cond_len,
+                    cfg.img_pos_embed_config.as_deref(),
+                )?),
             )?,
             blocks: (0..cfg.depth)
                 .map(|i| RdtBlock::new(&vp.pp(format!("blocks.{i}")), cfg, gemm))
@@ -185,7 +193,12 @@ impl Rdt {
     }
 
     /// Prepares both conditions (what the official forward does with `lang_c` and `img_c`).
-    pub fn prepare(&self, lang_c: &Tensor, lang_mask: Option<&Tensor>, img_c: &Tensor) -> Result<PreparedConditions> {
+    pub fn prepare(
+        &self,
+        lang_c: &Tensor,
+        lang_mask: Option<&Tensor>,
+        img_c: &Tensor,
+    ) -> Result<PreparedConditions> {
         let lb = lang_c.dims().first().copied();
         let ib = img_c.dims().first().copied();
         if let (Some(lb), Some(ib)) = (lb, ib) {
@@ -218,7 +231,11 @@ impl Rdt {
         mut trace: Option<&mut Trace>,
     ) -> Result<Tensor> {
         let h = self.cfg.hidden_size;
-        let d = check_dims(x, "x (state + action tokens)", &[None, Some(self.cfg.horizon + 1), Some(h)])?;
+        let d = check_dims(
+            x,
+            "x (state + action tokens)",
+            &[None, Some(self.cfg.horizon + 1), Some(h)],
+        )?;
         let b = d[0];
         check_dims(freq, "control frequencies", &[Some(b)])?;
         let tn = check_dims(t, "timesteps", &[None])?[0];

@@ -7,6 +7,7 @@
 use candle_core::{DType, Tensor, D};
 
 use super::config::NormKind;
+use super::cpu;
 use super::error::Result;
 use super::weights::{Init, VarPath};
 
@@ -29,8 +30,37 @@ impl RmsNorm {
         })
     }
 
+    /// The (dim) weight.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    /// Which form of the norm.
+    pub fn kind(&self) -> NormKind {
+        self.kind
+    }
+
     /// Applies the norm to the last dimension of `x`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = x.contiguous()?;
+        let dim = self.weight.dims1()?;
+        let fast = cpu::with_f32(&[&x, &self.weight], |s| {
+            let seg = [cpu::Segment {
+                start: 0,
+                end: dim,
+                chunk: dim,
+                weight: s[1],
+            }];
+            cpu::norm_segments(s[0], dim, &seg, self.kind, None)
+        });
+        if let Some(y) = fast {
+            return Ok(Tensor::from_vec(y, x.shape(), x.device())?);
+        }
+        self.forward_generic(&x)
+    }
+
+    /// The same with candle ops (any dtype or device).
+    pub fn forward_generic(&self, x: &Tensor) -> Result<Tensor> {
         let dtype = x.dtype();
         // Statistics in f32 when running in a half type.
         let xf = if dtype == DType::F32 || dtype == DType::F64 {
@@ -49,7 +79,11 @@ impl RmsNorm {
         };
         let scale = (denom + EPS)?.sqrt()?.recip()?;
         let y = xf.broadcast_mul(&scale)?;
-        let y = if y.dtype() == dtype { y } else { y.to_dtype(dtype)? };
+        let y = if y.dtype() == dtype {
+            y
+        } else {
+            y.to_dtype(dtype)?
+        };
         Ok(y.broadcast_mul(&self.weight)?)
     }
 }
@@ -70,11 +104,41 @@ mod tests {
     fn timm_form_uses_unbiased_variance() {
         // x = [1, 2, 3, 6]: mean 3, unbiased var = (4 + 1 + 0 + 9) / 3 = 14/3.
         let x = Tensor::new(&[[1f32, 2., 3., 6.]], &Device::Cpu).unwrap();
-        let y = norm(NormKind::TimmVar, &[1., 1., 2., 1.]).forward(&x).unwrap();
+        let y = norm(NormKind::TimmVar, &[1., 1., 2., 1.])
+            .forward(&x)
+            .unwrap();
         let s = 1.0 / (14.0f64 / 3.0 + 1e-6).sqrt();
         let want = [s, 2. * s, 6. * s, 6. * s];
-        for (a, b) in y.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().zip(want) {
+        for (a, b) in y
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .zip(want)
+        {
             assert!((*a as f64 - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn fast_and_generic_paths_agree() {
+        let x = Tensor::randn(0f32, 2., (5, 37), &Device::Cpu).unwrap();
+        let w = Tensor::randn(1f32, 0.1, 37, &Device::Cpu).unwrap();
+        for kind in [NormKind::TimmVar, NormKind::TrueRms] {
+            let n = RmsNorm {
+                weight: w.clone(),
+                kind,
+            };
+            let d = (n.forward(&x).unwrap() - n.forward_generic(&x).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-5, "{kind:?}: {d}");
         }
     }
 

@@ -115,7 +115,12 @@ impl std::fmt::Debug for RdtRunner {
 
 impl RdtRunner {
     /// Loads weights from a safetensors file or an official `pytorch_model.bin`, strictly.
-    pub fn load(cfg: RunnerConfig, weights: &Path, device: &Device, dtype: DType) -> Result<RdtRunner> {
+    pub fn load(
+        cfg: RunnerConfig,
+        weights: &Path,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<RdtRunner> {
         Self::load_with(cfg, weights, device, dtype, RunnerOptions::default())
     }
 
@@ -145,7 +150,12 @@ impl RdtRunner {
     }
 
     /// Seeded random weights in the official layout (tests, demos, benchmarks).
-    pub fn random(cfg: RunnerConfig, seed: u64, device: &Device, dtype: DType) -> Result<RdtRunner> {
+    pub fn random(
+        cfg: RunnerConfig,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<RdtRunner> {
         Self::random_with(cfg, seed, device, dtype, RunnerOptions::default())
     }
 
@@ -180,16 +190,35 @@ impl RdtRunner {
             return Err(super::config::ConfigError::Invalid {
                 origin: "runner".into(),
                 key: "action_dim".into(),
-                problem: "must equal state_token_dim (noisy actions go through the state adaptor)".into(),
+                problem: "must equal state_token_dim (noisy actions go through the state adaptor)"
+                    .into(),
             }
             .into());
         }
         let h = cfg.model.hidden_size;
         let g = opts.gemm;
         let model = Rdt::new(&vp.pp("model"), &cfg.model, g)?;
-        let lang_adaptor = Adaptor::new(&vp.pp("lang_adaptor"), cfg.lang_adaptor, cfg.lang_token_dim, h, g)?;
-        let img_adaptor = Adaptor::new(&vp.pp("img_adaptor"), cfg.img_adaptor, cfg.img_token_dim, h, g)?;
-        let state_adaptor = Adaptor::new(&vp.pp("state_adaptor"), cfg.state_adaptor, 2 * cfg.state_token_dim, h, g)?;
+        let lang_adaptor = Adaptor::new(
+            &vp.pp("lang_adaptor"),
+            cfg.lang_adaptor,
+            cfg.lang_token_dim,
+            h,
+            g,
+        )?;
+        let img_adaptor = Adaptor::new(
+            &vp.pp("img_adaptor"),
+            cfg.img_adaptor,
+            cfg.img_token_dim,
+            h,
+            g,
+        )?;
+        let state_adaptor = Adaptor::new(
+            &vp.pp("state_adaptor"),
+            cfg.state_adaptor,
+            2 * cfg.state_token_dim,
+            h,
+            g,
+        )?;
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.scheduler.num_train_timesteps)?;
         let solver = DpmSolver::new(&schedule, cfg.scheduler.num_inference_timesteps)?;
         Ok(RdtRunner {
@@ -317,7 +346,9 @@ impl RdtRunner {
         while let Some(t) = sampler.timestep() {
             let i = sampler.step_index();
             record(&mut trace, || format!("step{i}.sample"), &sample);
-            let action_traj = self.state_adaptor.forward(&Tensor::cat(&[&sample, &mask], 2)?)?;
+            let action_traj = self
+                .state_adaptor
+                .forward(&Tensor::cat(&[&sample, &mask], 2)?)?;
             let x = Tensor::cat(&[&state_traj, &action_traj], 1)?;
             record(&mut trace, || format!("step{i}.model_input"), &x);
             let t = Tensor::new(&[t as f32], &self.device)?;
@@ -332,7 +363,11 @@ impl RdtRunner {
     /// Checks every input against the config; returns the batch size.
     fn validate(&self, c: &Conditions) -> Result<usize> {
         let cfg = &self.cfg;
-        let d = check_dims(&c.lang_tokens, "lang_tokens", &[None, None, Some(cfg.lang_token_dim)])?;
+        let d = check_dims(
+            &c.lang_tokens,
+            "lang_tokens",
+            &[None, None, Some(cfg.lang_token_dim)],
+        )?;
         let (b, l) = (d[0], d[1]);
         if b == 0 {
             return Err(InputError::EmptyBatch.into());
@@ -394,7 +429,11 @@ impl RdtRunner {
                         .into());
                     }
                     for f in frames {
-                        check_dims(&f.tokens, "frame tokens", &[Some(per), Some(cfg.img_token_dim)])?;
+                        check_dims(
+                            &f.tokens,
+                            "frame tokens",
+                            &[Some(per), Some(cfg.img_token_dim)],
+                        )?;
                         check_finite(&f.tokens, "frame tokens")?;
                     }
                 }
@@ -411,7 +450,11 @@ impl RdtRunner {
         batch_eq("ctrl_freqs", b, d[0])?;
         check_finite(&c.ctrl_freqs, "ctrl_freqs")?;
         if let InitialNoise::Tensor(n) = &c.noise {
-            let d = check_dims(n, "noise", &[None, Some(cfg.model.horizon), Some(cfg.model.output_dim)])?;
+            let d = check_dims(
+                n,
+                "noise",
+                &[None, Some(cfg.model.horizon), Some(cfg.model.output_dim)],
+            )?;
             batch_eq("noise", b, d[0])?;
             check_finite(n, "noise")?;
         }
@@ -436,12 +479,14 @@ impl RdtRunner {
     /// Image K/V per image block from per-frame tokens, using and filling the frame cache.
     fn frames_kv(&self, items: &[Vec<Frame>]) -> Result<Vec<CondKv>> {
         let pos_kv = self.pos_kv()?;
-        let n_blocks = pos_kv.len();
         // Look up every frame; collect the ones to compute.
         let mut per_frame: Vec<Vec<Option<Vec<Tensor>>>> = Vec::with_capacity(items.len());
         let mut todo: Vec<(usize, usize)> = Vec::new();
         {
-            let mut cache = self.frames.lock().map_err(|_| candle_core::Error::Msg("frame cache poisoned".into()))?;
+            let mut cache = self
+                .frames
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("frame cache poisoned".into()))?;
             for (bi, frames) in items.iter().enumerate() {
                 let mut row = Vec::with_capacity(frames.len());
                 for (si, f) in frames.iter().enumerate() {
@@ -467,7 +512,10 @@ impl RdtRunner {
                 .blocks_of(CondKind::Image)
                 .map(|blk| blk.cross_attn().kv_linear().forward_no_bias(&adapted))
                 .collect::<Result<_>>()?;
-            let mut cache = self.frames.lock().map_err(|_| candle_core::Error::Msg("frame cache poisoned".into()))?;
+            let mut cache = self
+                .frames
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("frame cache poisoned".into()))?;
             for (n, &(bi, si)) in todo.iter().enumerate() {
                 let v: Vec<Tensor> = projected
                     .iter()
@@ -479,25 +527,23 @@ impl RdtRunner {
                 per_frame[bi][si] = Some(v);
             }
         }
-        (0..n_blocks)
-            .map(|j| {
+        let per_frame: Vec<Vec<Vec<Tensor>>> = per_frame
+            .into_iter()
+            .map(|row| row.into_iter().collect::<Option<Vec<_>>>())
+            .collect::<Option<_>>()
+            .ok_or_else(|| candle_core::Error::Msg("frame K/V missing after projection".into()))?;
+        self.model
+            .blocks_of(CondKind::Image)
+            .zip(pos_kv)
+            .enumerate()
+            .map(|(j, (blk, pos))| {
                 let rows: Vec<Tensor> = per_frame
                     .iter()
-                    .map(|row| {
-                        let parts: Vec<&Tensor> = row
-                            .iter()
-                            .map(|f| &f.as_ref().expect("every frame was filled above")[j])
-                            .collect();
-                        Tensor::cat(&parts, 0)?.broadcast_add(&pos_kv[j])
-                    })
+                    .map(|row| Tensor::cat(&row.iter().map(|f| &f[j]).collect::<Vec<_>>(), 0))
                     .collect::<candle_core::Result<_>>()?;
                 let kv = Tensor::stack(&rows, 0)?;
-                let blk = self
-                    .model
-                    .blocks_of(CondKind::Image)
-                    .nth(j)
-                    .expect("one pos_kv per image block");
-                blk.cross_attn().cond_kv_from_projected(&kv, None)
+                blk.cross_attn()
+                    .cond_kv_from_projected(&kv, Some(pos), None)
             })
             .collect()
     }
@@ -507,6 +553,11 @@ fn batch_eq(what: &'static str, expected: usize, got: usize) -> Result<()> {
     if expected == got {
         Ok(())
     } else {
-        Err(InputError::BatchMismatch { what, expected, got }.into())
+        Err(InputError::BatchMismatch {
+            what,
+            expected,
+            got,
+        }
+        .into())
     }
 }

@@ -62,7 +62,10 @@ impl NoiseSchedule {
                 acc as f32
             })
             .collect();
-        Ok(NoiseSchedule { betas, alphas_cumprod })
+        Ok(NoiseSchedule {
+            betas,
+            alphas_cumprod,
+        })
     }
 
     /// Training steps.
@@ -90,9 +93,15 @@ impl NoiseSchedule {
                 noise.dims()
             )));
         }
-        let b = *x0.dims().first().ok_or_else(|| SchedulerError::Shape("scalar sample".into()))?;
+        let b = *x0
+            .dims()
+            .first()
+            .ok_or_else(|| SchedulerError::Shape("scalar sample".into()))?;
         if timesteps.len() != b {
-            return Err(SchedulerError::Shape(format!("{} timesteps for batch {b}", timesteps.len())));
+            return Err(SchedulerError::Shape(format!(
+                "{} timesteps for batch {b}",
+                timesteps.len()
+            )));
         }
         let max = self.alphas_cumprod.len();
         let mut sa = Vec::with_capacity(b);
@@ -175,7 +184,11 @@ impl DpmSolver {
         let step = last / num_inference_steps as f64;
         let mut timesteps: Vec<usize> = (0..=num_inference_steps)
             .map(|i| {
-                let v = if i == num_inference_steps { last } else { i as f64 * step };
+                let v = if i == num_inference_steps {
+                    last
+                } else {
+                    i as f64 * step
+                };
                 v.round_ties_even() as usize
             })
             .collect();
@@ -344,14 +357,27 @@ mod tests {
             let d = DpmSolver::new(&s, n).unwrap();
             assert_eq!(d.timesteps().len(), n);
             assert_eq!(d.timesteps()[0], 999);
-            assert!(d.timesteps().windows(2).all(|w| w[0] > w[1]));
+            // Like diffusers, rounding the linspace can repeat a timestep when n is near 1000.
+            assert!(d.timesteps().windows(2).all(|w| w[0] >= w[1]));
+            if n <= 500 {
+                assert!(d.timesteps().windows(2).all(|w| w[0] > w[1]));
+            }
             assert!(d.coefficients().last().unwrap().to_zero);
         }
         // linspace(0, 999, 11) = 0, 99.9, 199.8, ... rounded.
         let d = DpmSolver::new(&s, 10).unwrap();
-        assert_eq!(d.timesteps(), &[999, 899, 799, 699, 599, 500, 400, 300, 200, 100]);
-        assert!(matches!(DpmSolver::new(&s, 0), Err(SchedulerError::Steps { .. })));
-        assert!(matches!(DpmSolver::new(&s, 1001), Err(SchedulerError::Steps { .. })));
+        assert_eq!(
+            d.timesteps(),
+            &[999, 899, 799, 699, 599, 500, 400, 300, 200, 100]
+        );
+        assert!(matches!(
+            DpmSolver::new(&s, 0),
+            Err(SchedulerError::Steps { .. })
+        ));
+        assert!(matches!(
+            DpmSolver::new(&s, 1001),
+            Err(SchedulerError::Steps { .. })
+        ));
     }
 
     #[test]
@@ -374,7 +400,11 @@ mod tests {
         let dev = candle_core::Device::Cpu;
         let x0 = Tensor::ones((2, 3), DType::F32, &dev).unwrap();
         let eps = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
-        let y = s.add_noise(&x0, &eps, &[0, 999]).unwrap().to_vec2::<f32>().unwrap();
+        let y = s
+            .add_noise(&x0, &eps, &[0, 999])
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         assert!((y[0][0] - s.alphas_cumprod()[0].sqrt()).abs() < 1e-7);
         assert!(y[1][0] < 0.01 && y[1][0] >= 0.0);
         assert!(s.add_noise(&x0, &eps, &[0]).is_err());

@@ -22,7 +22,11 @@ impl Trace {
 
     /// The tensor recorded last under `name`.
     pub fn get(&self, name: &str) -> Option<&Tensor> {
-        self.entries.iter().rev().find(|(n, _)| n == name).map(|(_, t)| t)
+        self.entries
+            .iter()
+            .rev()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t)
     }
 
     /// Everything recorded.

@@ -37,15 +37,8 @@ pub enum WeightsError {
     #[error("{path}: the pickle holds no tensors (expected a state dict)")]
     NoTensors { path: String },
     /// The file's tensors do not match what the model expects. Lists every problem.
-    #[error("weights {origin} do not fit the model:{report}")]
-    Mismatch {
-        origin: String,
-        missing: Vec<String>,
-        unexpected: Vec<String>,
-        /// (name, expected shape, shape in the file)
-        mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
-        report: String,
-    },
+    #[error("weights {} do not fit the model:{}", .0.origin, .0.report)]
+    Mismatch(Box<Mismatch>),
     #[error("tensor `{name}`: {source}")]
     Tensor {
         name: String,
@@ -58,6 +51,18 @@ pub enum WeightsError {
         #[source]
         source: candle_core::Error,
     },
+}
+
+/// Every way a weight file failed to fit (see [`WeightsError::Mismatch`]).
+#[derive(Debug, Clone)]
+pub struct Mismatch {
+    pub origin: String,
+    pub missing: Vec<String>,
+    pub unexpected: Vec<String>,
+    /// (name, expected shape, shape in the file)
+    pub mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
+    /// All of the above, one tensor per line.
+    pub report: String,
 }
 
 type Result<T> = std::result::Result<T, WeightsError>;
@@ -90,10 +95,11 @@ impl StateDict {
                 path: origin.clone(),
                 source,
             })?;
-            f.read_exact(&mut magic).map_err(|source| WeightsError::Io {
-                path: origin.clone(),
-                source,
-            })?;
+            f.read_exact(&mut magic)
+                .map_err(|source| WeightsError::Io {
+                    path: origin.clone(),
+                    source,
+                })?;
         }
         let read_err = |source| WeightsError::Read {
             path: origin.clone(),
@@ -112,20 +118,25 @@ impl StateDict {
             (Source::Pth(pth), index)
         } else {
             // The header length is a little-endian u64 followed by JSON; anything else is not ours.
-            let header_len = u64::from_le_bytes([magic[0], magic[1], magic[2], magic[3], 0, 0, 0, 0]);
+            let header_len =
+                u64::from_le_bytes([magic[0], magic[1], magic[2], magic[3], 0, 0, 0, 0]);
             if header_len == 0 {
                 return Err(WeightsError::UnknownFormat { path: origin });
             }
             // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on it not
             // being truncated or rewritten while the model is being loaded.
-            let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }
-                .map_err(|_| WeightsError::UnknownFormat { path: origin.clone() })?;
+            let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }.map_err(
+                |_| WeightsError::UnknownFormat {
+                    path: origin.clone(),
+                },
+            )?;
             let mut index = BTreeMap::new();
             for (name, view) in st.tensors() {
-                let dtype = DType::try_from(view.dtype()).map_err(|source| WeightsError::Tensor {
-                    name: name.clone(),
-                    source,
-                })?;
+                let dtype =
+                    DType::try_from(view.dtype()).map_err(|source| WeightsError::Tensor {
+                        name: name.clone(),
+                        source,
+                    })?;
                 index.insert(name, (view.shape().to_vec(), dtype));
             }
             (Source::Safetensors(st), index)
@@ -300,7 +311,8 @@ impl VarStore {
                         placeholder()
                     }
                     Some((found, _)) if found.as_slice() != shape => {
-                        d.mis_shaped.push((name.clone(), shape.to_vec(), found.clone()));
+                        d.mis_shaped
+                            .push((name.clone(), shape.to_vec(), found.clone()));
                         d.used.insert(name.clone());
                         placeholder()
                     }
@@ -361,13 +373,13 @@ impl VarStore {
                         .map(|(n, e, f)| format!("{n}: {e:?} vs {f:?}"))
                         .collect(),
                 );
-                Err(WeightsError::Mismatch {
+                Err(WeightsError::Mismatch(Box::new(Mismatch {
                     origin: d.dict.origin.clone(),
                     missing: d.missing,
                     unexpected,
                     mis_shaped: d.mis_shaped,
                     report,
-                })
+                })))
             }
         }
     }
@@ -429,7 +441,12 @@ fn name_hash(name: &str) -> u64 {
 /// values do not depend on the number of threads.
 const CHUNK: usize = 1 << 20;
 
-fn random_tensor(seed: u64, name: &str, shape: &[usize], init: &Init) -> candle_core::Result<Tensor> {
+fn random_tensor(
+    seed: u64,
+    name: &str,
+    shape: &[usize],
+    init: &Init,
+) -> candle_core::Result<Tensor> {
     let (scale, offset) = match init {
         Init::Value(t) => {
             if t.dims() != shape {
@@ -445,7 +462,9 @@ fn random_tensor(seed: u64, name: &str, shape: &[usize], init: &Init) -> candle_
     let mut data = vec![0f32; n];
     let base = seed ^ name_hash(name);
     let fill = |ci: usize, chunk: &mut [f32]| {
-        let mut rng = ChaCha8Rng::seed_from_u64(base.wrapping_add((ci as u64).wrapping_mul(0x9E3779B97F4A7C15)));
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            base.wrapping_add((ci as u64).wrapping_mul(0x9E3779B97F4A7C15)),
+        );
         for v in chunk.iter_mut() {
             let z: f32 = StandardNormal.sample(&mut rng);
             *v = offset + scale * z;
@@ -493,7 +512,12 @@ mod tests {
     fn dict(entries: &[(&str, &[usize])]) -> StateDict {
         let m = entries
             .iter()
-            .map(|(n, s)| (n.to_string(), Tensor::zeros(*s, DType::F32, &Device::Cpu).unwrap()))
+            .map(|(n, s)| {
+                (
+                    n.to_string(),
+                    Tensor::zeros(*s, DType::F32, &Device::Cpu).unwrap(),
+                )
+            })
             .collect();
         StateDict::from_tensors("test", m)
     }
@@ -510,17 +534,15 @@ mod tests {
         a.get("b", &[3], Init::Bias).unwrap();
         a.get("c", &[3], Init::Bias).unwrap();
         match vs.finish() {
-            Err(WeightsError::Mismatch {
-                missing,
-                unexpected,
-                mis_shaped,
-                report,
-                ..
-            }) => {
-                assert_eq!(missing, vec!["a.c".to_string()]);
-                assert_eq!(unexpected, vec!["extra".to_string()]);
-                assert_eq!(mis_shaped, vec![("a.b".to_string(), vec![3], vec![4])]);
-                assert!(report.contains("a.c") && report.contains("extra") && report.contains("a.b"));
+            Err(WeightsError::Mismatch(m)) => {
+                assert_eq!(m.missing, vec!["a.c".to_string()]);
+                assert_eq!(m.unexpected, vec!["extra".to_string()]);
+                assert_eq!(m.mis_shaped, vec![("a.b".to_string(), vec![3], vec![4])]);
+                assert!(
+                    m.report.contains("a.c")
+                        && m.report.contains("extra")
+                        && m.report.contains("a.b")
+                );
             }
             other => panic!("expected a mismatch, got {:?}", other.map(|v| v.len())),
         }

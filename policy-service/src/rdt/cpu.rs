@@ -1,0 +1,761 @@
+//! Fused f32 kernels for the CPU, where RDT spends its time.
+//!
+//! candle's generic ops allocate a tensor per step and cross a thread barrier for every
+//! element-wise op, which on a small machine costs more than the 67-token arithmetic itself. These
+//! kernels do each hot operation in one pass over plain slices: linear layers with bias,
+//! activation and residual fused around the GEMM; per-head RmsNorm; attention over strided heads
+//! with a vectorised softmax. Other dtypes and devices keep the candle path.
+
+use candle_core::{DType, Storage, Tensor};
+use rayon::prelude::*;
+
+use super::config::NormKind;
+use super::linear::Gemm;
+use super::norm::EPS;
+use super::packed::{self, PackedWeights};
+
+/// Runs `f` on the contiguous f32 data of CPU tensors; `None` if any is not an f32 CPU tensor
+/// with a contiguous layout (the caller then takes the generic path).
+pub(crate) fn with_f32<R>(ts: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> {
+    if ts
+        .iter()
+        .any(|t| t.dtype() != DType::F32 || !t.device().is_cpu())
+    {
+        return None;
+    }
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(ts.len());
+    for (g, layout) in &guards {
+        let Storage::Cpu(cpu) = &**g else { return None };
+        let (a, b) = layout.contiguous_offsets()?;
+        slices.push(&cpu.as_slice::<f32>().ok()?[a..b]);
+    }
+    Some(f(&slices))
+}
+
+/// Compiles `$body` three times (AVX-512, AVX2+FMA, baseline) and picks one at run time, so the
+/// element-wise loops vectorise to the widest registers the CPU has.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")]
+                fn v4($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                fn v3($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the CPU has the features `v4` is compiled for.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU has the features `v3` is compiled for.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+const LANES: usize = 16;
+
+/// exp(x) for finite x or -inf, within about 2 ulp (Cephes `expf`), branch-free so it vectorises.
+/// Arguments below -87.3 (including -inf from masked keys) give exactly 0.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting it rounds to an integer
+    let xc = x.clamp(-87.3, 88.3);
+    let fx = (xc * LOG2E + ROUND) - ROUND;
+    let r = xc - fx * C1;
+    let r = r - fx * C2;
+    let z = r * r;
+    let mut y = 1.987_569_1e-4f32;
+    y = y * r + 1.398_199_9e-3;
+    y = y * r + 8.333_452e-3;
+    y = y * r + 4.166_579_6e-2;
+    y = y * r + 1.666_666_5e-1;
+    y = y * r + 0.5;
+    y = y * z + r + 1.0;
+    // 2^fx from the float bits: for integral 0 <= v < 2^23, v + 2^23 holds v in its mantissa.
+    let pow2 = f32::from_bits(((fx + 127.0 + 8_388_608.0).to_bits() & 0x7f_ffff) << 23);
+    if x < -87.3 {
+        0.0
+    } else {
+        y * pow2
+    }
+}
+
+/// GELU with the tanh approximation (`nn.GELU(approximate="tanh")`), tanh via [`exp`].
+#[inline(always)]
+fn gelu(x: f32) -> f32 {
+    const BETA: f32 = 0.797_884_6; // sqrt(2 / pi)
+    let s = BETA * (x + 0.044715 * x * x * x);
+    let a = if s < 0.0 { -s } else { s };
+    let t = 1.0 - 2.0 / (exp(2.0 * a) + 1.0);
+    let t = if s < 0.0 { -t } else { t };
+    0.5 * x * (1.0 + t)
+}
+
+#[inline(always)]
+fn lane_sum(v: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let rem = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] += c[i];
+        }
+    }
+    let mut s = 0f32;
+    for r in rem {
+        s += r;
+    }
+    for a in acc {
+        s += a;
+    }
+    s
+}
+
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let rem = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] = if c[i] > acc[i] { c[i] } else { acc[i] };
+        }
+    }
+    let mut m = f32::NEG_INFINITY;
+    for &r in rem.iter().chain(acc.iter()) {
+        m = if r > m { r } else { m };
+    }
+    m
+}
+
+multiversion! {
+    fn gelu_slice(v: &mut [f32]) {
+        for x in v.iter_mut() {
+            *x = gelu(*x);
+        }
+    }
+}
+
+multiversion! {
+    /// Softmax of one row after adding `bias` (if any), in place.
+    fn softmax_row(row: &mut [f32], bias: Option<&[f32]>) {
+        if let Some(b) = bias {
+            for (x, b) in row.iter_mut().zip(b) {
+                *x += b;
+            }
+        }
+        let m = lane_max(row);
+        for x in row.iter_mut() {
+            *x = exp(*x - m);
+        }
+        let inv = 1.0 / lane_sum(row);
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+}
+
+multiversion! {
+    /// Normalises `x` (one head or one token) into `out` with weight `w`.
+    fn norm_chunk(x: &[f32], w: &[f32], out: &mut [f32], true_rms: bool) {
+        let n = x.len() as f32;
+        let denom = if true_rms {
+            let mut acc = [0f32; LANES];
+            let chunks = x.chunks_exact(LANES);
+            let mut s = 0f32;
+            for r in chunks.remainder() {
+                s += r * r;
+            }
+            for c in chunks {
+                for i in 0..LANES {
+                    acc[i] += c[i] * c[i];
+                }
+            }
+            for a in acc {
+                s += a;
+            }
+            s / n
+        } else {
+            let mean = lane_sum(x) / n;
+            let mut acc = [0f32; LANES];
+            let chunks = x.chunks_exact(LANES);
+            let mut s = 0f32;
+            for r in chunks.remainder() {
+                s += (r - mean) * (r - mean);
+            }
+            for c in chunks {
+                for i in 0..LANES {
+                    let d = c[i] - mean;
+                    acc[i] += d * d;
+                }
+            }
+            for a in acc {
+                s += a;
+            }
+            s / (n - 1.0).max(1.0)
+        };
+        let scale = 1.0 / (denom + EPS as f32).sqrt();
+        for ((o, &v), &wv) in out.iter_mut().zip(x).zip(w) {
+            *o = v * scale * wv;
+        }
+    }
+}
+
+multiversion! {
+    fn add_assign(dst: &mut [f32], src: &[f32]) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d += s;
+        }
+    }
+}
+
+/// Activation fused after a linear layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Act {
+    Identity,
+    Gelu,
+}
+
+/// Work below this many multiply-adds runs on one thread: the hand-off costs more.
+const PAR_MIN_MACS: usize = 1 << 21;
+/// Element-wise passes below this many values run on one thread.
+const PAR_MIN_ELEMS: usize = 1 << 17;
+
+fn gemm_parallelism(macs: usize) -> ::gemm::Parallelism {
+    let threads = rayon::current_num_threads();
+    if macs >= PAR_MIN_MACS && threads > 1 {
+        ::gemm::Parallelism::Rayon(threads)
+    } else {
+        ::gemm::Parallelism::None
+    }
+}
+
+/// c (m x n) = [c +] a (m x k) * w^T, with w stored (n x k) row-major like torch.
+#[allow(clippy::too_many_arguments)]
+fn sgemm_nt(
+    backend: Gemm,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    w: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(
+        a.len() >= m * k && w.len() >= n * k && c.len() >= m * n,
+        "sgemm_nt: slices shorter than their shapes"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if backend == Gemm::OpenBlas && blas::sgemm_nt(m, n, k, a, w, c, accumulate) {
+        return;
+    }
+    // SAFETY: the assert above bounds every index the strides below can reach:
+    // a[i*k + p], w[j*k + p], c[i*n + j] for i < m, j < n, p < k.
+    unsafe {
+        ::gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            1,
+            k as isize,
+            w.as_ptr(),
+            k as isize,
+            1,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm_parallelism(m * n * k),
+        );
+    }
+}
+
+/// A linear layer's weight as the kernels see it.
+pub(crate) enum WeightRef<'a> {
+    /// (n x k) row-major.
+    Plain(&'a [f32]),
+    /// Packed for [`packed::gemm`].
+    Packed(&'a PackedWeights),
+}
+
+/// `act(x W^T + b) + residual` for x (rows x k), W (n x k).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear(
+    backend: Gemm,
+    w: WeightRef,
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Act,
+) -> Vec<f32> {
+    let mut out = vec![0f32; rows * n];
+    let init = bias.is_some() || (residual.is_some() && act == Act::Identity);
+    if init {
+        for (i, row) in out.chunks_exact_mut(n).enumerate() {
+            if let Some(b) = bias {
+                row.copy_from_slice(b);
+            }
+            if let (Some(r), Act::Identity) = (residual, act) {
+                add_assign(row, &r[i * n..(i + 1) * n]);
+            }
+        }
+    }
+    match w {
+        WeightRef::Packed(p) if packed::gemm(p, x, rows, &mut out, init) => {}
+        WeightRef::Packed(p) => sgemm_nt(backend, rows, n, k, x, &p.unpack(), &mut out, init),
+        WeightRef::Plain(w) => sgemm_nt(backend, rows, n, k, x, w, &mut out, init),
+    }
+    if act == Act::Gelu {
+        if out.len() >= PAR_MIN_ELEMS {
+            out.par_chunks_mut(PAR_MIN_ELEMS / 4).for_each(gelu_slice);
+        } else {
+            gelu_slice(&mut out);
+        }
+        if let Some(r) = residual {
+            add_assign(&mut out, r);
+        }
+    }
+    out
+}
+
+/// Columns `[start, end)` of each row are normalised in chunks of `chunk` with `weight`.
+pub(crate) struct Segment<'a> {
+    pub start: usize,
+    pub end: usize,
+    pub chunk: usize,
+    pub weight: &'a [f32],
+}
+
+/// Copies rows of `width` values, adding `add` (rows repeating every `add_period` rows) if given,
+/// and normalises the segments.
+pub(crate) fn norm_segments(
+    x: &[f32],
+    width: usize,
+    segments: &[Segment],
+    kind: NormKind,
+    add: Option<(&[f32], usize)>,
+) -> Vec<f32> {
+    let rows = x.len() / width.max(1);
+    let mut out = vec![0f32; rows * width];
+    let true_rms = kind == NormKind::TrueRms;
+    let do_rows = |first_row: usize, out_rows: &mut [f32], scratch: &mut Vec<f32>| {
+        for (i, o) in out_rows.chunks_exact_mut(width).enumerate() {
+            let r = first_row + i;
+            let src = &x[r * width..(r + 1) * width];
+            scratch.clear();
+            scratch.extend_from_slice(src);
+            if let Some((a, period)) = add {
+                let ar = r % period;
+                add_assign(scratch, &a[ar * width..(ar + 1) * width]);
+            }
+            o.copy_from_slice(scratch);
+            for s in segments {
+                for c in (s.start..s.end).step_by(s.chunk) {
+                    norm_chunk(
+                        &scratch[c..c + s.chunk],
+                        s.weight,
+                        &mut o[c..c + s.chunk],
+                        true_rms,
+                    );
+                }
+            }
+        }
+    };
+    if rows * width >= PAR_MIN_ELEMS && rows > 1 {
+        let per = (PAR_MIN_ELEMS / 4 / width).max(1);
+        out.par_chunks_mut(per * width)
+            .enumerate()
+            .for_each_init(Vec::new, |scratch, (ci, o)| do_rows(ci * per, o, scratch));
+    } else {
+        do_rows(0, &mut out, &mut Vec::new());
+    }
+    out
+}
+
+/// Heads inside rows: element (batch b, token t, head h, d) is at
+/// `(b * tokens + t) * row_stride + col + h * head_dim + d`.
+#[derive(Clone, Copy)]
+pub(crate) struct Heads<'a> {
+    pub data: &'a [f32],
+    pub row_stride: usize,
+    pub col: usize,
+}
+
+impl Heads<'_> {
+    fn fits(&self, batch: usize, tokens: usize, width: usize) -> bool {
+        batch * tokens == 0
+            || self.data.len() >= (batch * tokens - 1) * self.row_stride + self.col + width
+    }
+}
+
+thread_local! {
+    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// softmax(q k^T * scale + bias) v for every batch item and head; q has `n` tokens, k and v
+/// have `l`; `bias` is (batch, l). Returns (batch, n, heads * hd).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attention(
+    q: Heads,
+    k: Heads,
+    v: Heads,
+    batch: usize,
+    n: usize,
+    l: usize,
+    heads: usize,
+    hd: usize,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> Vec<f32> {
+    let width = heads * hd;
+    assert!(
+        q.fits(batch, n, width) && k.fits(batch, l, width) && v.fits(batch, l, width),
+        "attention: slices shorter than their shapes"
+    );
+    assert!(
+        bias.is_none_or(|b| b.len() >= batch * l),
+        "attention: bias shorter than (batch, l)"
+    );
+    let task = |bh: usize| -> Vec<f32> {
+        let (bi, h) = (bh / heads, bh % heads);
+        let mut o = vec![0f32; n * hd];
+        SCORES.with_borrow_mut(|s| {
+            s.clear();
+            s.resize(n * l, 0.0);
+            // SAFETY: `fits` bounds the strided reads of q, k and v for this batch item and head;
+            // s holds n*l values and o holds n*hd.
+            unsafe {
+                let qp = q.data.as_ptr().add(bi * n * q.row_stride + q.col + h * hd);
+                let kp = k.data.as_ptr().add(bi * l * k.row_stride + k.col + h * hd);
+                let vp = v.data.as_ptr().add(bi * l * v.row_stride + v.col + h * hd);
+                ::gemm::gemm(
+                    n,
+                    l,
+                    hd,
+                    s.as_mut_ptr(),
+                    1,
+                    l as isize,
+                    false,
+                    qp,
+                    1,
+                    q.row_stride as isize,
+                    kp,
+                    k.row_stride as isize,
+                    1,
+                    0.0,
+                    scale,
+                    false,
+                    false,
+                    false,
+                    ::gemm::Parallelism::None,
+                );
+                let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
+                for row in s.chunks_exact_mut(l) {
+                    softmax_row(row, b);
+                }
+                ::gemm::gemm(
+                    n,
+                    hd,
+                    l,
+                    o.as_mut_ptr(),
+                    1,
+                    hd as isize,
+                    false,
+                    s.as_ptr(),
+                    1,
+                    l as isize,
+                    vp,
+                    1,
+                    v.row_stride as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    ::gemm::Parallelism::None,
+                );
+            }
+        });
+        o
+    };
+    let tasks = batch * heads;
+    let blocks: Vec<Vec<f32>> = if tasks > 1 && n * l * hd * tasks >= PAR_MIN_MACS {
+        (0..tasks).into_par_iter().map(task).collect()
+    } else {
+        (0..tasks).map(task).collect()
+    };
+    let mut out = vec![0f32; batch * n * width];
+    for (bh, blk) in blocks.iter().enumerate() {
+        let (bi, h) = (bh / heads, bh % heads);
+        for t in 0..n {
+            let dst = (bi * n + t) * width + h * hd;
+            out[dst..dst + hd].copy_from_slice(&blk[t * hd..(t + 1) * hd]);
+        }
+    }
+    out
+}
+
+#[cfg(feature = "openblas")]
+mod blas {
+    mod ffi {
+        pub const ROW_MAJOR: i32 = 101;
+        pub const NO_TRANS: i32 = 111;
+        pub const TRANS: i32 = 112;
+        #[link(name = "openblas")]
+        extern "C" {
+            #[allow(clippy::too_many_arguments)]
+            pub fn cblas_sgemm(
+                order: i32,
+                trans_a: i32,
+                trans_b: i32,
+                m: i32,
+                n: i32,
+                k: i32,
+                alpha: f32,
+                a: *const f32,
+                lda: i32,
+                b: *const f32,
+                ldb: i32,
+                beta: f32,
+                c: *mut f32,
+                ldc: i32,
+            );
+        }
+    }
+
+    /// OpenBLAS `cblas_sgemm`; false if a dimension does not fit its 32-bit integers.
+    pub fn sgemm_nt(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        w: &[f32],
+        c: &mut [f32],
+        accumulate: bool,
+    ) -> bool {
+        let (Ok(mi), Ok(ni), Ok(ki)) =
+            (i32::try_from(m), i32::try_from(n), i32::try_from(k.max(1)))
+        else {
+            return false;
+        };
+        // SAFETY: the caller checked a.len() >= m*k, w.len() >= n*k, c.len() >= m*n, matching
+        // the row-major shapes and leading dimensions passed; OpenBLAS writes only c.
+        unsafe {
+            ffi::cblas_sgemm(
+                ffi::ROW_MAJOR,
+                ffi::NO_TRANS,
+                ffi::TRANS,
+                mi,
+                ni,
+                k as i32,
+                1.0,
+                a.as_ptr(),
+                ki,
+                w.as_ptr(),
+                ki,
+                if accumulate { 1.0 } else { 0.0 },
+                c.as_mut_ptr(),
+                ni,
+            );
+        }
+        true
+    }
+}
+
+#[cfg(not(feature = "openblas"))]
+mod blas {
+    /// Not built: the caller uses the `gemm` crate.
+    pub fn sgemm_nt(
+        _: usize,
+        _: usize,
+        _: usize,
+        _: &[f32],
+        _: &[f32],
+        _: &mut [f32],
+        _: bool,
+    ) -> bool {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate_and_zero_below_range() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let got = exp(x) as f64;
+            let want = (x as f64).exp();
+            worst = worst.max(((got - want) / want).abs());
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "max rel error {worst}");
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-100.0), 0.0);
+        assert_eq!(exp(0.0), 1.0);
+    }
+
+    #[test]
+    fn gelu_matches_the_tanh_formula() {
+        for i in -2000..2000 {
+            let x = i as f32 * 0.005;
+            let xd = x as f64;
+            let want = 0.5
+                * xd
+                * (1.0
+                    + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
+            let mut v = [x];
+            gelu_slice(&mut v);
+            assert!(
+                (v[0] as f64 - want).abs() < 1e-6 * (1.0 + want.abs()),
+                "gelu({x}) = {} vs {want}",
+                v[0]
+            );
+        }
+    }
+
+    #[test]
+    fn softmax_handles_masks() {
+        let mut row = [1f32, 2., 3., 4.];
+        softmax_row(&mut row, Some(&[0., f32::NEG_INFINITY, 0., 0.]));
+        let e = [1f64.exp(), 0.0, 3f64.exp(), 4f64.exp()];
+        let s: f64 = e.iter().sum();
+        for (a, b) in row.iter().zip(e) {
+            assert!((*a as f64 - b / s).abs() < 1e-7);
+        }
+        assert_eq!(row[1], 0.0);
+    }
+
+    #[test]
+    fn attention_matches_a_naive_loop() {
+        let (b, n, l, heads, hd) = (2, 3, 5, 2, 4);
+        let width = heads * hd;
+        let val = |i: usize| ((i * 7919) % 113) as f32 / 37.0 - 1.5;
+        // q inside rows of width 3*width at column width (like the k part of a qkv tensor).
+        let q: Vec<f32> = (0..b * n * 3 * width).map(val).collect();
+        let kv: Vec<f32> = (0..b * l * 2 * width).map(|i| val(i + 11)).collect();
+        let bias: Vec<f32> = (0..b * l)
+            .map(|i| if i == 3 { f32::NEG_INFINITY } else { 0.0 })
+            .collect();
+        let got = attention(
+            Heads {
+                data: &q,
+                row_stride: 3 * width,
+                col: width,
+            },
+            Heads {
+                data: &kv,
+                row_stride: 2 * width,
+                col: 0,
+            },
+            Heads {
+                data: &kv,
+                row_stride: 2 * width,
+                col: width,
+            },
+            b,
+            n,
+            l,
+            heads,
+            hd,
+            Some(&bias),
+            0.5,
+        );
+        for bi in 0..b {
+            for h in 0..heads {
+                for t in 0..n {
+                    let qv = |d: usize| q[(bi * n + t) * 3 * width + width + h * hd + d] as f64;
+                    let kk = |j: usize, d: usize| kv[(bi * l + j) * 2 * width + h * hd + d] as f64;
+                    let vv = |j: usize, d: usize| {
+                        kv[(bi * l + j) * 2 * width + width + h * hd + d] as f64
+                    };
+                    let s: Vec<f64> = (0..l)
+                        .map(|j| {
+                            (0..hd).map(|d| qv(d) * kk(j, d)).sum::<f64>() * 0.5
+                                + bias[bi * l + j] as f64
+                        })
+                        .collect();
+                    let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for d in 0..hd {
+                        let want: f64 = (0..l).map(|j| e[j] / z * vv(j, d)).sum();
+                        let g = got[(bi * n + t) * width + h * hd + d] as f64;
+                        assert!(
+                            (g - want).abs() < 1e-5,
+                            "b{bi} h{h} t{t} d{d}: {g} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn linear_fuses_bias_activation_and_residual() {
+        let x = [1f32, 2., -1., 0.5];
+        let w = [0.5f32, -1., 2., 1.];
+        let b = [0.1f32, -0.2];
+        let r = [10f32, 20., 30., 40.];
+        for backend in Gemm::built() {
+            let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+            let pw = PackedWeights::pack(&w, 2, 2);
+            let wr = || {
+                if backend == Gemm::Packed {
+                    WeightRef::Packed(&pw)
+                } else {
+                    WeightRef::Plain(&w)
+                }
+            };
+            let y = linear(
+                backend,
+                wr(),
+                &x,
+                2,
+                2,
+                2,
+                Some(&b),
+                Some(&r),
+                Act::Identity,
+            );
+            assert!(close(&y, &[8.6, 23.8, 29.1, 38.3]), "{backend:?}: {y:?}");
+            let g = linear(backend, wr(), &x, 2, 2, 2, Some(&b), None, Act::Gelu);
+            let mut want = [-1.4f32, 3.8, -0.9, -1.7];
+            gelu_slice(&mut want);
+            assert!(close(&g, &want), "{backend:?}: {g:?}");
+            let n = linear(backend, wr(), &x, 2, 2, 2, None, None, Act::Identity);
+            assert!(close(&n, &[-1.5, 4., -1., -1.5]), "{backend:?}: {n:?}");
+        }
+    }
+}

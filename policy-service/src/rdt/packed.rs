@@ -1,0 +1,291 @@
+//! f32 GEMM against pre-packed weights, for AVX-512 CPUs.
+//!
+//! A linear layer computes `c (m x n) = a (m x k) W^T`. The weights never change, so they are
+//! packed once, at load time, into panels of 32 output features laid out k-major
+//! (`[n/32][k][32]`): the micro-kernel then reads two contiguous vectors of W per k and broadcasts
+//! 12 input values, keeping a 32 x 12 tile of c in 24 registers. The input rows are packed per
+//! call into matching 12-row panels. Loops are blocked BLIS style so a k-slice of the input panel
+//! sits in L1 and the weight block in L2. This runs the 67-token layers of a denoising step and
+//! the 4374-token image projections at the same efficiency.
+
+use rayon::prelude::*;
+
+/// Output features per weight panel (two AVX-512 vectors).
+const MR: usize = 32;
+/// Input rows per micro-tile.
+const NR: usize = 12;
+/// k-slice length.
+const KC: usize = 256;
+/// Weight panels per task (their k-slices stay in L2 while the input panels pass).
+const PANELS_PER_TASK: usize = 4;
+/// Input row panels per task (their k-slices stay in L2 across the tasks of one row block).
+const ROW_PANELS_PER_TASK: usize = 48;
+
+/// Whether this CPU runs the packed kernels (AVX-512 F/VL/BW/DQ).
+pub(crate) fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512dq")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A (n x k) row-major weight matrix in panel layout `[ceil(n/32)][k][32]`, zero-padded.
+#[derive(Debug, Clone)]
+pub struct PackedWeights {
+    n: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+impl PackedWeights {
+    /// Packs `w` (n x k, row-major).
+    pub fn pack(w: &[f32], n: usize, k: usize) -> PackedWeights {
+        assert_eq!(w.len(), n * k, "PackedWeights::pack: w is not n x k");
+        let panels = n.div_ceil(MR);
+        let mut data = vec![0f32; panels * k * MR];
+        if data.is_empty() {
+            return PackedWeights { n, k, data };
+        }
+        data.par_chunks_mut(k * MR)
+            .enumerate()
+            .for_each(|(pi, panel)| {
+                for r in 0..MR.min(n - pi * MR) {
+                    let row = &w[(pi * MR + r) * k..(pi * MR + r + 1) * k];
+                    for (p, &v) in row.iter().enumerate() {
+                        panel[p * MR + r] = v;
+                    }
+                }
+            });
+        PackedWeights { n, k, data }
+    }
+
+    /// Back to (n x k) row-major.
+    pub fn unpack(&self) -> Vec<f32> {
+        let mut w = vec![0f32; self.n * self.k];
+        for (j, row) in w.chunks_exact_mut(self.k.max(1)).enumerate().take(self.n) {
+            let panel = &self.data[(j / MR) * self.k * MR..];
+            for (p, v) in row.iter_mut().enumerate() {
+                *v = panel[p * MR + j % MR];
+            }
+        }
+        w
+    }
+}
+
+/// A raw pointer that may cross threads: tasks write disjoint column ranges of `c`.
+#[derive(Clone, Copy)]
+struct SharedMut(*mut f32);
+// SAFETY: only used below, where every task writes a disjoint set of elements.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    /// A method rather than field access, so closures capture the whole (Sync) wrapper.
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// c (m x n) = [c +] a (m x k) W^T. Returns false (c untouched) where [`available`] is false.
+pub(crate) fn gemm(
+    w: &PackedWeights,
+    a: &[f32],
+    m: usize,
+    c: &mut [f32],
+    accumulate: bool,
+) -> bool {
+    let (n, k) = (w.n, w.k);
+    assert!(
+        a.len() >= m * k && c.len() >= m * n,
+        "packed gemm: slices shorter than their shapes"
+    );
+    if !available() {
+        return false;
+    }
+    if m == 0 || n == 0 {
+        return true;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.0);
+        }
+        return true;
+    }
+    // Input panels `[ceil(m/12)][k][12]`, zero-padded rows.
+    let row_panels = m.div_ceil(NR);
+    let mut ap = vec![0f32; row_panels * k * NR];
+    ap.par_chunks_mut(k * NR)
+        .enumerate()
+        .for_each(|(ri, panel)| {
+            for r in 0..NR.min(m - ri * NR) {
+                let row = &a[(ri * NR + r) * k..(ri * NR + r + 1) * k];
+                for (p, &v) in row.iter().enumerate() {
+                    panel[p * NR + r] = v;
+                }
+            }
+        });
+    let panels = n.div_ceil(MR);
+    // Tasks cover (row block, column block) pairs, row-block-major so that neighbouring tasks,
+    // which rayon tends to give the same thread, share their input rows.
+    let tasks: Vec<(usize, usize)> = (0..row_panels)
+        .step_by(ROW_PANELS_PER_TASK)
+        .flat_map(|r| (0..panels).step_by(PANELS_PER_TASK).map(move |p| (r, p)))
+        .collect();
+    let cp = SharedMut(c.as_mut_ptr());
+    let run = |&(r0, first): &(usize, usize)| {
+        let last = (first + PANELS_PER_TASK).min(panels);
+        let r1 = (r0 + ROW_PANELS_PER_TASK).min(row_panels);
+        for k0 in (0..k).step_by(KC) {
+            let kc = KC.min(k - k0);
+            let load_c = accumulate || k0 > 0;
+            for ri in r0..r1 {
+                let rows = NR.min(m - ri * NR);
+                let apanel = &ap[ri * k * NR + k0 * NR..];
+                for pi in first..last {
+                    let wpanel = &w.data[pi * k * MR + k0 * MR..];
+                    let cols = MR.min(n - pi * MR);
+                    // SAFETY: `available()` checked the CPU features. The kernel reads kc*32
+                    // values of wpanel and kc*12 of apanel (inside the packed buffers) and
+                    // touches c[(ri*12 + i)*n + pi*32 + j] for i < rows, j < cols: inside c, and
+                    // only this task covers row panels r0..r1 x weight panels first..last.
+                    unsafe {
+                        kernel(
+                            kc,
+                            wpanel.as_ptr(),
+                            apanel.as_ptr(),
+                            cp.get().add(ri * NR * n + pi * MR),
+                            n,
+                            rows,
+                            cols,
+                            load_c,
+                        )
+                    };
+                }
+            }
+        }
+    };
+    if tasks.len() > 1 && m * n * k >= 1 << 21 {
+        tasks.par_iter().for_each(run);
+    } else {
+        tasks.iter().for_each(run);
+    }
+    true
+}
+
+/// c[i*ldc + j] (+)= sum_p w[p*32 + j] * a[p*12 + i] for i < rows, j < cols.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512dq")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    kc: usize,
+    w: *const f32,
+    a: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    load_c: bool,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; NR];
+    for p in 0..kc {
+        let w0 = _mm512_loadu_ps(w.add(p * MR));
+        let w1 = _mm512_loadu_ps(w.add(p * MR + 16));
+        let ar = a.add(p * NR);
+        for (i, row) in acc.iter_mut().enumerate() {
+            let b = _mm512_set1_ps(*ar.add(i));
+            row[0] = _mm512_fmadd_ps(w0, b, row[0]);
+            row[1] = _mm512_fmadd_ps(w1, b, row[1]);
+        }
+    }
+    let m0: __mmask16 = if cols >= 16 {
+        0xffff
+    } else {
+        ((1u32 << cols) - 1) as __mmask16
+    };
+    let m1: __mmask16 = if cols >= 32 {
+        0xffff
+    } else if cols > 16 {
+        ((1u32 << (cols - 16)) - 1) as __mmask16
+    } else {
+        0
+    };
+    for (i, row) in acc.iter().enumerate().take(rows) {
+        let cr = c.add(i * ldc);
+        let (mut v0, mut v1) = (row[0], row[1]);
+        if load_c {
+            v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, cr));
+            v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, cr.add(16)));
+        }
+        _mm512_mask_storeu_ps(cr, m0, v0);
+        _mm512_mask_storeu_ps(cr.add(16), m1, v1);
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    _: usize,
+    _: *const f32,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: bool,
+) {
+    unreachable!("packed GEMM is only dispatched where available() is true")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn packed_gemm_matches_a_naive_loop() {
+        if !available() {
+            return;
+        }
+        for (m, n, k) in [
+            (67, 70, 300),
+            (1, 1, 1),
+            (13, 32, 16),
+            (25, 100, 513),
+            (4, 64, 0),
+        ] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 31) % 17) as f32 / 8.0 - 1.0)
+                .collect();
+            let w: Vec<f32> = (0..n * k)
+                .map(|i| ((i * 13) % 23) as f32 / 11.0 - 1.0)
+                .collect();
+            let pw = PackedWeights::pack(&w, n, k);
+            assert_eq!(pw.unpack(), w);
+            for accumulate in [false, true] {
+                let mut c = vec![0.5f32; m * n];
+                assert!(gemm(&pw, &a, m, &mut c, accumulate));
+                for i in 0..m {
+                    for j in 0..n {
+                        let base = if accumulate { 0.5 } else { 0.0 };
+                        let want: f64 = base
+                            + (0..k)
+                                .map(|p| a[i * k + p] as f64 * w[j * k + p] as f64)
+                                .sum::<f64>();
+                        assert!(
+                            (c[i * n + j] as f64 - want).abs() < 1e-3,
+                            "({m},{n},{k}) [{i},{j}] {} vs {want}",
+                            c[i * n + j]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,369 @@
+//! The runner's behaviour beyond the golden files: weights written by `init-weights` load through
+//! the user path, the per-frame cache gives the same chunk as the plain path, batches equal their
+//! items run alone, and bad input is a typed error.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use policy_service::rdt::{
+    Conditions, Frame, FrameId, ImageInput, InitialNoise, InputError, RdtError, RdtRunner,
+    RunnerConfig,
+};
+
+/// A tiny model with the official layout: 2 x 3 frames of 8 patches, real token widths.
+fn tiny() -> RunnerConfig {
+    let json = r#"{"action_dim":128,"pred_horizon":64,"state_token_dim":128,"lang_token_dim":4096,"img_token_dim":1152,
+      "max_lang_cond_len":16,"img_cond_len":48,
+      "img_pos_embed_config":[["image",[2,3,-8]]],"lang_pos_embed_config":[["lang",-16]],
+      "lang_adaptor":"mlp2x_gelu","img_adaptor":"mlp2x_gelu","state_adaptor":"mlp3x_gelu",
+      "noise_scheduler":{"num_train_timesteps":1000,"num_inference_timesteps":5},
+      "rdt":{"hidden_size":64,"depth":4,"num_heads":4}}"#;
+    RunnerConfig::from_json_str(json, "tiny").unwrap()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("rdt-runner-test-{}-{name}", std::process::id()))
+}
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Batch-`b` inputs with per-item language lengths `lens` (padded to the longest).
+fn inputs(cfg: &RunnerConfig, lens: &[usize], seed: u64) -> Conditions {
+    let b = lens.len();
+    let l = *lens.iter().max().unwrap();
+    let mask: Vec<f32> = lens
+        .iter()
+        .flat_map(|&n| (0..l).map(move |i| if i < n { 1.0 } else { 0.0 }))
+        .collect();
+    let amask: Vec<f32> = (0..b * 128)
+        .map(|i| if i % 128 < 14 { 1.0 } else { 0.0 })
+        .collect();
+    Conditions {
+        lang_tokens: randn(&[b, l, cfg.lang_token_dim], seed),
+        lang_mask: Some(Tensor::from_vec(mask, (b, l), &Device::Cpu).unwrap()),
+        images: ImageInput::Tokens(randn(
+            &[b, cfg.model.img_cond_len, cfg.img_token_dim],
+            seed + 1,
+        )),
+        state: randn(&[b, 1, 128], seed + 2),
+        action_mask: Tensor::from_vec(amask, (b, 1, 128), &Device::Cpu).unwrap(),
+        ctrl_freqs: Tensor::from_vec(
+            (0..b).map(|i| 25.0 - i as f32).collect::<Vec<_>>(),
+            b,
+            &Device::Cpu,
+        )
+        .unwrap(),
+        noise: InitialNoise::Tensor(randn(&[b, 64, 128], seed + 3)),
+    }
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn init_weights_file_loads_through_the_user_path() {
+    let cfg = tiny();
+    let path = tmp("init.safetensors");
+    let n = RdtRunner::init_weights(cfg.clone(), 42, &path).unwrap();
+    // embedders 8, position tables 3, 21 per block, final layer 5, adaptors 4 + 4 + 6.
+    assert_eq!(n, 8 + 3 + 21 * 4 + 5 + 14);
+    let loaded = RdtRunner::load(cfg.clone(), &path, &Device::Cpu, DType::F32).unwrap();
+    let random = RdtRunner::random(cfg.clone(), 42, &Device::Cpu, DType::F32).unwrap();
+    let other = RdtRunner::random(cfg.clone(), 43, &Device::Cpu, DType::F32).unwrap();
+    let c = inputs(&cfg, &[5], 1);
+    let a = loaded.predict(&c).unwrap();
+    assert_eq!(max_abs(&a, &random.predict(&c).unwrap()), 0.0);
+    assert!(max_abs(&a, &other.predict(&c).unwrap()) > 1e-3);
+    let _ = std::fs::remove_file(path);
+}
+
+#[test]
+fn cli_init_weights_and_verify() {
+    let exe = env!("CARGO_BIN_EXE_policy-service");
+    let cfg_path = tmp("config.json");
+    std::fs::write(&cfg_path, tiny().to_hf_json()).unwrap();
+    let out = tmp("cli.safetensors");
+    let st = Command::new(exe)
+        .args([
+            "init-weights",
+            "--model",
+            cfg_path.to_str().unwrap(),
+            "--seed",
+            "3",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    RdtRunner::load(tiny(), &out, &Device::Cpu, DType::F32).unwrap();
+    // `verify` exits 0 on a golden file and non-zero on something that is not one.
+    let golden = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/golden/dpm_solver_schedule.safetensors"
+    );
+    let ok = Command::new(exe)
+        .args(["verify", "--golden", golden])
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stdout)
+    );
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("step4.prev_sample"));
+    let bad = Command::new(exe)
+        .args(["verify", "--golden", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let _ = std::fs::remove_file(out);
+    let _ = std::fs::remove_file(cfg_path);
+}
+
+#[test]
+fn frame_cache_matches_the_token_path_and_hits_in_steady_state() {
+    let cfg = tiny();
+    let runner = RdtRunner::random(cfg.clone(), 7, &Device::Cpu, DType::F32).unwrap();
+    let (per, slots) = cfg.model.frame_layout();
+    assert_eq!((per, slots), (8, 6));
+    let frames: Vec<Tensor> = (0..9)
+        .map(|i| randn(&[per, cfg.img_token_dim], 100 + i))
+        .collect();
+    let request = |ids: &[usize]| {
+        let fr: Vec<Frame> = ids
+            .iter()
+            .map(|&i| Frame {
+                id: Some(FrameId(i as u64)),
+                tokens: frames[i].clone(),
+            })
+            .collect();
+        let toks: Vec<&Tensor> = ids.iter().map(|&i| &frames[i]).collect();
+        let tokens = Tensor::cat(&toks, 0).unwrap().unsqueeze(0).unwrap();
+        let mut c = inputs(&cfg, &[4], 9);
+        c.images = ImageInput::Tokens(tokens);
+        let plain = runner.predict(&c).unwrap();
+        c.images = ImageInput::Frames(vec![fr]);
+        (plain, runner.predict(&c).unwrap())
+    };
+    let (plain, cached) = request(&[0, 1, 2, 3, 4, 5]);
+    assert!(
+        max_abs(&plain, &cached) < 1e-5,
+        "{}",
+        max_abs(&plain, &cached)
+    );
+    assert_eq!(runner.frame_cache_stats().misses, 6);
+    // Next request: the t frames (3, 4, 5) move to the t-1 slots.
+    let (plain, cached) = request(&[3, 4, 5, 6, 7, 8]);
+    assert!(max_abs(&plain, &cached) < 1e-5);
+    let s = runner.frame_cache_stats();
+    assert_eq!((s.hits, s.misses), (3, 9));
+    // Frames without an id are computed but not cached.
+    let mut c = inputs(&cfg, &[4], 9);
+    c.images = ImageInput::Frames(vec![(0..6)
+        .map(|i| Frame {
+            id: None,
+            tokens: frames[i].clone(),
+        })
+        .collect()]);
+    runner.predict(&c).unwrap();
+    assert_eq!(runner.frame_cache_stats().hits, 3);
+}
+
+#[test]
+fn a_batch_equals_its_items_run_alone() {
+    let cfg = tiny();
+    let runner = RdtRunner::random(cfg.clone(), 8, &Device::Cpu, DType::F32).unwrap();
+    let c = inputs(&cfg, &[7, 3], 5);
+    let both = runner.predict(&c).unwrap();
+    for (i, len) in [(0usize, 7usize), (1, 3)] {
+        let item = |t: &Tensor| t.narrow(0, i, 1).unwrap();
+        let mut ci = c.clone();
+        ci.lang_tokens = item(&c.lang_tokens).narrow(1, 0, len).unwrap();
+        ci.lang_mask = None;
+        ci.images = match &c.images {
+            ImageInput::Tokens(t) => ImageInput::Tokens(item(t)),
+            ImageInput::Frames(_) => unreachable!(),
+        };
+        ci.state = item(&c.state);
+        ci.action_mask = item(&c.action_mask);
+        ci.ctrl_freqs = item(&c.ctrl_freqs);
+        ci.noise = match &c.noise {
+            InitialNoise::Tensor(t) => InitialNoise::Tensor(item(t)),
+            InitialNoise::Seed(_) => unreachable!(),
+        };
+        let alone = runner.predict(&ci).unwrap();
+        let d = max_abs(&item(&both), &alone);
+        assert!(d < 1e-5, "item {i}: {d}");
+    }
+    // The masked positions of item 1 really are ignored: changing them changes nothing...
+    let mut c2 = c.clone();
+    let pad = Tensor::zeros((1, 4, cfg.lang_token_dim), DType::F32, &Device::Cpu).unwrap();
+    let row1 = Tensor::cat(
+        &[
+            &c.lang_tokens
+                .narrow(0, 1, 1)
+                .unwrap()
+                .narrow(1, 0, 3)
+                .unwrap(),
+            &pad,
+        ],
+        1,
+    )
+    .unwrap();
+    c2.lang_tokens = Tensor::cat(&[&c.lang_tokens.narrow(0, 0, 1).unwrap(), &row1], 0).unwrap();
+    assert!(max_abs(&both, &runner.predict(&c2).unwrap()) < 1e-5);
+    // ...while dropping the mask does.
+    c2.lang_mask = None;
+    assert!(max_abs(&both, &runner.predict(&c2).unwrap()) > 1e-4);
+}
+
+#[test]
+fn output_is_masked_and_seeded_noise_is_deterministic() {
+    let cfg = tiny();
+    let runner = RdtRunner::random(cfg.clone(), 9, &Device::Cpu, DType::F32).unwrap();
+    let mut c = inputs(&cfg, &[3], 2);
+    c.noise = InitialNoise::Seed(11);
+    let a = runner.predict(&c).unwrap();
+    assert_eq!(a.dims(), &[1, 64, 128]);
+    assert_eq!(max_abs(&a, &runner.predict(&c).unwrap()), 0.0);
+    let v = a.to_vec3::<f32>().unwrap();
+    assert!(v[0].iter().all(|row| row[14..].iter().all(|&x| x == 0.0)));
+    assert!(v[0].iter().any(|row| row[..14].iter().any(|&x| x != 0.0)));
+    c.noise = InitialNoise::Seed(12);
+    assert!(max_abs(&a, &runner.predict(&c).unwrap()) > 1e-4);
+}
+
+#[test]
+fn bf16_runs_close_to_f32() {
+    let cfg = tiny();
+    let f = RdtRunner::random(cfg.clone(), 4, &Device::Cpu, DType::F32).unwrap();
+    let h = RdtRunner::random(cfg.clone(), 4, &Device::Cpu, DType::BF16).unwrap();
+    let c = inputs(&cfg, &[3], 2);
+    let a = f.predict(&c).unwrap();
+    let b = h.predict(&c).unwrap();
+    assert_eq!(b.dtype(), DType::BF16);
+    let d = max_abs(&a, &b.to_dtype(DType::F32).unwrap());
+    assert!(d < 0.25, "{d}");
+}
+
+fn input_err(r: Result<Tensor, RdtError>) -> InputError {
+    match r {
+        Err(RdtError::Input(e)) => e,
+        Err(e) => panic!("expected an input error, got {e}"),
+        Ok(_) => panic!("expected an input error, got a chunk"),
+    }
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let cfg = tiny();
+    let runner = RdtRunner::random(cfg.clone(), 1, &Device::Cpu, DType::F32).unwrap();
+    let good = inputs(&cfg, &[3, 2], 1);
+    runner.predict(&good).unwrap();
+
+    let mut c = good.clone();
+    c.images = ImageInput::Tokens(randn(&[2, 47, 1152], 1));
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::TokenCount {
+            what: "img_tokens",
+            expected: 48,
+            got: 47
+        }
+    ));
+
+    let mut c = good.clone();
+    c.lang_tokens = randn(&[2, 17, 4096], 1);
+    c.lang_mask = None;
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::TokenCount { .. }
+    ));
+
+    let mut c = good.clone();
+    c.state = randn(&[1, 1, 128], 1);
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::BatchMismatch {
+            what: "state",
+            expected: 2,
+            got: 1
+        }
+    ));
+
+    let mut c = good.clone();
+    c.ctrl_freqs = Tensor::new(&[25f32], &Device::Cpu).unwrap();
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::BatchMismatch {
+            what: "ctrl_freqs",
+            ..
+        }
+    ));
+
+    let mut c = good.clone();
+    c.lang_tokens = c.lang_tokens.narrow(2, 0, 4095).unwrap();
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::Shape {
+            what: "lang_tokens",
+            ..
+        }
+    ));
+
+    let mut c = good.clone();
+    let mut s = c.state.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    s[5] = f32::NAN;
+    c.state = Tensor::from_vec(s, (2, 1, 128), &Device::Cpu).unwrap();
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::NonFinite { what: "state" }
+    ));
+
+    let mut c = good.clone();
+    c.lang_mask =
+        Some(Tensor::from_vec(vec![1f32, 1., 1., 0., 0., 0.], (2, 3), &Device::Cpu).unwrap());
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::AllMasked { item: 1 }
+    ));
+
+    let mut c = good.clone();
+    c.images = ImageInput::Frames(vec![vec![], vec![]]);
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::TokenCount {
+            expected: 6,
+            got: 0,
+            ..
+        }
+    ));
+
+    let mut c = good.clone();
+    c.noise = InitialNoise::Tensor(randn(&[2, 63, 128], 1));
+    assert!(matches!(
+        input_err(runner.predict(&c)),
+        InputError::Shape { what: "noise", .. }
+    ));
+}
