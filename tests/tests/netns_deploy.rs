@@ -596,6 +596,17 @@ fn attack_suite(
             Proc::spawn(&format!("put-control-{label}"), cmd, dir)?,
         ));
     }
+    // A rogue observer: it gets a session but should see none of the robot's telemetry.
+    let cfg = w.config(
+        "console",
+        Some(("console", "rogue")),
+        dir,
+        "watch-rogue.json5",
+    );
+    let mut cmd = topo.command("console", &bins.probe);
+    w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+    cmd.args(["watch", "--robot", ROBOT]);
+    let rogue_watcher = Watcher(Proc::spawn("watch-rogue", cmd, dir)?);
     let mut consoles = Vec::new();
     for (cert, label) in attackers {
         let p = spawn_console_control(
@@ -664,7 +675,7 @@ fn attack_suite(
     report!(
         "netns_deploy::{test}: control attacks refused ({} statuses all RUNNING): intruder (other CA): no session; \
          rogue (CN rogue): session, {} puts, no effect; gpu cert: session, no effect; \
-         operator-console with each: {}",
+         a rogue observer saw 0 messages; operator-console with each: {}",
         after.len(),
         probes[1].1.lines().iter().filter(|l| l.starts_with("put ")).count(),
         console_results
@@ -673,7 +684,17 @@ fn attack_suite(
             .collect::<Vec<_>>()
             .join("; ")
     );
+    assert!(
+        ever_connected(&rogue_watcher.0),
+        "the rogue observer never got a session"
+    );
+    let leaked = rogue_watcher.statuses().len() + rogue_watcher.chunks_from("netgpu");
+    assert_eq!(
+        leaked, 0,
+        "a rogue certificate could read the robot's telemetry"
+    );
     drop(probes);
+    drop(rogue_watcher);
 
     // 2. Inference: with the real service gone, impostors are the only queryables in sight.
     if let Some(mut p) = stack.policy.take() {
