@@ -430,11 +430,12 @@ fn run_robots(
     opts: &BenchServeOptions,
 ) -> Result<(Samples, Duration), BenchServeError> {
     const WARMUP: usize = 2;
-    // Build every request before timing, so JPEG encoding on this side is not measured.
+    // Build every request before timing, so JPEG encoding on this side is not measured. Robot
+    // ids (and so frames) differ between rows: no row finds another row's frames in the caches.
     let mut payloads = Vec::with_capacity(robots);
     for i in 0..robots {
         let mut robot = SimulatedRobot::new(
-            &format!("bench-{i}"),
+            &format!("bench{robots}-{i}"),
             "agilex_aloha",
             opts.width,
             opts.height,
