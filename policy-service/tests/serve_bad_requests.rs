@@ -18,7 +18,11 @@ const PORT: u16 = 27421;
 const OVERLOAD_PORT: u16 = 27422;
 
 /// A query with any payload and encoding; returns the ErrorReply it must get.
-fn refused_raw(session: &zenoh::Session, payload: Option<Vec<u8>>, encoding: Encoding) -> ErrorReply {
+fn refused_raw(
+    session: &zenoh::Session,
+    payload: Option<Vec<u8>>,
+    encoding: Encoding,
+) -> ErrorReply {
     let mut get = session
         .get(schemas::keys::ANY_POLICY_INFER)
         .encoding(encoding)
@@ -29,7 +33,8 @@ fn refused_raw(session: &zenoh::Session, payload: Option<Vec<u8>>, encoding: Enc
     }
     let reply = get.wait().unwrap().recv().expect("a reply");
     let err = reply.into_result().expect_err("an error reply");
-    codec::decode::<ErrorReply>(&err.payload().to_bytes(), err.encoding()).expect("the error payload is an ErrorReply")
+    codec::decode::<ErrorReply>(&err.payload().to_bytes(), err.encoding())
+        .expect("the error payload is an ErrorReply")
 }
 
 #[test]
@@ -47,7 +52,8 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
 
     let check_good = |robot: &mut SimulatedRobot, served: &mut u64| {
         let req = robot.next_request("wave", 0).unwrap();
-        let a = client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT).expect("good request served");
+        let a = client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT)
+            .expect("good request served");
         assert_eq!(a.chunk.values.len(), 64 * 14);
         *served += 1;
     };
@@ -57,7 +63,11 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
     for (payload, encoding, what) in [
         (None, enc.clone(), "no payload"),
         (Some(b"\xff\xfe garbage".to_vec()), enc.clone(), "garbage"),
-        (Some(codec::encode(&good)), Encoding::TEXT_PLAIN, "wrong encoding"),
+        (
+            Some(codec::encode(&good)),
+            Encoding::TEXT_PLAIN,
+            "wrong encoding",
+        ),
     ] {
         let e = refused_raw(&session, payload, encoding);
         assert_eq!(e.kind(), ErrorKind::Decode, "{what}: {}", e.message);
@@ -74,27 +84,105 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
     good.request_id = 4242;
     type Edit = Box<dyn Fn(&mut InferenceRequest)>;
     let cases: Vec<(&str, Edit, ErrorKind, &str)> = vec![
-        ("protocol", Box::new(|r| r.header.as_mut().unwrap().protocol_version = 99), ErrorKind::ProtocolVersion, "protocol version 99"),
-        ("embodiment", Box::new(|r| r.embodiment = "hexapod".into()), ErrorKind::UnknownEmbodiment, "hexapod"),
-        ("state dims", Box::new(|r| r.state.truncate(7)), ErrorKind::BadState, "state"),
-        ("state nan", Box::new(|r| r.state[3] = f32::NAN), ErrorKind::BadState, "state"),
-        ("state units", Box::new(|r| r.state[1] = 90.0), ErrorKind::BadState, "left_joint2"),
-        ("missing camera", Box::new(|r| r.images.retain(|i| !(i.camera == "right_wrist" && i.history_index == 1))), ErrorKind::MissingCamera, "right_wrist"),
-        ("bad jpeg", Box::new(|r| r.images[4].data = b"\xff\xd8 not really a jpeg".to_vec()), ErrorKind::BadImage, "images[4]"),
-        ("truncated jpeg", Box::new(|r| { let d = &mut r.images[3].data; d.truncate(d.len() / 3) }), ErrorKind::BadImage, "images[3]"),
-        ("unknown camera", Box::new(|r| r.images[5].camera = "cam_top".into()), ErrorKind::BadImage, "cam_top"),
-        ("png", Box::new(|r| r.images[5].format = "png".into()), ErrorKind::BadImage, "png"),
-        ("image too large", Box::new(|r| r.images[3].data = vec![0xff; 65 * 1024]), ErrorKind::TooLarge, "image limit"),
-        ("instruction too large", Box::new(|r| r.instruction = "a".repeat(5000)), ErrorKind::TooLarge, "instruction"),
-        ("rate", Box::new(|r| r.control_hz = f32::NAN), ErrorKind::Decode, "control_hz"),
+        (
+            "protocol",
+            Box::new(|r| r.header.as_mut().unwrap().protocol_version = 99),
+            ErrorKind::ProtocolVersion,
+            "protocol version 99",
+        ),
+        (
+            "embodiment",
+            Box::new(|r| r.embodiment = "hexapod".into()),
+            ErrorKind::UnknownEmbodiment,
+            "hexapod",
+        ),
+        (
+            "state dims",
+            Box::new(|r| r.state.truncate(7)),
+            ErrorKind::BadState,
+            "state",
+        ),
+        (
+            "state nan",
+            Box::new(|r| r.state[3] = f32::NAN),
+            ErrorKind::BadState,
+            "state",
+        ),
+        (
+            "state units",
+            Box::new(|r| r.state[1] = 90.0),
+            ErrorKind::BadState,
+            "left_joint2",
+        ),
+        (
+            "missing camera",
+            Box::new(|r| {
+                r.images
+                    .retain(|i| !(i.camera == "right_wrist" && i.history_index == 1))
+            }),
+            ErrorKind::MissingCamera,
+            "right_wrist",
+        ),
+        (
+            "bad jpeg",
+            Box::new(|r| r.images[4].data = b"\xff\xd8 not really a jpeg".to_vec()),
+            ErrorKind::BadImage,
+            "images[4]",
+        ),
+        (
+            "truncated jpeg",
+            Box::new(|r| {
+                let d = &mut r.images[3].data;
+                d.truncate(d.len() / 3)
+            }),
+            ErrorKind::BadImage,
+            "images[3]",
+        ),
+        (
+            "unknown camera",
+            Box::new(|r| r.images[5].camera = "cam_top".into()),
+            ErrorKind::BadImage,
+            "cam_top",
+        ),
+        (
+            "png",
+            Box::new(|r| r.images[5].format = "png".into()),
+            ErrorKind::BadImage,
+            "png",
+        ),
+        (
+            "image too large",
+            Box::new(|r| r.images[3].data = vec![0xff; 65 * 1024]),
+            ErrorKind::TooLarge,
+            "image limit",
+        ),
+        (
+            "instruction too large",
+            Box::new(|r| r.instruction = "a".repeat(5000)),
+            ErrorKind::TooLarge,
+            "instruction",
+        ),
+        (
+            "rate",
+            Box::new(|r| r.control_hz = f32::NAN),
+            ErrorKind::Decode,
+            "control_hz",
+        ),
     ];
     for (what, edit, kind, mention) in cases {
         let mut r = good.clone();
         edit(&mut r);
-        let err = client::infer(&session, schemas::keys::ANY_POLICY_INFER, &r, TIMEOUT).unwrap_err();
-        let ClientError::Refused { reply } = err else { panic!("{what}: {err}") };
+        let err =
+            client::infer(&session, schemas::keys::ANY_POLICY_INFER, &r, TIMEOUT).unwrap_err();
+        let ClientError::Refused { reply } = err else {
+            panic!("{what}: {err}")
+        };
         assert_eq!(reply.kind(), kind, "{what}: {}", reply.message);
-        assert!(reply.message.contains(mention), "{what}: {:?} should mention {mention:?}", reply.message);
+        assert!(
+            reply.message.contains(mention),
+            "{what}: {:?} should mention {mention:?}",
+            reply.message
+        );
         assert_eq!(reply.request_id, 4242, "{what}: the request id comes back");
         *expected.entry(kind).or_default() += 1;
         check_good(&mut robot, &mut served);
@@ -104,7 +192,11 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
     assert_eq!(stats.served, served);
     assert_eq!(stats.errors, expected, "errors are counted by kind");
     let status = service.status();
-    let by_name: BTreeMap<String, u64> = status.errors.iter().map(|c| (c.name.clone(), c.value)).collect();
+    let by_name: BTreeMap<String, u64> = status
+        .errors
+        .iter()
+        .map(|c| (c.name.clone(), c.value))
+        .collect();
     assert_eq!(by_name.get("bad_image"), Some(&4));
     assert_eq!(by_name.get("bad_state"), Some(&3));
     service.stop();
@@ -121,7 +213,8 @@ fn a_full_queue_answers_overloaded_and_recovers() {
     wait_for_services(&session, 1);
     let payloads: Vec<Vec<u8>> = (0..16)
         .map(|i| {
-            let mut robot = SimulatedRobot::new(&format!("r{i}"), "agilex_aloha", 160, 120).unwrap();
+            let mut robot =
+                SimulatedRobot::new(&format!("r{i}"), "agilex_aloha", 160, 120).unwrap();
             codec::encode(&robot.next_request("wave", 0).unwrap())
         })
         .collect();
@@ -130,20 +223,40 @@ fn a_full_queue_answers_overloaded_and_recovers() {
             .into_iter()
             .map(|p| {
                 let session = &session;
-                s.spawn(move || client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT))
+                s.spawn(move || {
+                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT)
+                })
             })
             .collect();
         hs.into_iter().map(|h| h.join().unwrap()).collect()
     });
     let ok = results.iter().filter(|r| r.is_ok()).count();
-    let overloaded = results.iter().filter(|r| matches!(r, Err(e) if e.kind() == Some(ErrorKind::Overloaded))).count();
-    assert_eq!(ok + overloaded, 16, "every request is answered: {:?}", results.iter().filter_map(|r| r.as_ref().err()).collect::<Vec<_>>());
-    assert!(ok >= 1 && overloaded >= 1, "ok {ok}, overloaded {overloaded}");
-    assert_eq!(service.stats().errors_of(ErrorKind::Overloaded), overloaded as u64);
+    let overloaded = results
+        .iter()
+        .filter(|r| matches!(r, Err(e) if e.kind() == Some(ErrorKind::Overloaded)))
+        .count();
+    assert_eq!(
+        ok + overloaded,
+        16,
+        "every request is answered: {:?}",
+        results
+            .iter()
+            .filter_map(|r| r.as_ref().err())
+            .collect::<Vec<_>>()
+    );
+    assert!(
+        ok >= 1 && overloaded >= 1,
+        "ok {ok}, overloaded {overloaded}"
+    );
+    assert_eq!(
+        service.stats().errors_of(ErrorKind::Overloaded),
+        overloaded as u64
+    );
     // The burst is over: the next request is served.
     let mut robot = SimulatedRobot::new("late", "agilex_aloha", 160, 120).unwrap();
     let req = robot.next_request("wave", 0).unwrap();
-    client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT).expect("served after the burst");
+    client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT)
+        .expect("served after the burst");
     std::thread::sleep(Duration::from_millis(10));
     service.stop();
 }

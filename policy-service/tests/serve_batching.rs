@@ -17,7 +17,10 @@ fn send_all(session: &zenoh::Session, requests: &[InferenceRequest]) -> Vec<clie
             .iter()
             .map(|r| {
                 let payload = codec::encode(r);
-                s.spawn(move || client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, payload, TIMEOUT).unwrap())
+                s.spawn(move || {
+                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, payload, TIMEOUT)
+                        .unwrap()
+                })
             })
             .collect();
         hs.into_iter().map(|h| h.join().unwrap()).collect()
@@ -43,21 +46,34 @@ fn a_batched_chunk_equals_the_same_request_alone() {
     // states, frames and seeds; the second request of each robot has real t-1 frames.
     let specs = [
         ("r0", "agilex_aloha", "pick up the cup", 11u64),
-        ("r1", "agilex_aloha", "pour water with the left hand until one-third full", 22),
+        (
+            "r1",
+            "agilex_aloha",
+            "pour water with the left hand until one-third full",
+            22,
+        ),
         ("r2", "single_arm_6dof", "open the drawer", 33),
         ("r3", "single_arm_7dof", "wave", 44),
     ];
     let requests: Vec<InferenceRequest> = specs
         .iter()
         .map(|(id, emb, text, seed)| {
-            let mut robot = SimulatedRobot::new(id, emb, 96 + 16 * (*seed as usize % 3), 72).unwrap();
+            let mut robot =
+                SimulatedRobot::new(id, emb, 96 + 16 * (*seed as usize % 3), 72).unwrap();
             robot.next_request(text, 0).unwrap();
             robot.next_request(text, *seed).unwrap()
         })
         .collect();
 
     let batched = send_all(&session, &requests);
-    assert!(batched.iter().all(|a| a.chunk.batch_size == 4), "batch sizes {:?}", batched.iter().map(|a| a.chunk.batch_size).collect::<Vec<_>>());
+    assert!(
+        batched.iter().all(|a| a.chunk.batch_size == 4),
+        "batch sizes {:?}",
+        batched
+            .iter()
+            .map(|a| a.chunk.batch_size)
+            .collect::<Vec<_>>()
+    );
     assert_eq!(service.stats().batches, 1);
 
     for (req, b) in requests.iter().zip(&batched) {
@@ -73,11 +89,18 @@ fn a_batched_chunk_equals_the_same_request_alone() {
             .fold(0f32, f32::max);
         let robot = &req.header.as_ref().unwrap().robot_id;
         println!("{robot}: max |batched - alone| / (1 + |alone|) = {worst:e}");
-        assert!(worst <= 1e-5, "{robot}: batched differs from alone by {worst}");
+        assert!(
+            worst <= 1e-5,
+            "{robot}: batched differs from alone by {worst}"
+        );
     }
     let mut other = requests[0].clone();
     other.noise_seed += 1;
-    let reseeded = client::infer(&session, schemas::keys::ANY_POLICY_INFER, &other, TIMEOUT).unwrap();
-    assert_ne!(reseeded.chunk.values, batched[0].chunk.values, "another seed gives another chunk");
+    let reseeded =
+        client::infer(&session, schemas::keys::ANY_POLICY_INFER, &other, TIMEOUT).unwrap();
+    assert_ne!(
+        reseeded.chunk.values, batched[0].chunk.values,
+        "another seed gives another chunk"
+    );
     service.stop();
 }

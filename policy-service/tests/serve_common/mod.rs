@@ -30,7 +30,12 @@ pub fn client(ports: &[u16]) -> zenoh::Session {
 pub fn wait_for_services(session: &zenoh::Session, n: usize) -> Vec<String> {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        let replies = session.liveliness().get(schemas::keys::ANY_POLICY_ALIVE).timeout(Duration::from_secs(1)).wait().unwrap();
+        let replies = session
+            .liveliness()
+            .get(schemas::keys::ANY_POLICY_ALIVE)
+            .timeout(Duration::from_secs(1))
+            .wait()
+            .unwrap();
         let mut keys = Vec::new();
         while let Ok(r) = replies.recv() {
             if let Ok(s) = r.result() {
@@ -41,7 +46,10 @@ pub fn wait_for_services(session: &zenoh::Session, n: usize) -> Vec<String> {
             keys.sort();
             return keys;
         }
-        assert!(Instant::now() < deadline, "only {keys:?} of {n} services came up");
+        assert!(
+            Instant::now() < deadline,
+            "only {keys:?} of {n} services came up"
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 }
