@@ -95,7 +95,7 @@ preprocess_workers = 1
         panic!("{err}")
     };
     assert!(reply.message.contains("dance"), "{}", reply.message);
-    assert_eq!(reply.kind(), ErrorKind::Unspecified);
+    assert_eq!(reply.kind(), ErrorKind::BadInstruction);
     let req = robot.next_request("stack the cups", 3).unwrap();
     client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT).expect("still serving");
     assert!(service.status().trained);

@@ -340,7 +340,7 @@ impl Shared {
 fn model_error(e: &ModelError) -> RequestError {
     match e.encoder_error() {
         Some(crate::encoders::EncoderError::UnknownInstruction { .. }) => {
-            RequestError::new(ErrorKind::Unspecified, format!("unknown instruction: {e}"))
+            RequestError::new(ErrorKind::BadInstruction, format!("unknown instruction: {e}"))
         }
         _ => RequestError::new(ErrorKind::Internal, e.to_string()),
     }
