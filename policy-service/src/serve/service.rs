@@ -339,9 +339,10 @@ impl Shared {
 /// hold is the client's to fix; anything else is the service's.
 fn model_error(e: &ModelError) -> RequestError {
     match e.encoder_error() {
-        Some(crate::encoders::EncoderError::UnknownInstruction { .. }) => {
-            RequestError::new(ErrorKind::BadInstruction, format!("unknown instruction: {e}"))
-        }
+        Some(crate::encoders::EncoderError::UnknownInstruction { .. }) => RequestError::new(
+            ErrorKind::BadInstruction,
+            format!("unknown instruction: {e}"),
+        ),
         _ => RequestError::new(ErrorKind::Internal, e.to_string()),
     }
 }
