@@ -550,6 +550,79 @@ fn console_control(
     console_result(&mut p, 10.0)
 }
 
+/// `operator-console record` in the console namespace, recording the robot to `file`.
+fn start_recorder(
+    topo: &Topology,
+    bins: &Bins,
+    w: &Wiring,
+    dir: &Path,
+    file: &Path,
+) -> Result<Proc, HarnessError> {
+    let cfg = w.config("console", None, dir, "console-recorder.json5");
+    let mut cmd = topo.command("console", &bins.console);
+    cmd.args(["record", "--robot", ROBOT, "--out"]).arg(file);
+    w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+    let p = Proc::spawn("recorder", cmd, dir)?;
+    wait_until(
+        "the recorder to start",
+        Duration::from_secs(15),
+        Duration::from_millis(50),
+        || p.log_tail(5).contains("recording ").then_some(()),
+    )
+    .map_err(|e| p.with_log(e))?;
+    Ok(p)
+}
+
+/// What `operator-console review --json` says about a recording.
+struct Review {
+    chunks: u64,
+    statuses: u64,
+    rtt_p50_ms: f64,
+    transport_p50_ms: f64,
+}
+
+/// Stops the recorder and summarises its file with `operator-console review --json`.
+fn stop_and_review(
+    mut recorder: Proc,
+    bins: &Bins,
+    file: &Path,
+) -> Result<Review, Box<dyn std::error::Error>> {
+    recorder.stop(Duration::from_secs(10));
+    if !recorder.lines().iter().any(|l| l.starts_with("recorded ")) {
+        return Err(format!(
+            "the recorder did not finish its file:\n{}",
+            recorder.log_tail(20)
+        )
+        .into());
+    }
+    let out = Command::new(&bins.console)
+        .arg("review")
+        .arg("--json")
+        .arg(file)
+        .output()?;
+    if !out.status.success() {
+        return Err(format!("review failed: {}", String::from_utf8_lossy(&out.stderr)).into());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let count = |topic: &str| {
+        v["topics"]
+            .as_array()
+            .and_then(|t| t.iter().find(|x| x["topic"] == topic))
+            .and_then(|x| x["count"].as_u64())
+            .unwrap_or(0)
+    };
+    Ok(Review {
+        chunks: count(&format!("rdt/{ROBOT}/chunk")),
+        statuses: count(&format!("rdt/{ROBOT}/status")),
+        rtt_p50_ms: v["chunks"]["round_trip_ms"]["p50"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+        transport_p50_ms: v["chunks"]["transport_ms"]["p50"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
+    })
+}
+
 /// Runs every attack against a running, legitimately started stack; see the module docs.
 fn attack_suite(
     test: &str,
@@ -784,6 +857,8 @@ fn peer_tcp_over_delayed_links() -> TestResult {
     let started = Instant::now();
     let w = Wiring::peer(&topo, "peer", None);
     let mut stack = start_stack(&topo, &bins, &w, &dir)?;
+    let mcap = dir.join("session.mcap");
+    let recorder = start_recorder(&topo, &bins, &w, &dir, &mcap)?;
     let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
     assert!(ok, "console start failed: {tail}");
     let s = stack
@@ -798,6 +873,23 @@ fn peer_tcp_over_delayed_links() -> TestResult {
         s.rtt_p50_ms
     );
     check_no_bypass(&topo)?;
+    let rec = stop_and_review(recorder, &bins, &mcap)?;
+    assert!(
+        rec.chunks >= 5,
+        "the console's recording holds only {} chunks",
+        rec.chunks
+    );
+    assert!(
+        rec.statuses >= 5,
+        "the console's recording holds only {} statuses",
+        rec.statuses
+    );
+    // Request and reply each cross one delayed link (>= 15 ms each).
+    assert!(
+        rec.transport_p50_ms >= 30.0,
+        "transport share of the round trip: {} ms",
+        rec.transport_p50_ms
+    );
     let relay_note = match relay_mean_delay_ms(&topo) {
         Some((conns, mean)) => {
             assert!(
@@ -811,8 +903,9 @@ fn peer_tcp_over_delayed_links() -> TestResult {
     };
     report!(
         "netns_deploy::{test}: agent executed {} chunks over the delayed links, round trip p50 {:.0} ms, \
-         {} starved ticks (first chunk included){relay_note}",
-        s.accepted, s.rtt_p50_ms, s.starved
+         {} starved ticks (first chunk included){relay_note}; operator-console record: {} chunks, {} statuses, \
+         chunk round trip p50 {:.0} ms of which transport {:.0} ms",
+        s.accepted, s.rtt_p50_ms, s.starved, rec.chunks, rec.statuses, rec.rtt_p50_ms, rec.transport_p50_ms
     );
 
     // Control experiment: without access control an impostor's chunks are executed once it
@@ -858,6 +951,8 @@ fn peer_tls_access_control() -> TestResult {
     let w = Wiring::peer(&topo, "peer-tls", Some(tls));
     assert_eq!(w.proto, "tls");
     let mut stack = start_stack(&topo, &bins, &w, &dir)?;
+    let mcap = dir.join("session.mcap");
+    let recorder = start_recorder(&topo, &bins, &w, &dir, &mcap)?;
     let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
     assert!(ok, "the legitimate console's start failed: {tail}");
     let s = stack
@@ -865,9 +960,17 @@ fn peer_tls_access_control() -> TestResult {
         .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
     assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
     check_no_bypass(&topo)?;
+    let rec = stop_and_review(recorder, &bins, &mcap)?;
+    assert!(
+        rec.chunks >= 2 && rec.statuses >= 5,
+        "recording: {} chunks, {} statuses",
+        rec.chunks,
+        rec.statuses
+    );
     report!(
-        "netns_deploy::{test}: over mTLS + ACL the agent executed {} chunks, round trip p50 {:.0} ms",
-        s.accepted, s.rtt_p50_ms
+        "netns_deploy::{test}: over mTLS + ACL the agent executed {} chunks, round trip p50 {:.0} ms; \
+         operator-console record over TLS: {} chunks, {} statuses, chunk round trip p50 {:.0} ms of which transport {:.0} ms",
+        s.accepted, s.rtt_p50_ms, rec.chunks, rec.statuses, rec.rtt_p50_ms, rec.transport_p50_ms
     );
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
     report!(
