@@ -999,3 +999,44 @@ pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
     let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
     Some(v[i])
 }
+
+/// Staleness of what the agent accepted and executed, on the robot's clock.
+#[derive(Debug, Default, Clone)]
+pub struct StaleCheck {
+    pub chunks: usize,
+    /// Oldest observation among accepted chunks when accepted (the agent stamps the chunk it
+    /// republishes at acceptance): header stamp minus the chunk's state stamp, ms.
+    pub max_accept_age_ms: f64,
+    pub chunk_commands: usize,
+    /// Commands naming a request the observer never saw accepted.
+    pub unknown_request: usize,
+    /// Largest command time minus its chunk's observation time, ms (at most one horizon, a
+    /// chunk's steps are due at observation + k / rate).
+    pub max_exec_lag_ms: f64,
+}
+
+pub fn stale_check(chunks: &[ActionChunk], commands: &[JointCommand]) -> StaleCheck {
+    let mut out = StaleCheck {
+        chunks: chunks.len(),
+        ..Default::default()
+    };
+    let mut by_request = std::collections::HashMap::new();
+    for c in chunks {
+        let accepted = c.header.as_ref().map_or(0, |h| h.stamp_ns);
+        let age = accepted.saturating_sub(c.state_stamp_ns) as f64 / 1e6;
+        out.max_accept_age_ms = out.max_accept_age_ms.max(age);
+        by_request.insert(c.request_id, c.state_stamp_ns);
+    }
+    for cmd in commands.iter().filter(|c| is_chunk(c)) {
+        out.chunk_commands += 1;
+        let t = cmd.header.as_ref().map_or(0, |h| h.stamp_ns);
+        match by_request.get(&cmd.request_id) {
+            Some(&obs) => {
+                let lag = t.saturating_sub(obs) as f64 / 1e6;
+                out.max_exec_lag_ms = out.max_exec_lag_ms.max(lag);
+            }
+            None => out.unknown_request += 1,
+        }
+    }
+    out
+}
