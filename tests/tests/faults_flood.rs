@@ -183,14 +183,14 @@ fn flood(session: zenoh::Session, stop: Arc<AtomicBool>, sent: Arc<Sent>) -> Res
         put(&instruction, &valid_instr, &Encoding::APPLICATION_JSON);
         put(&instruction, &empty_instr, &enc_instr);
         put(&instruction, &v0_instr, &enc_instr);
-        if round % 10 == 0 {
+        if round.is_multiple_of(10) {
             put(&instruction, &big_instr, &enc_instr);
         }
         query(&garbage, &enc_req);
         query(&wrong_enc_req, &text);
         query(&nan_state, &enc_req);
         query(&nan_rate, &enc_req);
-        if round % 100 == 0 {
+        if round.is_multiple_of(100) {
             query(&huge, &enc_req);
         }
         round += 1;

@@ -246,6 +246,7 @@ fn slow_policy_no_stale_action() -> TestResult {
     let s = enough.msg;
     let commands: Vec<JointCommand> = stack.observer.all_commands();
     let chunk_commands = commands.iter().filter(|c| is_chunk(c)).count();
+    let hold_commands = commands.iter().filter(|c| is_hold(c)).count();
     let first_cmd = commands.first().ok_or("no commands")?.clone();
     let drift = commands
         .iter()
@@ -287,7 +288,7 @@ fn slow_policy_no_stale_action() -> TestResult {
     report(&format!(
         "faults_network::slow_policy: relay 1.4 s +/- 0.1 s each way (mean applied {:.0} ms); replies {:.0}-{:.0} ms after their \
          observation (horizon {} ms, limit {MAX_AGE_MS} ms): rejected {} ({}), accepted 0, late {} , requests sent {} failed {} \
-         timed out {}; {} commands, all HOLD ({} chunk actions), drift {:.1e}, within limits; agent rtt p50 {:.0} ms",
+         timed out {}; {} commands ({hold_commands} HOLD, {} chunk actions), drift {:.1e}, within limits; agent rtt p50 {:.0} ms",
         relay.stats.mean_delay().unwrap_or_default().as_secs_f64() * 1e3,
         min_age,
         ages.iter().cloned().fold(0.0, f64::max),
