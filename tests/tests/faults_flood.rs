@@ -17,7 +17,9 @@
 //! crashes, the agent's mode, episode and instruction do not change (the E-STOP with a bad
 //! version did nothing), it keeps accepting chunks, and its control-loop jitter p99 (the
 //! agent's own 10 s window of tick lateness) during the flood stays within tolerance of the
-//! p99 measured in the 10 s before it (tolerance: see `JITTER_TOLERANCE_US`).
+//! p99 of the quiet 10 s windows before and after it (the larger of the two, so that load from
+//! outside the test, which hits its neighbours too, is not blamed on the flood; tolerance: see
+//! `JITTER_TOLERANCE_US`).
 
 mod stack_common;
 
@@ -35,8 +37,9 @@ const ROBOT: &str = "ff_bot";
 const SERVICE: &str = "ff-policy";
 const WINDOW: Duration = Duration::from_millis(10_500);
 
-/// Allowed rise of the control loop's p99 tick lateness under the flood: twice the baseline
-/// or the baseline plus 1 ms, whichever is larger. 1 ms is 2.5% of the 40 ms period and well
+/// Allowed rise of the control loop's p99 tick lateness under the flood: twice the quiet
+/// reference (the larger p99 of the windows before and after) or the reference plus 1 ms,
+/// whichever is larger. 1 ms is 2.5% of the 40 ms period and well
 /// under the one-tick (40 ms) slack the executor's due times have; p99 over one 10 s window
 /// is the 3rd-worst of 250 ticks, so on two cores shared with three busy processes it moves
 /// by a few hundred microseconds between quiet windows already.
@@ -234,7 +237,8 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
     let during = stack.observer.last_status().ok_or("no status")?;
     stop.store(true, Ordering::Relaxed);
     let rounds = flooder.join().map_err(|_| "the flood thread panicked")??;
-    let flood_s = t_flood.elapsed().as_secs_f64();
+    let t_flood_end = Instant::now();
+    let flood_s = (t_flood_end - t_flood).as_secs_f64();
     let to_agent = sent.agent.load(Ordering::Relaxed);
     let queries = sent.queries.load(Ordering::Relaxed);
 
@@ -255,7 +259,10 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
                 .then_some(())
         },
     );
-    std::thread::sleep(Duration::from_millis(1500));
+    // A quiet window after the flood: jitter with the same machine load and no flood, so that
+    // load from outside this test (other builds on the two cores) shows in both neighbours.
+    let t_quiet = Instant::now();
+    std::thread::sleep(WINDOW);
     stack.agent_alive()?;
     let policy_exit = stack.policies[0].proc.as_mut().and_then(|p| p.try_exit());
     assert!(
@@ -271,9 +278,16 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
     let service_counted = policy_errors(&policy_after) - policy_errors(&policy_before);
     let errors = sent.error_replies.load(Ordering::Relaxed);
     let oks = sent.ok_replies.load(Ordering::Relaxed);
-    let accepted_during = stack.observer.chunks_after(t_flood).len();
+    let accepted_during = stack
+        .observer
+        .chunks_after(t_flood)
+        .iter()
+        .filter(|c| c.at < t_flood_end)
+        .count();
+    let quiet_s = t_quiet.elapsed().as_secs_f64();
     let limits = check_limits(&stack.observer.all_commands());
-    let tolerance = (before.jitter_p99_us as f64).max(JITTER_TOLERANCE_US);
+    let reference = (before.jitter_p99_us as f64).max(after.jitter_p99_us as f64);
+    let tolerance = reference.max(JITTER_TOLERANCE_US);
 
     settled.map_err(|e| {
         format!(
@@ -315,10 +329,11 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
         "only {accepted_during} chunks accepted during the flood"
     );
     assert!(
-        (during.jitter_p99_us as f64) <= before.jitter_p99_us as f64 + tolerance,
-        "control-loop jitter p99 {:.0} us during the flood vs {:.0} us before (tolerance +{tolerance:.0} us)",
+        (during.jitter_p99_us as f64) <= reference + tolerance,
+        "control-loop jitter p99 {:.0} us during the flood vs {:.0} us before and {:.0} us after (tolerance +{tolerance:.0} us)",
         during.jitter_p99_us,
-        before.jitter_p99_us
+        before.jitter_p99_us,
+        after.jitter_p99_us
     );
     assert_eq!(
         limits.violations(),
@@ -342,15 +357,18 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
         "faults_flood::malformed_flood: {rounds} rounds in {flood_s:.1} s: {to_agent} bad messages to the agent, {queries} bad queries to \
          the service ({:.1} MB); agent counted {agent_counted} ({}), service answered {errors} with errors and counted {service_counted} ({}); \
          no crash, mode/episode/instruction unchanged, no e-stop; chunks accepted during the flood {accepted_during}, starved ticks +{}; \
-         jitter p99 {:.0} us before, {:.0} us during (tolerance +{tolerance:.0} us), max {:.0}/{:.0} us; realtime_failed={}",
+         jitter p99 {:.0} us before, {:.0} us during, {:.0} us after ({quiet_s:.1} s quiet; tolerance +{tolerance:.0} us), \
+         max {:.0}/{:.0}/{:.0} us; realtime_failed={}",
         sent.bytes.load(Ordering::Relaxed) as f64 / 1e6,
         counters_text(&after, "decode_error."),
         service_new.join(","),
         after.starved_ticks - before.starved_ticks,
         before.jitter_p99_us,
         during.jitter_p99_us,
+        after.jitter_p99_us,
         before.jitter_max_us,
         during.jitter_max_us,
+        after.jitter_max_us,
         counter(&after, "control_realtime_failed"),
     ));
     Ok(())
