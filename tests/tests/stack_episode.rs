@@ -123,10 +123,9 @@ fn sixty_second_episode_three_processes() -> TestResult {
     let mut check_rate = |topic: &str, lo: f64, hi: f64| -> TestResult {
         let (count, rate) =
             review_topic(&review, topic).ok_or_else(|| format!("no topic {topic} in the file"))?;
-        rates.push(format!(
-            "{}={rate:.2}",
-            topic.rsplit('/').next().unwrap_or(topic)
-        ));
+        // "rdt/<robot>/cam/exterior" -> "cam/exterior", "rdt/policy/<id>/status" -> "<id>/status".
+        let parts: Vec<&str> = topic.rsplit('/').take(2).collect();
+        rates.push(format!("{}/{}={rate:.2}", parts[1], parts[0]));
         assert!(
             within(rate, lo, hi),
             "{topic}: {rate:.2} Hz ({count} messages), expected {lo}-{hi} Hz"
