@@ -4,11 +4,13 @@
 //! which is the same at every denoising step, so they are computed once per chunk into a
 //! [`CondKv`] and reused by all steps.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Tensor};
 
 use super::config::RdtConfig;
-use super::cpu::{self, Heads, Segment};
-use super::error::Result;
+use super::cpu::{self, Heads, PackedKv, Segment};
+use super::error::{InputError, Result};
 use super::linear::{Act, Gemm, Linear};
 use super::norm::RmsNorm;
 use super::weights::VarPath;
@@ -105,40 +107,45 @@ impl SelfAttention {
         let (heads, hd) = (self.heads, c / self.heads);
         // qkv(x) is [q | k | v], each head-major: reshape(B, N, 3, heads, hd).
         let qkv = self.qkv.forward(x)?;
-        let fast = cpu::with_f32(&[&qkv, self.q_norm.weight(), self.k_norm.weight()], |s| {
-            let segs = [
-                Segment {
-                    start: 0,
-                    end: c,
-                    chunk: hd,
-                    weight: s[1],
-                },
-                Segment {
-                    start: c,
-                    end: 2 * c,
-                    chunk: hd,
-                    weight: s[2],
-                },
-            ];
-            let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kind(), None);
-            let at = |col| Heads {
-                data: &normed,
-                row_stride: 3 * c,
-                col,
-            };
-            cpu::attention(
-                at(0),
-                at(c),
-                at(2 * c),
-                b,
-                n,
-                n,
-                heads,
-                hd,
-                None,
-                scale(hd) as f32,
-            )
-        });
+        let ts = [&qkv, self.q_norm.weight(), self.k_norm.weight()];
+        let fast = cpu::attention_available()
+            .then(|| {
+                cpu::with_f32(&ts, |s| {
+                    let segs = [
+                        Segment {
+                            start: 0,
+                            end: c,
+                            chunk: hd,
+                            weight: s[1],
+                        },
+                        Segment {
+                            start: c,
+                            end: 2 * c,
+                            chunk: hd,
+                            weight: s[2],
+                        },
+                    ];
+                    let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kind(), None);
+                    let at = |col| Heads {
+                        data: &normed,
+                        row_stride: 3 * c,
+                        col,
+                    };
+                    cpu::attention(
+                        at(0),
+                        at(c),
+                        at(2 * c),
+                        b,
+                        n,
+                        n,
+                        heads,
+                        hd,
+                        None,
+                        scale(hd) as f32,
+                    )
+                })
+            })
+            .flatten();
         let y = match fast {
             Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
             None => {
@@ -156,29 +163,43 @@ impl SelfAttention {
     }
 }
 
-/// Keys and values of one condition sequence, ready for every denoising step.
+#[derive(Debug, Clone)]
+enum KvRepr {
+    /// (B, L, 2H): `k_norm`-ed keys in columns [0, H), values in [H, 2H) (the `kv` layout).
+    Tensor(Tensor),
+    /// The same, packed per batch item and head for the CPU kernels.
+    Packed(Arc<PackedKv>),
+}
+
+/// Keys, values and key mask of one condition sequence, ready for every denoising step.
 #[derive(Debug, Clone)]
 pub struct CondKv {
-    /// (B, L, 2H): `k_norm`-ed keys in columns [0, H), values in [H, 2H) (the `kv` layout).
-    pub kv: Tensor,
-    /// (B, L) f32 additive key bias: 0 for valid keys, -inf for padding; `None` attends to all.
-    pub bias: Option<Tensor>,
+    repr: KvRepr,
+    batch: usize,
+    len: usize,
+    /// (B, L) f32 additive key bias: 0 for valid keys, -inf for padding.
+    bias: Option<Tensor>,
 }
 
 impl CondKv {
     /// Number of condition tokens.
     pub fn len(&self) -> usize {
-        self.kv.dims()[1]
+        self.len
     }
 
     /// Whether there are no condition tokens.
     pub fn is_empty(&self) -> bool {
-        self.len() == 0
+        self.len == 0
     }
 
     /// Batch size.
     pub fn batch(&self) -> usize {
-        self.kv.dims()[0]
+        self.batch
+    }
+
+    /// The (B, L) additive key bias, if the condition is masked.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
     }
 }
 
@@ -241,7 +262,7 @@ impl CrossAttention {
     ) -> Result<CondKv> {
         let (b, l, c2) = projected.dims3()?;
         let h = c2 / 2;
-        let hd = h / self.heads;
+        let (heads, hd) = (self.heads, h / self.heads);
         if let Some(a) = add {
             if a.dims() != [l, c2] {
                 return Err(candle_core::Error::ShapeMismatchBinaryOp {
@@ -256,80 +277,94 @@ impl CrossAttention {
         let add_c = add.map(Tensor::contiguous).transpose()?;
         let mut ts = vec![&projected, self.k_norm.weight()];
         ts.extend(add_c.as_ref());
-        let fast = cpu::with_f32(&ts, |s| {
-            let seg = [Segment {
-                start: 0,
-                end: h,
-                chunk: hd,
-                weight: s[1],
-            }];
-            let add = add_c.as_ref().map(|_| (s[2], l));
-            cpu::norm_segments(s[0], c2, &seg, self.k_norm.kind(), add)
-        });
-        let kv = match fast {
-            Some(v) => Tensor::from_vec(v, (b, l, c2), projected.device())?,
+        let fast = cpu::attention_available()
+            .then(|| {
+                cpu::with_f32(&ts, |s| {
+                    let seg = [Segment {
+                        start: 0,
+                        end: h,
+                        chunk: hd,
+                        weight: s[1],
+                    }];
+                    let add = add_c.as_ref().map(|_| (s[2], l));
+                    let kv = cpu::norm_segments(s[0], c2, &seg, self.k_norm.kind(), add);
+                    let at = |col| Heads {
+                        data: &kv,
+                        row_stride: c2,
+                        col,
+                    };
+                    PackedKv::pack(at(0), at(h), b, l, heads, hd)
+                })
+            })
+            .flatten();
+        let repr = match fast {
+            Some(p) => KvRepr::Packed(Arc::new(p)),
             None => {
                 let p = match &add_c {
                     Some(a) => projected.broadcast_add(a)?,
                     None => projected,
                 };
-                head_norm_generic(&p, 0, h, hd, &self.k_norm)?
+                KvRepr::Tensor(head_norm_generic(&p, 0, h, hd, &self.k_norm)?)
             }
         };
-        Ok(CondKv { kv, bias })
+        Ok(CondKv {
+            repr,
+            batch: b,
+            len: l,
+            bias,
+        })
     }
 
     /// Attends from `x` (B, N, H) to the prepared condition, plus `residual` if given.
     pub fn forward(&self, x: &Tensor, cond: &CondKv, residual: Option<&Tensor>) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
         let (heads, hd) = (self.heads, c / self.heads);
-        let l = cond.len();
+        if b != cond.batch {
+            return Err(candle_core::Error::ShapeMismatchBinaryOp {
+                lhs: x.shape().clone(),
+                rhs: (cond.batch, cond.len, c).into(),
+                op: "cross-attention batch",
+            }
+            .into());
+        }
         let q = self.q.forward(x)?;
-        let kv = cond.kv.contiguous()?;
-        let mut ts = vec![&q, self.q_norm.weight(), &kv];
-        ts.extend(cond.bias.as_ref());
-        let fast = cpu::with_f32(&ts, |s| {
-            let seg = [Segment {
-                start: 0,
-                end: c,
-                chunk: hd,
-                weight: s[1],
-            }];
-            let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kind(), None);
-            let bias = cond.bias.as_ref().map(|_| s[3]);
-            cpu::attention(
-                Heads {
-                    data: &qn,
-                    row_stride: c,
-                    col: 0,
-                },
-                Heads {
-                    data: s[2],
-                    row_stride: 2 * c,
-                    col: 0,
-                },
-                Heads {
-                    data: s[2],
-                    row_stride: 2 * c,
-                    col: c,
-                },
-                b,
-                n,
-                l,
-                heads,
-                hd,
-                bias,
-                scale(hd) as f32,
-            )
-        });
-        let y = match fast {
-            Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
-            None => {
+        let y = match &cond.repr {
+            KvRepr::Packed(kv) => {
+                let mut ts = vec![&q, self.q_norm.weight()];
+                ts.extend(cond.bias.as_ref());
+                let y = cpu::with_f32(&ts, |s| {
+                    let seg = [Segment {
+                        start: 0,
+                        end: c,
+                        chunk: hd,
+                        weight: s[1],
+                    }];
+                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kind(), None);
+                    let bias = cond.bias.as_ref().map(|_| s[2]);
+                    cpu::attention_packed(
+                        Heads {
+                            data: &qn,
+                            row_stride: c,
+                            col: 0,
+                        },
+                        kv,
+                        n,
+                        bias,
+                        scale(hd) as f32,
+                    )
+                })
+                .ok_or(InputError::DType {
+                    what: "cross-attention input (packed f32 keys)",
+                    dtype: x.dtype(),
+                })?;
+                Tensor::from_vec(y, (b, n, c), x.device())?
+            }
+            KvRepr::Tensor(kv) => {
                 let q = self
                     .q_norm
                     .forward_generic(&heads_generic(&q, 0, heads, hd)?)?;
-                let k = heads_generic(&kv, 0, heads, hd)?;
-                let v = heads_generic(&kv, c, heads, hd)?;
+                let k = heads_generic(kv, 0, heads, hd)?;
+                let v = heads_generic(kv, c, heads, hd)?;
                 merge_heads(&attend_generic(&q, &k, &v, cond.bias.as_ref(), scale(hd))?)?
             }
         };

@@ -153,11 +153,18 @@ multiversion! {
 }
 
 multiversion! {
-    /// Softmax of one row after adding `bias` (if any), in place.
-    fn softmax_row(row: &mut [f32], bias: Option<&[f32]>) {
-        if let Some(b) = bias {
-            for (x, b) in row.iter_mut().zip(b) {
-                *x += b;
+    /// Softmax of one row of scores after `x * scale + bias` (as SDPA scales q k^T), in place.
+    fn softmax_row(row: &mut [f32], scale: f32, bias: Option<&[f32]>) {
+        match bias {
+            Some(b) => {
+                for (x, b) in row.iter_mut().zip(b) {
+                    *x = *x * scale + b;
+                }
+            }
+            None => {
+                for x in row.iter_mut() {
+                    *x *= scale;
+                }
             }
         }
         let m = lane_max(row);
@@ -416,29 +423,82 @@ impl Heads<'_> {
     }
 }
 
-thread_local! {
-    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// softmax(q k^T * scale + bias) v for every batch item and head; q has `n` tokens, k and v
-/// have `l`; `bias` is (batch, l). Returns (batch, n, heads * hd).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn attention(
-    q: Heads,
-    k: Heads,
-    v: Heads,
+/// Keys and values of one condition packed per (batch item, head) for [`attention_packed`]:
+/// K_h as an (l x hd) and V_h^T as an (hd x l) weight matrix of the packed GEMM, so that
+/// `S = Q K_h^T` and `O = S V_h` are both "input times weight^T" products.
+#[derive(Debug)]
+pub(crate) struct PackedKv {
     batch: usize,
-    n: usize,
     l: usize,
     heads: usize,
     hd: usize,
+    k: Vec<PackedWeights>,
+    vt: Vec<PackedWeights>,
+}
+
+impl PackedKv {
+    /// Packs K and V, given as heads inside rows of `l` tokens per batch item.
+    pub(crate) fn pack(
+        k: Heads,
+        v: Heads,
+        batch: usize,
+        l: usize,
+        heads: usize,
+        hd: usize,
+    ) -> PackedKv {
+        let width = heads * hd;
+        assert!(
+            k.fits(batch, l, width) && v.fits(batch, l, width),
+            "PackedKv: slices shorter than their shapes"
+        );
+        let one = |bh: usize| {
+            let (bi, h) = (bh / heads, bh % heads);
+            let ko = bi * l * k.row_stride + k.col + h * hd;
+            let vo = bi * l * v.row_stride + v.col + h * hd;
+            (
+                PackedWeights::pack_strided(k.data, l, hd, k.row_stride, 1, ko),
+                PackedWeights::pack_strided(v.data, hd, l, 1, v.row_stride, vo),
+            )
+        };
+        let tasks = batch * heads;
+        let packed: Vec<(PackedWeights, PackedWeights)> =
+            if tasks > 1 && l * width * batch >= PAR_MIN_ELEMS {
+                (0..tasks).into_par_iter().map(one).collect()
+            } else {
+                (0..tasks).map(one).collect()
+            };
+        let (k, vt) = packed.into_iter().unzip();
+        PackedKv {
+            batch,
+            l,
+            heads,
+            hd,
+            k,
+            vt,
+        }
+    }
+}
+
+/// Whether the packed attention kernels run on this CPU.
+pub(crate) fn attention_available() -> bool {
+    packed::available()
+}
+
+/// softmax(q k^T * scale + bias) v for every batch item and head, q having `n` tokens per batch
+/// item and `bias` being (batch, l). Returns (batch, n, heads * hd). Needs
+/// [`attention_available`].
+pub(crate) fn attention_packed(
+    q: Heads,
+    kv: &PackedKv,
+    n: usize,
     bias: Option<&[f32]>,
     scale: f32,
 ) -> Vec<f32> {
+    let (batch, l, heads, hd) = (kv.batch, kv.l, kv.heads, kv.hd);
     let width = heads * hd;
     assert!(
-        q.fits(batch, n, width) && k.fits(batch, l, width) && v.fits(batch, l, width),
-        "attention: slices shorter than their shapes"
+        q.fits(batch, n, width),
+        "attention: q shorter than its shape"
     );
     assert!(
         bias.is_none_or(|b| b.len() >= batch * l),
@@ -446,64 +506,23 @@ pub(crate) fn attention(
     );
     let task = |bh: usize| -> Vec<f32> {
         let (bi, h) = (bh / heads, bh % heads);
+        let mut qh = Vec::with_capacity(n * hd);
+        for t in 0..n {
+            let o = (bi * n + t) * q.row_stride + q.col + h * hd;
+            qh.extend_from_slice(&q.data[o..o + hd]);
+        }
+        let mut s = vec![0f32; n * l];
         let mut o = vec![0f32; n * hd];
-        SCORES.with_borrow_mut(|s| {
-            s.clear();
-            s.resize(n * l, 0.0);
-            // SAFETY: `fits` bounds the strided reads of q, k and v for this batch item and head;
-            // s holds n*l values and o holds n*hd.
-            unsafe {
-                let qp = q.data.as_ptr().add(bi * n * q.row_stride + q.col + h * hd);
-                let kp = k.data.as_ptr().add(bi * l * k.row_stride + k.col + h * hd);
-                let vp = v.data.as_ptr().add(bi * l * v.row_stride + v.col + h * hd);
-                ::gemm::gemm(
-                    n,
-                    l,
-                    hd,
-                    s.as_mut_ptr(),
-                    1,
-                    l as isize,
-                    false,
-                    qp,
-                    1,
-                    q.row_stride as isize,
-                    kp,
-                    k.row_stride as isize,
-                    1,
-                    0.0,
-                    scale,
-                    false,
-                    false,
-                    false,
-                    ::gemm::Parallelism::None,
-                );
-                let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
-                for row in s.chunks_exact_mut(l) {
-                    softmax_row(row, b);
-                }
-                ::gemm::gemm(
-                    n,
-                    hd,
-                    l,
-                    o.as_mut_ptr(),
-                    1,
-                    hd as isize,
-                    false,
-                    s.as_ptr(),
-                    1,
-                    l as isize,
-                    vp,
-                    1,
-                    v.row_stride as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    ::gemm::Parallelism::None,
-                );
-            }
-        });
+        let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
+        let done = packed::gemm_with(&kv.k[bh], &qh, n, &mut s, false, false);
+        for row in s.chunks_exact_mut(l.max(1)) {
+            softmax_row(row, scale, b);
+        }
+        let done = done && packed::gemm_with(&kv.vt[bh], &s, n, &mut o, false, false);
+        assert!(
+            done,
+            "attention_packed called where attention_available() is false"
+        );
         o
     };
     let tasks = batch * heads;
@@ -521,6 +540,29 @@ pub(crate) fn attention(
         }
     }
     out
+}
+
+/// [`attention_packed`] for K/V used once (self-attention): packs them first.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attention(
+    q: Heads,
+    k: Heads,
+    v: Heads,
+    batch: usize,
+    n: usize,
+    l: usize,
+    heads: usize,
+    hd: usize,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> Vec<f32> {
+    attention_packed(
+        q,
+        &PackedKv::pack(k, v, batch, l, heads, hd),
+        n,
+        bias,
+        scale,
+    )
 }
 
 #[cfg(feature = "openblas")]
@@ -648,7 +690,7 @@ mod tests {
     #[test]
     fn softmax_handles_masks() {
         let mut row = [1f32, 2., 3., 4.];
-        softmax_row(&mut row, Some(&[0., f32::NEG_INFINITY, 0., 0.]));
+        softmax_row(&mut row, 1.0, Some(&[0., f32::NEG_INFINITY, 0., 0.]));
         let e = [1f64.exp(), 0.0, 3f64.exp(), 4f64.exp()];
         let s: f64 = e.iter().sum();
         for (a, b) in row.iter().zip(e) {
@@ -659,6 +701,9 @@ mod tests {
 
     #[test]
     fn attention_matches_a_naive_loop() {
+        if !attention_available() {
+            return;
+        }
         let (b, n, l, heads, hd) = (2, 3, 5, 2, 4);
         let width = heads * hd;
         let val = |i: usize| ((i * 7919) % 113) as f32 / 37.0 - 1.5;

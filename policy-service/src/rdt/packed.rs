@@ -14,8 +14,10 @@ use rayon::prelude::*;
 const MR: usize = 32;
 /// Input rows per micro-tile.
 const NR: usize = 12;
-/// k-slice length.
+/// k-slice length: a 256 x 32 weight slice (32 KB) and a 256 x 12 input slice fit in L1.
 const KC: usize = 256;
+/// k-steps the micro-kernel prefetches ahead.
+const PREFETCH: usize = 8;
 /// Weight panels per task (their k-slices stay in L2 while the input panels pass).
 const PANELS_PER_TASK: usize = 4;
 /// Input row panels per task (their k-slices stay in L2 across the tasks of one row block).
@@ -48,21 +50,60 @@ impl PackedWeights {
     /// Packs `w` (n x k, row-major).
     pub fn pack(w: &[f32], n: usize, k: usize) -> PackedWeights {
         assert_eq!(w.len(), n * k, "PackedWeights::pack: w is not n x k");
+        Self::pack_strided(w, n, k, k, 1, 0)
+    }
+
+    /// Packs the (n x k) matrix whose element (j, p) is `w[offset + j * rs + p * cs]` (one head
+    /// of a K/V tensor, or its transpose).
+    pub fn pack_strided(
+        w: &[f32],
+        n: usize,
+        k: usize,
+        rs: usize,
+        cs: usize,
+        offset: usize,
+    ) -> PackedWeights {
+        if n > 0 && k > 0 {
+            let last = offset + (n - 1) * rs + (k - 1) * cs;
+            assert!(
+                last < w.len(),
+                "PackedWeights::pack_strided: index {last} outside {}",
+                w.len()
+            );
+        }
         let panels = n.div_ceil(MR);
         let mut data = vec![0f32; panels * k * MR];
         if data.is_empty() {
             return PackedWeights { n, k, data };
         }
-        data.par_chunks_mut(k * MR)
-            .enumerate()
-            .for_each(|(pi, panel)| {
-                for r in 0..MR.min(n - pi * MR) {
-                    let row = &w[(pi * MR + r) * k..(pi * MR + r + 1) * k];
-                    for (p, &v) in row.iter().enumerate() {
+        // Walk the source along its unit stride, so each cache line is read once.
+        let fill = |pi: usize, panel: &mut [f32]| {
+            let rows = MR.min(n - pi * MR);
+            if cs == 1 {
+                for r in 0..rows {
+                    let base = offset + (pi * MR + r) * rs;
+                    for (p, &v) in w[base..base + k].iter().enumerate() {
                         panel[p * MR + r] = v;
                     }
                 }
-            });
+            } else {
+                for p in 0..k {
+                    let base = offset + pi * MR * rs + p * cs;
+                    for r in 0..rows {
+                        panel[p * MR + r] = w[base + r * rs];
+                    }
+                }
+            }
+        };
+        if n * k >= 1 << 18 {
+            data.par_chunks_mut(k * MR)
+                .enumerate()
+                .for_each(|(pi, panel)| fill(pi, panel));
+        } else {
+            data.chunks_mut(k * MR)
+                .enumerate()
+                .for_each(|(pi, panel)| fill(pi, panel));
+        }
         PackedWeights { n, k, data }
     }
 
@@ -101,6 +142,19 @@ pub(crate) fn gemm(
     c: &mut [f32],
     accumulate: bool,
 ) -> bool {
+    gemm_with(w, a, m, c, accumulate, true)
+}
+
+/// [`gemm`]; only on the calling thread when `parallel` is false (for callers that already split
+/// their work across threads, like attention over heads).
+pub(crate) fn gemm_with(
+    w: &PackedWeights,
+    a: &[f32],
+    m: usize,
+    c: &mut [f32],
+    accumulate: bool,
+    parallel: bool,
+) -> bool {
     let (n, k) = (w.n, w.k);
     assert!(
         a.len() >= m * k && c.len() >= m * n,
@@ -118,19 +172,63 @@ pub(crate) fn gemm(
         }
         return true;
     }
-    // Input panels `[ceil(m/12)][k][12]`, zero-padded rows.
+    // Input panels `[ceil(m/12)][k][12]`, zero-padded rows, in a buffer reused across calls
+    // (fresh pages for a 36 MB panel set would be zeroed by the kernel on every call).
     let row_panels = m.div_ceil(NR);
-    let mut ap = vec![0f32; row_panels * k * NR];
-    ap.par_chunks_mut(k * NR)
-        .enumerate()
-        .for_each(|(ri, panel)| {
-            for r in 0..NR.min(m - ri * NR) {
-                let row = &a[(ri * NR + r) * k..(ri * NR + r + 1) * k];
-                for (p, &v) in row.iter().enumerate() {
-                    panel[p * NR + r] = v;
+    let parallel = parallel && m * n * k >= 1 << 21;
+    with_scratch(row_panels * k * NR, |ap| {
+        let fill = |ri: usize, panel: &mut [f32]| {
+            let rows = NR.min(m - ri * NR);
+            let base = ri * NR * k;
+            for (p, dst) in panel.chunks_exact_mut(NR).enumerate() {
+                for (r, d) in dst.iter_mut().enumerate() {
+                    *d = if r < rows { a[base + r * k + p] } else { 0.0 };
                 }
             }
-        });
+        };
+        if parallel {
+            ap.par_chunks_mut(k * NR)
+                .enumerate()
+                .for_each(|(ri, panel)| fill(ri, panel));
+        } else {
+            ap.chunks_mut(k * NR)
+                .enumerate()
+                .for_each(|(ri, panel)| fill(ri, panel));
+        }
+        run_tasks(w, ap, m, c, accumulate, parallel);
+    });
+    true
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a thread-local buffer of `len` values (contents unspecified; `f` overwrites it).
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < len {
+                buf.resize(len, 0.0);
+            }
+            f(&mut buf[..len])
+        }
+        // Re-entered on this thread: use a fresh buffer.
+        Err(_) => f(&mut vec![0f32; len]),
+    })
+}
+
+/// The blocked loops over (row block, weight panel block) tasks for packed inputs `ap`.
+fn run_tasks(
+    w: &PackedWeights,
+    ap: &[f32],
+    m: usize,
+    c: &mut [f32],
+    accumulate: bool,
+    parallel: bool,
+) {
+    let (n, k) = (w.n, w.k);
+    let row_panels = m.div_ceil(NR);
     let panels = n.div_ceil(MR);
     // Tasks cover (row block, column block) pairs, row-block-major so that neighbouring tasks,
     // which rayon tends to give the same thread, share their input rows.
@@ -145,12 +243,13 @@ pub(crate) fn gemm(
         for k0 in (0..k).step_by(KC) {
             let kc = KC.min(k - k0);
             let load_c = accumulate || k0 > 0;
-            for ri in r0..r1 {
-                let rows = NR.min(m - ri * NR);
-                let apanel = &ap[ri * k * NR + k0 * NR..];
-                for pi in first..last {
-                    let wpanel = &w.data[pi * k * MR + k0 * MR..];
-                    let cols = MR.min(n - pi * MR);
+            // The weight k-slice (kc x 32) stays in L1 while the input panels stream past it.
+            for pi in first..last {
+                let wpanel = &w.data[pi * k * MR + k0 * MR..];
+                let cols = MR.min(n - pi * MR);
+                for ri in r0..r1 {
+                    let rows = NR.min(m - ri * NR);
+                    let apanel = &ap[ri * k * NR + k0 * NR..];
                     // SAFETY: `available()` checked the CPU features. The kernel reads kc*32
                     // values of wpanel and kc*12 of apanel (inside the packed buffers) and
                     // touches c[(ri*12 + i)*n + pi*32 + j] for i < rows, j < cols: inside c, and
@@ -171,12 +270,11 @@ pub(crate) fn gemm(
             }
         }
     };
-    if tasks.len() > 1 && m * n * k >= 1 << 21 {
+    if parallel && tasks.len() > 1 {
         tasks.par_iter().for_each(run);
     } else {
         tasks.iter().for_each(run);
     }
-    true
 }
 
 /// c[i*ldc + j] (+)= sum_p w[p*32 + j] * a[p*12 + i] for i < rows, j < cols.
@@ -196,6 +294,10 @@ unsafe fn kernel(
     use std::arch::x86_64::*;
     let mut acc = [[_mm512_setzero_ps(); 2]; NR];
     for p in 0..kc {
+        // Software prefetch a few k-steps ahead measured ~9% faster than the hardware prefetcher
+        // alone (prefetches past the end of a buffer are harmless hints).
+        _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add((p + PREFETCH) * MR) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PREFETCH) * NR) as *const i8);
         let w0 = _mm512_loadu_ps(w.add(p * MR));
         let w1 = _mm512_loadu_ps(w.add(p * MR + 16));
         let ar = a.add(p * NR);
@@ -268,6 +370,9 @@ mod tests {
                 .collect();
             let pw = PackedWeights::pack(&w, n, k);
             assert_eq!(pw.unpack(), w);
+            // Packing the transpose through strides gives the transposed values.
+            let tu = PackedWeights::pack_strided(&w, k, n, 1, k, 0).unpack();
+            assert!((0..n * k).all(|i| tu[(i % k) * n + i / k] == w[i]));
             for accumulate in [false, true] {
                 let mut c = vec![0.5f32; m * n];
                 assert!(gemm(&pw, &a, m, &mut c, accumulate));

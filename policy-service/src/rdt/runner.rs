@@ -176,8 +176,13 @@ impl RdtRunner {
     /// Writes seeded random f32 weights for `cfg` as safetensors in the official layout;
     /// returns the number of tensors written.
     pub fn init_weights(cfg: RunnerConfig, seed: u64, out: &Path) -> Result<usize> {
-        let vs = VarStore::random(seed, DType::F32, &Device::Cpu);
-        drop(Self::build(&vs.root(), cfg, RunnerOptions::default())?);
+        let vs = VarStore::random_recorded(seed, DType::F32, &Device::Cpu);
+        // Plain weights: packing them for the GEMM would only cost time and memory here.
+        let opts = RunnerOptions {
+            gemm: Gemm::Candle,
+            ..RunnerOptions::default()
+        };
+        drop(Self::build(&vs.root(), cfg, opts)?);
         let tensors = vs.finish()?;
         save_safetensors(&tensors, out)?;
         Ok(tensors.len())

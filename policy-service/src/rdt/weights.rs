@@ -231,6 +231,8 @@ struct DictBacking {
 
 struct RandomBacking {
     seed: u64,
+    /// Keep what was produced, for writing it out (otherwise the model holds the only copy).
+    record: bool,
     produced: Vec<(String, Tensor)>,
 }
 
@@ -264,9 +266,19 @@ impl VarStore {
     /// Tensors are drawn from a generator seeded per tensor name, so the values of a tensor do not
     /// depend on the order modules are built in.
     pub fn random(seed: u64, dtype: DType, device: &Device) -> VarStore {
+        Self::random_inner(seed, dtype, device, false)
+    }
+
+    /// [`VarStore::random`], also keeping every tensor so [`VarStore::finish`] returns them.
+    pub fn random_recorded(seed: u64, dtype: DType, device: &Device) -> VarStore {
+        Self::random_inner(seed, dtype, device, true)
+    }
+
+    fn random_inner(seed: u64, dtype: DType, device: &Device, record: bool) -> VarStore {
         VarStore {
             backing: RefCell::new(Backing::Random(RandomBacking {
                 seed,
+                record,
                 produced: Vec::new(),
             })),
             dtype,
@@ -333,14 +345,17 @@ impl VarStore {
                         name: name.clone(),
                         source,
                     })?;
-                r.produced.push((name, t.clone()));
+                if r.record {
+                    r.produced.push((name, t.clone()));
+                }
                 Ok(t)
             }
         }
     }
 
     /// Ends construction. For file weights: fails with one error listing every missing,
-    /// unexpected and mis-shaped tensor. For random weights: returns them in the order built.
+    /// unexpected and mis-shaped tensor. For recorded random weights: returns them in the order
+    /// built (empty otherwise).
     pub fn finish(self) -> Result<Vec<(String, Tensor)>> {
         match self.backing.into_inner() {
             Backing::Random(r) => Ok(r.produced),
@@ -562,7 +577,7 @@ mod tests {
     #[test]
     fn random_init_is_seeded_per_name() {
         let make = |seed, order: &[&str]| {
-            let vs = VarStore::random(seed, DType::F32, &Device::Cpu);
+            let vs = VarStore::random_recorded(seed, DType::F32, &Device::Cpu);
             for n in order {
                 vs.root().get(n, &[CHUNK + 7], Init::FanIn(4)).unwrap();
             }
