@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use super::config::NormKind;
 use super::linear::Gemm;
 use super::norm::EPS;
-use super::packed::{self, PackedWeights};
+use super::packed::{self, PackedInput, PackedWeights};
 
 /// Runs `f` on the contiguous f32 data of CPU tensors; `None` if any is not an f32 CPU tensor
 /// with a contiguous layout (the caller then takes the generic path).
@@ -127,53 +127,10 @@ fn lane_sum(v: &[f32]) -> f32 {
     s
 }
 
-#[inline(always)]
-fn lane_max(v: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; LANES];
-    let chunks = v.chunks_exact(LANES);
-    let rem = chunks.remainder();
-    for c in chunks {
-        for i in 0..LANES {
-            acc[i] = if c[i] > acc[i] { c[i] } else { acc[i] };
-        }
-    }
-    let mut m = f32::NEG_INFINITY;
-    for &r in rem.iter().chain(acc.iter()) {
-        m = if r > m { r } else { m };
-    }
-    m
-}
-
 multiversion! {
     fn gelu_slice(v: &mut [f32]) {
         for x in v.iter_mut() {
             *x = gelu(*x);
-        }
-    }
-}
-
-multiversion! {
-    /// Softmax of one row of scores after `x * scale + bias` (as SDPA scales q k^T), in place.
-    fn softmax_row(row: &mut [f32], scale: f32, bias: Option<&[f32]>) {
-        match bias {
-            Some(b) => {
-                for (x, b) in row.iter_mut().zip(b) {
-                    *x = *x * scale + b;
-                }
-            }
-            None => {
-                for x in row.iter_mut() {
-                    *x *= scale;
-                }
-            }
-        }
-        let m = lane_max(row);
-        for x in row.iter_mut() {
-            *x = exp(*x - m);
-        }
-        let inv = 1.0 / lane_sum(row);
-        for x in row.iter_mut() {
-            *x *= inv;
         }
     }
 }
@@ -424,15 +381,16 @@ impl Heads<'_> {
 }
 
 /// Keys and values of one condition packed per (batch item, head) for [`attention_packed`]:
-/// K_h as an (l x hd) and V_h^T as an (hd x l) weight matrix of the packed GEMM, so that
-/// `S = Q K_h^T` and `O = S V_h` are both "input times weight^T" products.
+/// K_h as a packed (l x hd) input and V_h^T as a packed (hd x l) weight, so that both products
+/// of a step, `S^T = K_h Q_h^T` and `O = S V_h`, run on the packed GEMM with nothing of the
+/// condition repacked per step.
 #[derive(Debug)]
 pub(crate) struct PackedKv {
     batch: usize,
     l: usize,
     heads: usize,
     hd: usize,
-    k: Vec<PackedWeights>,
+    k: Vec<PackedInput>,
     vt: Vec<PackedWeights>,
 }
 
@@ -456,12 +414,12 @@ impl PackedKv {
             let ko = bi * l * k.row_stride + k.col + h * hd;
             let vo = bi * l * v.row_stride + v.col + h * hd;
             (
-                PackedWeights::pack_strided(k.data, l, hd, k.row_stride, 1, ko),
+                PackedInput::pack_strided(k.data, l, hd, k.row_stride, 1, ko),
                 PackedWeights::pack_strided(v.data, hd, l, 1, v.row_stride, vo),
             )
         };
         let tasks = batch * heads;
-        let packed: Vec<(PackedWeights, PackedWeights)> =
+        let packed: Vec<(PackedInput, PackedWeights)> =
             if tasks > 1 && l * width * batch >= PAR_MIN_ELEMS {
                 (0..tasks).into_par_iter().map(one).collect()
             } else {
@@ -479,14 +437,46 @@ impl PackedKv {
     }
 }
 
+thread_local! {
+    /// (S^T, packed S) of the head being computed on this thread.
+    static ATTENTION_SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
 /// Whether the packed attention kernels run on this CPU.
 pub(crate) fn attention_available() -> bool {
     packed::available()
 }
 
+multiversion! {
+    /// One key row of S^T: `x * scale + bias`, folded into the running column maxima.
+    fn scale_bias_max(row: &mut [f32], scale: f32, bias: f32, colmax: &mut [f32]) {
+        for (x, m) in row.iter_mut().zip(colmax.iter_mut()) {
+            *x = *x * scale + bias;
+            *m = if *x > *m { *x } else { *m };
+        }
+    }
+}
+
+multiversion! {
+    /// One key row of S^T: exp(x - column max) into `out`, added to the column sums.
+    fn exp_sum(row: &[f32], colmax: &[f32], colsum: &mut [f32], out: &mut [f32]) {
+        for (((x, m), s), o) in row.iter().zip(colmax).zip(colsum.iter_mut()).zip(out.iter_mut()) {
+            let e = exp(*x - *m);
+            *s += e;
+            *o = e;
+        }
+    }
+}
+
 /// softmax(q k^T * scale + bias) v for every batch item and head, q having `n` tokens per batch
 /// item and `bias` being (batch, l). Returns (batch, n, heads * hd). Needs
 /// [`attention_available`].
+///
+/// Per head the scores are computed transposed, S^T (l x n), so the softmax over keys runs down
+/// columns with the n queries in vector lanes; the exponentials are written straight into the
+/// packed input layout of S for the second product, and the 1/sum normalisation is applied to
+/// the (n x hd) result instead of the (n x l) probabilities.
 pub(crate) fn attention_packed(
     q: Heads,
     kv: &PackedKv,
@@ -504,25 +494,50 @@ pub(crate) fn attention_packed(
         bias.is_none_or(|b| b.len() >= batch * l),
         "attention: bias shorter than (batch, l)"
     );
+    const P: usize = packed::INPUT_PANEL_ROWS;
     let task = |bh: usize| -> Vec<f32> {
         let (bi, h) = (bh / heads, bh % heads);
-        let mut qh = Vec::with_capacity(n * hd);
-        for t in 0..n {
-            let o = (bi * n + t) * q.row_stride + q.col + h * hd;
-            qh.extend_from_slice(&q.data[o..o + hd]);
-        }
-        let mut s = vec![0f32; n * l];
-        let mut o = vec![0f32; n * hd];
-        let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
-        let done = packed::gemm_with(&kv.k[bh], &qh, n, &mut s, false, false);
-        for row in s.chunks_exact_mut(l.max(1)) {
-            softmax_row(row, scale, b);
-        }
-        let done = done && packed::gemm_with(&kv.vt[bh], &s, n, &mut o, false, false);
-        assert!(
-            done,
-            "attention_packed called where attention_available() is false"
+        let qw = PackedWeights::pack_strided(
+            q.data,
+            n,
+            hd,
+            q.row_stride,
+            1,
+            bi * n * q.row_stride + q.col + h * hd,
         );
+        let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
+        let panels = n.div_ceil(P);
+        let mut colmax = vec![f32::NEG_INFINITY; n];
+        let mut colsum = vec![0f32; n];
+        let mut e = vec![0f32; panels * P];
+        let mut o = vec![0f32; n * hd];
+        // Scores and probabilities live in per-thread buffers reused across heads and steps.
+        ATTENTION_SCRATCH.with_borrow_mut(|(st, sp)| {
+            st.resize(l * n, 0.0);
+            sp.resize(PackedInput::layout_len(n, l), 0.0);
+            let ok = packed::gemm_packed_serial(&qw, &kv.k[bh], st, false);
+            for (li, row) in st.chunks_exact_mut(n.max(1)).enumerate() {
+                scale_bias_max(row, scale, b.map_or(0.0, |b| b[li]), &mut colmax);
+            }
+            for (li, row) in st.chunks_exact(n.max(1)).enumerate() {
+                exp_sum(row, &colmax, &mut colsum, &mut e[..n]);
+                for ri in 0..panels {
+                    let dst = ri * l * P + li * P;
+                    sp[dst..dst + P].copy_from_slice(&e[ri * P..(ri + 1) * P]);
+                }
+            }
+            let ok = ok && packed::gemm_layout_serial(&kv.vt[bh], n, l, sp, &mut o, false);
+            assert!(
+                ok,
+                "attention_packed called where attention_available() is false"
+            );
+        });
+        for (row, s) in o.chunks_exact_mut(hd.max(1)).zip(&colsum) {
+            let inv = 1.0 / s;
+            for v in row.iter_mut() {
+                *v *= inv;
+            }
+        }
         o
     };
     let tasks = batch * heads;
@@ -685,18 +700,6 @@ mod tests {
                 v[0]
             );
         }
-    }
-
-    #[test]
-    fn softmax_handles_masks() {
-        let mut row = [1f32, 2., 3., 4.];
-        softmax_row(&mut row, 1.0, Some(&[0., f32::NEG_INFINITY, 0., 0.]));
-        let e = [1f64.exp(), 0.0, 3f64.exp(), 4f64.exp()];
-        let s: f64 = e.iter().sum();
-        for (a, b) in row.iter().zip(e) {
-            assert!((*a as f64 - b / s).abs() < 1e-7);
-        }
-        assert_eq!(row[1], 0.0);
     }
 
     #[test]

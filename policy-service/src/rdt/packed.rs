@@ -134,6 +134,87 @@ impl SharedMut {
     }
 }
 
+/// Input rows per panel of a [`PackedInput`].
+pub(crate) const INPUT_PANEL_ROWS: usize = NR;
+
+/// An (m x k) input matrix in panel layout `[ceil(m/12)][k][12]`, zero-padded: element (i, p)
+/// at `(i / 12) * k * 12 + p * 12 + i % 12`. Inputs used many times (attention keys) are packed
+/// once; [`gemm`] packs its input on the fly.
+#[derive(Debug, Clone)]
+pub(crate) struct PackedInput {
+    m: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+/// Writes the panel layout of the (m x k) matrix with element (i, p) at `a[offset + i*rs + p*cs]`.
+#[allow(clippy::too_many_arguments)]
+fn fill_input(
+    dst: &mut [f32],
+    a: &[f32],
+    m: usize,
+    k: usize,
+    rs: usize,
+    cs: usize,
+    offset: usize,
+    parallel: bool,
+) {
+    if m > 0 && k > 0 {
+        let last = offset + (m - 1) * rs + (k - 1) * cs;
+        assert!(
+            last < a.len(),
+            "packed input: index {last} outside {}",
+            a.len()
+        );
+    }
+    let fill = |ri: usize, panel: &mut [f32]| {
+        let rows = NR.min(m - ri * NR);
+        let base = offset + ri * NR * rs;
+        for (p, d) in panel.chunks_exact_mut(NR).enumerate() {
+            for (r, v) in d.iter_mut().enumerate() {
+                *v = if r < rows {
+                    a[base + r * rs + p * cs]
+                } else {
+                    0.0
+                };
+            }
+        }
+    };
+    if k == 0 {
+        return;
+    }
+    if parallel {
+        dst.par_chunks_mut(k * NR)
+            .enumerate()
+            .for_each(|(ri, panel)| fill(ri, panel));
+    } else {
+        dst.chunks_mut(k * NR)
+            .enumerate()
+            .for_each(|(ri, panel)| fill(ri, panel));
+    }
+}
+
+impl PackedInput {
+    /// Values a panel layout of (m x k) holds.
+    pub(crate) fn layout_len(m: usize, k: usize) -> usize {
+        m.div_ceil(NR) * k * NR
+    }
+
+    /// Packs the (m x k) matrix with element (i, p) at `a[offset + i*rs + p*cs]`.
+    pub(crate) fn pack_strided(
+        a: &[f32],
+        m: usize,
+        k: usize,
+        rs: usize,
+        cs: usize,
+        offset: usize,
+    ) -> PackedInput {
+        let mut data = vec![0f32; Self::layout_len(m, k)];
+        fill_input(&mut data, a, m, k, rs, cs, offset, m * k >= 1 << 18);
+        PackedInput { m, k, data }
+    }
+}
+
 /// c (m x n) = [c +] a (m x k) W^T. Returns false (c untouched) where [`available`] is false.
 pub(crate) fn gemm(
     w: &PackedWeights,
@@ -141,19 +222,6 @@ pub(crate) fn gemm(
     m: usize,
     c: &mut [f32],
     accumulate: bool,
-) -> bool {
-    gemm_with(w, a, m, c, accumulate, true)
-}
-
-/// [`gemm`]; only on the calling thread when `parallel` is false (for callers that already split
-/// their work across threads, like attention over heads).
-pub(crate) fn gemm_with(
-    w: &PackedWeights,
-    a: &[f32],
-    m: usize,
-    c: &mut [f32],
-    accumulate: bool,
-    parallel: bool,
 ) -> bool {
     let (n, k) = (w.n, w.k);
     assert!(
@@ -172,31 +240,58 @@ pub(crate) fn gemm_with(
         }
         return true;
     }
-    // Input panels `[ceil(m/12)][k][12]`, zero-padded rows, in a buffer reused across calls
-    // (fresh pages for a 36 MB panel set would be zeroed by the kernel on every call).
-    let row_panels = m.div_ceil(NR);
-    let parallel = parallel && m * n * k >= 1 << 21;
-    with_scratch(row_panels * k * NR, |ap| {
-        let fill = |ri: usize, panel: &mut [f32]| {
-            let rows = NR.min(m - ri * NR);
-            let base = ri * NR * k;
-            for (p, dst) in panel.chunks_exact_mut(NR).enumerate() {
-                for (r, d) in dst.iter_mut().enumerate() {
-                    *d = if r < rows { a[base + r * k + p] } else { 0.0 };
-                }
-            }
-        };
-        if parallel {
-            ap.par_chunks_mut(k * NR)
-                .enumerate()
-                .for_each(|(ri, panel)| fill(ri, panel));
-        } else {
-            ap.chunks_mut(k * NR)
-                .enumerate()
-                .for_each(|(ri, panel)| fill(ri, panel));
-        }
+    // The input panels go to a buffer reused across calls (fresh pages for a 36 MB panel set
+    // would be zeroed by the kernel on every call).
+    let parallel = m * n * k >= 1 << 21;
+    with_scratch(PackedInput::layout_len(m, k), |ap| {
+        fill_input(ap, a, m, k, k, 1, 0, parallel);
         run_tasks(w, ap, m, c, accumulate, parallel);
     });
+    true
+}
+
+/// c (a.m x w.n) = [c +] a W^T for an input packed beforehand, on the calling thread only
+/// (for callers that split their work across threads, like attention over heads).
+pub(crate) fn gemm_packed_serial(
+    w: &PackedWeights,
+    a: &PackedInput,
+    c: &mut [f32],
+    accumulate: bool,
+) -> bool {
+    gemm_layout_serial(w, a.m, a.k, &a.data, c, accumulate)
+}
+
+/// [`gemm_packed_serial`] for an (m x k) input given directly in the panel layout.
+pub(crate) fn gemm_layout_serial(
+    w: &PackedWeights,
+    m: usize,
+    k: usize,
+    layout: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) -> bool {
+    assert_eq!(k, w.k, "packed gemm: input and weight disagree on k");
+    assert!(
+        layout.len() >= PackedInput::layout_len(m, k),
+        "packed gemm: input layout too short"
+    );
+    assert!(
+        c.len() >= m * w.n,
+        "packed gemm: output shorter than its shape"
+    );
+    if !available() {
+        return false;
+    }
+    if m == 0 || w.n == 0 {
+        return true;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * w.n].fill(0.0);
+        }
+        return true;
+    }
+    run_tasks(w, layout, m, c, accumulate, false);
     true
 }
 
@@ -376,6 +471,10 @@ mod tests {
             for accumulate in [false, true] {
                 let mut c = vec![0.5f32; m * n];
                 assert!(gemm(&pw, &a, m, &mut c, accumulate));
+                let mut c2 = vec![0.5f32; m * n];
+                let pa = PackedInput::pack_strided(&a, m, k, k, 1, 0);
+                assert!(gemm_packed_serial(&pw, &pa, &mut c2, accumulate));
+                assert_eq!(c, c2);
                 for i in 0..m {
                     for j in 0..n {
                         let base = if accumulate { 0.5 } else { 0.0 };
