@@ -247,8 +247,38 @@ impl CrossAttention {
 
     /// K/V of condition tokens `c` (B, L, H) with an optional (B, L) mask.
     pub fn cond_kv(&self, c: &Tensor, mask: Option<&Tensor>) -> Result<CondKv> {
-        let projected = self.kv.forward(c)?;
         let bias = mask.map(mask_bias).transpose()?;
+        let (b, l, h) = c.dims3()?;
+        let (heads, hd) = (self.heads, h / self.heads);
+        if cpu::attention_available() {
+            // Project into a reused buffer and pack from it: no (B, L, 2H) tensor is allocated.
+            let packed = self
+                .kv
+                .forward_scratch(c, |projected| {
+                    cpu::with_f32(&[self.k_norm.weight()], |w| {
+                        PackedKv::pack_normed(
+                            projected,
+                            None,
+                            b,
+                            l,
+                            heads,
+                            hd,
+                            w[0],
+                            self.k_norm.kind(),
+                        )
+                    })
+                })?
+                .flatten();
+            if let Some(p) = packed {
+                return Ok(CondKv {
+                    repr: KvRepr::Packed(Arc::new(p)),
+                    batch: b,
+                    len: l,
+                    bias,
+                });
+            }
+        }
+        let projected = self.kv.forward(c)?;
         self.cond_kv_from_projected(&projected, None, bias)
     }
 
@@ -280,20 +310,8 @@ impl CrossAttention {
         let fast = cpu::attention_available()
             .then(|| {
                 cpu::with_f32(&ts, |s| {
-                    let seg = [Segment {
-                        start: 0,
-                        end: h,
-                        chunk: hd,
-                        weight: s[1],
-                    }];
-                    let add = add_c.as_ref().map(|_| (s[2], l));
-                    let kv = cpu::norm_segments(s[0], c2, &seg, self.k_norm.kind(), add);
-                    let at = |col| Heads {
-                        data: &kv,
-                        row_stride: c2,
-                        col,
-                    };
-                    PackedKv::pack(at(0), at(h), b, l, heads, hd)
+                    let add = add_c.as_ref().map(|_| s[2]);
+                    PackedKv::pack_normed(s[0], add, b, l, heads, hd, s[1], self.k_norm.kind())
                 })
             })
             .flatten();

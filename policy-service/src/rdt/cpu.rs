@@ -281,11 +281,72 @@ pub(crate) fn linear(
     act: Act,
 ) -> Vec<f32> {
     let mut out = vec![0f32; rows * n];
+    linear_into(&mut out, backend, w, x, rows, k, n, bias, residual, act);
+    out
+}
+
+thread_local! {
+    /// Output buffer of [`linear_scratch`], reused so large one-off projections do not pay for
+    /// fresh pages every call.
+    static LINEAR_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// [`linear`] into a per-thread buffer that `f` reads (for outputs consumed at once, like the
+/// image K/V projections that are packed right after).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_scratch<R>(
+    backend: Gemm,
+    w: WeightRef,
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+    bias: Option<&[f32]>,
+    f: impl FnOnce(&[f32]) -> R,
+) -> R {
+    LINEAR_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => {
+            if buf.len() < rows * n {
+                buf.resize(rows * n, 0.0);
+            }
+            let out = &mut buf[..rows * n];
+            linear_into(out, backend, w, x, rows, k, n, bias, None, Act::Identity);
+            f(out)
+        }
+        Err(_) => f(&linear(
+            backend,
+            w,
+            x,
+            rows,
+            k,
+            n,
+            bias,
+            None,
+            Act::Identity,
+        )),
+    })
+}
+
+/// [`linear`] writing every element of `out` (rows x n).
+#[allow(clippy::too_many_arguments)]
+fn linear_into(
+    out: &mut [f32],
+    backend: Gemm,
+    w: WeightRef,
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+    bias: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Act,
+) {
     let init = bias.is_some() || (residual.is_some() && act == Act::Identity);
     if init {
         for (i, row) in out.chunks_exact_mut(n).enumerate() {
-            if let Some(b) = bias {
-                row.copy_from_slice(b);
+            match bias {
+                Some(b) => row.copy_from_slice(b),
+                None => row.fill(0.0),
             }
             if let (Some(r), Act::Identity) = (residual, act) {
                 add_assign(row, &r[i * n..(i + 1) * n]);
@@ -293,21 +354,20 @@ pub(crate) fn linear(
         }
     }
     match w {
-        WeightRef::Packed(p) if packed::gemm(p, x, rows, &mut out, init) => {}
-        WeightRef::Packed(p) => sgemm_nt(backend, rows, n, k, x, &p.unpack(), &mut out, init),
-        WeightRef::Plain(w) => sgemm_nt(backend, rows, n, k, x, w, &mut out, init),
+        WeightRef::Packed(p) if packed::gemm(p, x, rows, out, init) => {}
+        WeightRef::Packed(p) => sgemm_nt(backend, rows, n, k, x, &p.unpack(), out, init),
+        WeightRef::Plain(w) => sgemm_nt(backend, rows, n, k, x, w, out, init),
     }
     if act == Act::Gelu {
         if out.len() >= PAR_MIN_ELEMS {
             out.par_chunks_mut(PAR_MIN_ELEMS / 4).for_each(gelu_slice);
         } else {
-            gelu_slice(&mut out);
+            gelu_slice(out);
         }
         if let Some(r) = residual {
-            add_assign(&mut out, r);
+            add_assign(out, r);
         }
     }
-    out
 }
 
 /// Columns `[start, end)` of each row are normalised in chunks of `chunk` with `weight`.
@@ -441,6 +501,81 @@ thread_local! {
     /// (S^T, packed S) of the head being computed on this thread.
     static ATTENTION_SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
         const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+impl PackedKv {
+    /// Packs the K/V of a projected condition `kv` (batch*l rows of [k | v], width 2*heads*hd)
+    /// in one pass: `add` (rows repeating every `l`) is added first, then K is normalised per
+    /// head with `k_norm`, as [`norm_segments`] would, without materialising the normalised copy.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn pack_normed(
+        kv: &[f32],
+        add: Option<&[f32]>,
+        batch: usize,
+        l: usize,
+        heads: usize,
+        hd: usize,
+        k_norm: &[f32],
+        kind: NormKind,
+    ) -> PackedKv {
+        let width = heads * hd;
+        let row = 2 * width;
+        assert!(
+            kv.len() >= batch * l * row,
+            "PackedKv: kv shorter than its shape"
+        );
+        assert!(
+            add.is_none_or(|a| a.len() >= l * row),
+            "PackedKv: add shorter than (l, 2H)"
+        );
+        assert!(k_norm.len() >= hd, "PackedKv: k_norm shorter than head_dim");
+        let true_rms = kind == NormKind::TrueRms;
+        let value = |bi: usize, t: usize, c: usize| -> f32 {
+            let v = kv[(bi * l + t) * row + c];
+            match add {
+                Some(a) => v + a[t * row + c],
+                None => v,
+            }
+        };
+        let one = |bh: usize| {
+            let (bi, h) = (bh / heads, bh % heads);
+            let k = PackedInput::from_rows(l, hd, |t, out| {
+                let mut raw = [0f32; 256];
+                let raw = &mut raw[..hd.min(256)];
+                if hd <= 256 {
+                    for (d, r) in raw.iter_mut().enumerate() {
+                        *r = value(bi, t, h * hd + d);
+                    }
+                    norm_chunk(raw, &k_norm[..hd], out, true_rms);
+                } else {
+                    let src: Vec<f32> = (0..hd).map(|d| value(bi, t, h * hd + d)).collect();
+                    norm_chunk(&src, &k_norm[..hd], out, true_rms);
+                }
+            });
+            let vt = PackedWeights::from_columns(hd, l, |t, col| {
+                for (d, c) in col.iter_mut().enumerate() {
+                    *c = value(bi, t, width + h * hd + d);
+                }
+            });
+            (k, vt)
+        };
+        let tasks = batch * heads;
+        let packed: Vec<(PackedInput, PackedWeights)> =
+            if tasks > 1 && l * width * batch >= PAR_MIN_ELEMS {
+                (0..tasks).into_par_iter().map(one).collect()
+            } else {
+                (0..tasks).map(one).collect()
+            };
+        let (k, vt) = packed.into_iter().unzip();
+        PackedKv {
+            batch,
+            l,
+            heads,
+            hd,
+            k,
+            vt,
+        }
+    }
 }
 
 /// Whether the packed attention kernels run on this CPU.

@@ -182,6 +182,41 @@ impl Linear {
         self.apply(x, None, Act::Identity, None)
     }
 
+    /// `x W^T + b` into a per-thread buffer handed to `f`, for outputs consumed at once (the
+    /// image K/V, packed right after). `None` where the CPU f32 path does not apply.
+    pub(crate) fn forward_scratch<R>(
+        &self,
+        x: &Tensor,
+        f: impl FnOnce(&[f32]) -> R,
+    ) -> Result<Option<R>> {
+        let (n, k) = (self.out_dim, self.in_dim);
+        if x.dims().last() != Some(&k) {
+            return Err(RdtError::from(candle_core::Error::ShapeMismatchBinaryOp {
+                lhs: x.shape().clone(),
+                rhs: (n, k).into(),
+                op: "linear",
+            }));
+        }
+        let rows = x.elem_count() / k.max(1);
+        let x = x.contiguous()?;
+        let plain = match &self.weight {
+            Weight::Plain(w) => Some(w.contiguous()?),
+            Weight::Packed(_) => None,
+        };
+        let mut ts: Vec<&Tensor> = vec![&x];
+        ts.extend(plain.as_ref());
+        ts.extend(self.bias.as_ref());
+        Ok(cpu::with_f32(&ts, |s| {
+            let mut it = s[1..].iter();
+            let w = match &self.weight {
+                Weight::Plain(_) => WeightRef::Plain(it.next().expect("weight slice")),
+                Weight::Packed(p) => WeightRef::Packed(p),
+            };
+            let b = self.bias.as_ref().and_then(|_| it.next().copied());
+            cpu::linear_scratch(self.gemm, w, s[0], rows, k, n, b, f)
+        }))
+    }
+
     /// `act(x W^T + b) + residual`, fused into one pass around the GEMM on the CPU.
     pub fn forward_fused(&self, x: &Tensor, act: Act, residual: Option<&Tensor>) -> Result<Tensor> {
         self.apply(x, self.bias.as_ref(), act, residual)

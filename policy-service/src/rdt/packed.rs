@@ -107,6 +107,29 @@ impl PackedWeights {
         PackedWeights { n, k, data }
     }
 
+    /// Builds the (n x k) matrix column by column: `fill(p, col)` writes the n values of column
+    /// p (e.g. one token of V, giving V^T).
+    pub fn from_columns(
+        n: usize,
+        k: usize,
+        fill: impl Fn(usize, &mut [f32]) + Sync,
+    ) -> PackedWeights {
+        let panels = n.div_ceil(MR);
+        let mut data = vec![0f32; panels * k * MR];
+        if data.is_empty() {
+            return PackedWeights { n, k, data };
+        }
+        let mut col = vec![0f32; panels * MR];
+        for p in 0..k {
+            fill(p, &mut col[..n]);
+            for pi in 0..panels {
+                let dst = pi * k * MR + p * MR;
+                data[dst..dst + MR].copy_from_slice(&col[pi * MR..(pi + 1) * MR]);
+            }
+        }
+        PackedWeights { n, k, data }
+    }
+
     /// Back to (n x k) row-major.
     pub fn unpack(&self) -> Vec<f32> {
         let mut w = vec![0f32; self.n * self.k];
@@ -195,6 +218,24 @@ fn fill_input(
 }
 
 impl PackedInput {
+    /// Builds the (m x k) input row by row: `fill(i, row)` writes the k values of row i.
+    pub(crate) fn from_rows(
+        m: usize,
+        k: usize,
+        fill: impl Fn(usize, &mut [f32]) + Sync,
+    ) -> PackedInput {
+        let mut data = vec![0f32; Self::layout_len(m, k)];
+        let mut row = vec![0f32; k];
+        for i in 0..m {
+            fill(i, &mut row);
+            let base = (i / NR) * k * NR + i % NR;
+            for (p, &v) in row.iter().enumerate() {
+                data[base + p * NR] = v;
+            }
+        }
+        PackedInput { m, k, data }
+    }
+
     /// Values a panel layout of (m x k) holds.
     pub(crate) fn layout_len(m: usize, k: usize) -> usize {
         m.div_ceil(NR) * k * NR
@@ -465,6 +506,15 @@ mod tests {
                 .collect();
             let pw = PackedWeights::pack(&w, n, k);
             assert_eq!(pw.unpack(), w);
+            let fc = PackedWeights::from_columns(n, k, |p, col| {
+                for (j, v) in col.iter_mut().enumerate() {
+                    *v = w[j * k + p];
+                }
+            });
+            assert_eq!(fc.unpack(), w);
+            let fr =
+                PackedInput::from_rows(n, k, |j, row| row.copy_from_slice(&w[j * k..(j + 1) * k]));
+            assert_eq!(fr.data, PackedInput::pack_strided(&w, n, k, k, 1, 0).data);
             // Packing the transpose through strides gives the transposed values.
             let tu = PackedWeights::pack_strided(&w, k, n, 1, k, 0).unpack();
             assert!((0..n * k).all(|i| tu[(i % k) * n + i / k] == w[i]));
