@@ -69,6 +69,8 @@ pub struct BenchRow {
     pub speedup_vs_official: Option<f64>,
     /// For bf16 rows: max |bf16 - f32| of the predicted actions.
     pub max_abs_vs_f32: Option<f64>,
+    /// For bf16 rows: max |f32 actions|, the scale of that error.
+    pub f32_abs_max: Option<f64>,
 }
 
 /// Official PyTorch timings on this kind of machine (issue 3): (model, op) -> seconds range.
@@ -120,7 +122,7 @@ impl Emitter<'_> {
         if !self.json {
             writeln!(
                 self.out,
-                "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>13} {:>8} {:>12}",
+                "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>13} {:>8} {:>18}",
                 "model",
                 "op",
                 "gemm",
@@ -129,7 +131,7 @@ impl Emitter<'_> {
                 "peak_rss_mib",
                 "official_s",
                 "speedup",
-                "max_abs_f32"
+                "bf16_err_vs_f32"
             )?;
         }
         Ok(())
@@ -152,7 +154,7 @@ impl Emitter<'_> {
             });
             writeln!(
                 self.out,
-                "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>13} {:>8} {:>12}",
+                "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>13} {:>8} {:>18}",
                 row.model,
                 row.op,
                 row.gemm,
@@ -162,8 +164,11 @@ impl Emitter<'_> {
                 off,
                 row.speedup_vs_official
                     .map_or("-".into(), |s| format!("{s:.2}x")),
-                row.max_abs_vs_f32
-                    .map_or("-".into(), |e| format!("{e:.2e}")),
+                match (row.max_abs_vs_f32, row.f32_abs_max) {
+                    (Some(e), Some(m)) => format!("{e:.2e} of {m:.2}"),
+                    (Some(e), None) => format!("{e:.2e}"),
+                    _ => "-".into(),
+                },
             )?;
         }
         self.out.flush()?;
@@ -305,17 +310,19 @@ pub fn run(
             let (action, secs) = timed(|| {
                 Ok(runner.predict(&inputs.conditions(ImageInput::Tokens(inputs.img.clone())))?)
             })?;
-            let err = match &f32_action {
-                Some(a) => Some(
-                    (action.to_dtype(DType::F32)? - a)?
-                        .abs()?
-                        .flatten_all()?
-                        .max(0)?
-                        .to_scalar::<f32>()? as f64,
-                ),
-                None => None,
+            let abs_max = |t: &Tensor| -> Result<f64, BenchError> {
+                Ok(t.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? as f64)
             };
-            em.emit(row(name, "predict", gemm, DType::BF16, secs, err))?;
+            let (err, scale) = match &f32_action {
+                Some(a) => (
+                    Some(abs_max(&(action.to_dtype(DType::F32)? - a)?)?),
+                    Some(abs_max(a)?),
+                ),
+                None => (None, None),
+            };
+            let mut r = row(name, "predict", gemm, DType::BF16, secs, err);
+            r.f32_abs_max = scale;
+            em.emit(r)?;
         }
     }
     Ok(em.rows)
@@ -340,6 +347,7 @@ fn row(
         official_seconds,
         speedup_vs_official: official_seconds.map(|(a, b)| (a + b) / 2.0 / seconds),
         max_abs_vs_f32: err,
+        f32_abs_max: None,
     }
 }
 

@@ -255,6 +255,19 @@ fn output_is_masked_and_seeded_noise_is_deterministic() {
 }
 
 #[test]
+fn generic_candle_path_matches_the_cpu_kernels() {
+    // f64 takes the plain candle ops (the path other devices use); f32 the fused CPU kernels.
+    let cfg = tiny();
+    let fast = RdtRunner::random(cfg.clone(), 4, &Device::Cpu, DType::F32).unwrap();
+    let generic = RdtRunner::random(cfg.clone(), 4, &Device::Cpu, DType::F64).unwrap();
+    let c = inputs(&cfg, &[3], 2);
+    let a = fast.predict(&c).unwrap();
+    let b = generic.predict(&c).unwrap().to_dtype(DType::F32).unwrap();
+    let d = max_abs(&a, &b);
+    assert!(d < 1e-4, "{d}");
+}
+
+#[test]
 fn bf16_runs_close_to_f32() {
     let cfg = tiny();
     let f = RdtRunner::random(cfg.clone(), 4, &Device::Cpu, DType::F32).unwrap();

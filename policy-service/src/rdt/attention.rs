@@ -15,7 +15,8 @@ use super::linear::{Act, Gemm, Linear};
 use super::norm::RmsNorm;
 use super::weights::VarPath;
 
-/// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors, with candle ops.
+/// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors, with candle ops. Half-precision
+/// inputs are computed in f32 and cast back, as torch's SDPA accumulates in float.
 fn attend_generic(
     q: &Tensor,
     k: &Tensor,
@@ -23,8 +24,16 @@ fn attend_generic(
     bias: Option<&Tensor>,
     scale: f64,
 ) -> Result<Tensor> {
-    let q = (q * scale)?;
-    let att = q.matmul(&k.t()?)?;
+    let dtype = q.dtype();
+    let up = |t: &Tensor| -> Result<Tensor> {
+        Ok(if matches!(dtype, DType::BF16 | DType::F16) {
+            t.to_dtype(DType::F32)?
+        } else {
+            t.clone()
+        })
+    };
+    let (q, k, v) = (up(q)?, up(k)?, up(v)?);
+    let att = (q.matmul(&k.t()?)? * scale)?;
     let att = match bias {
         Some(b) => {
             let (bsz, l) = b.dims2()?;
@@ -33,7 +42,7 @@ fn attend_generic(
         None => att,
     };
     let att = candle_nn::ops::softmax_last_dim(&att)?;
-    Ok(att.matmul(v)?)
+    Ok(att.matmul(&v)?.to_dtype(dtype)?)
 }
 
 /// Columns `[col, col + heads*hd)` of (B, T, W) as (B, heads, T, hd), contiguous.

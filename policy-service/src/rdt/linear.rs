@@ -288,6 +288,10 @@ impl Linear {
         };
         let y = match act {
             Act::Identity => y,
+            // In f32 for half types, as torch's vectorised GELU computes.
+            Act::Gelu if matches!(y.dtype(), DType::BF16 | DType::F16) => {
+                y.to_dtype(DType::F32)?.gelu()?.to_dtype(y.dtype())?
+            }
             Act::Gelu => y.gelu()?,
         };
         let y = y.reshape(out_dims)?;
