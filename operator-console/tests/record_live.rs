@@ -181,14 +181,17 @@ fn a_full_queue_drops_and_counts_instead_of_blocking() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("tiny-queue.mcap");
     let mut options = RecordOptions::new(ROBOT, &file);
-    // A queue of 4 messages / 1 MB cannot hold 42 camera frames offered at once.
+    // A queue of 4 messages / 1 MB cannot keep up with thousands of camera frames offered in a
+    // tight loop: offering is a copy, writing is compression and a file write, so the queue
+    // overflows however the two threads are scheduled (42 frames alone could all drain in time).
     options.queue_messages = 4;
     options.queue_bytes = 1 << 20;
     let recorder = Recorder::start_detached(options).unwrap();
-    let frames: Vec<WireSample> = session_messages(14)
+    let one_round: Vec<WireSample> = session_messages(14)
         .into_iter()
         .filter(|s| s.type_name == "foxglove.CompressedImage")
         .collect();
+    let frames: Vec<&WireSample> = (0..100).flat_map(|_| one_round.iter()).collect();
     let mut refused = 0;
     for s in &frames {
         if recorder
