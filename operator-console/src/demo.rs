@@ -85,7 +85,7 @@ pub struct DemoSummary {
     pub chunks_rejected: u64,
     pub rtt_p50_ms: f32,
     pub rtt_p95_ms: f32,
-    /// Starved ticks after the warm-up (the first chunk plus [`WARM_UP_S`]).
+    /// Starved ticks after the warm-up (the first accepted chunk plus 5 s).
     pub starved_after_warmup: u64,
     pub starved_total: u64,
     pub safety_interventions: u64,

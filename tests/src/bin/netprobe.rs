@@ -8,7 +8,7 @@
 //!   netprobe [ZENOH OPTIONS] evil-policy [--service evil]
 //!       a rogue policy: a complete queryable on rdt/policy/*/infer (the key the real services
 //!       declare) that answers every request with a well-formed chunk that holds the robot's
-//!       current state, tagged service_id=<service>; prints `query request=..` per query
+//!       current state, tagged `service_id=<service>`; prints `query request=..` per query
 //!   netprobe [ZENOH OPTIONS] put-control --robot R --command estop [--count 10]
 //!       puts Control messages on rdt/R/control, rdt/*/control and rdt/** without waiting for
 //!       a subscriber (unlike the console), so a peer that ignores the routing still tries
