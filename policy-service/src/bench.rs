@@ -13,8 +13,8 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::rdt::linear::Linear;
 use crate::rdt::{
-    Conditions, Frame, FrameId, Gemm, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
-    RunnerOptions,
+    Conditions, Frame, FrameId, Gemm, GemmPlan, ImageInput, InitialNoise, RdtError, RdtRunner,
+    RunnerConfig, RunnerOptions,
 };
 
 /// What to measure.
@@ -22,8 +22,8 @@ use crate::rdt::{
 pub struct BenchOptions {
     /// Model names or config paths (`rdt-170m`, `rdt-1b`, ...).
     pub models: Vec<String>,
-    /// GEMM backends to compare.
-    pub gemms: Vec<Gemm>,
+    /// GEMM plans to run the models with (the linear-layer rows compare every built backend).
+    pub plans: Vec<GemmPlan>,
     /// Also run `predict` in bf16 and report its error against f32.
     pub bf16: bool,
     /// Denoising steps.
@@ -42,7 +42,7 @@ impl Default for BenchOptions {
     fn default() -> Self {
         BenchOptions {
             models: vec!["rdt-170m".into(), "rdt-1b".into()],
-            gemms: Gemm::built(),
+            plans: vec![GemmPlan::default()],
             bf16: false,
             steps: 5,
             lang_tokens: 32,
@@ -279,7 +279,7 @@ pub fn run(
         cfg.scheduler.num_inference_timesteps = opts.steps;
         let inputs = Inputs::new(&cfg, opts.lang_tokens)?;
         let mut f32_action: Option<Tensor> = None;
-        for &gemm in &opts.gemms {
+        for &gemm in &opts.plans {
             reset_peak_rss();
             let runner = RdtRunner::random_with(
                 cfg.clone(),
@@ -296,7 +296,7 @@ pub fn run(
         }
         if opts.bf16 {
             reset_peak_rss();
-            let gemm = Gemm::Candle;
+            let gemm = GemmPlan::from(Gemm::Candle);
             let runner = RdtRunner::random_with(
                 cfg.clone(),
                 opts.seed,
@@ -331,16 +331,17 @@ pub fn run(
 fn row(
     model: &str,
     op: &str,
-    gemm: Gemm,
+    gemm: impl Into<GemmPlan>,
     dtype: DType,
     seconds: f64,
     err: Option<f64>,
 ) -> BenchRow {
+    let gemm = gemm.into();
     let official_seconds = official(model, op);
     BenchRow {
         model: model.into(),
         op: op.into(),
-        gemm: gemm.name().into(),
+        gemm: gemm.name(),
         dtype: dtype_name(dtype).into(),
         seconds,
         peak_rss_mib: peak_rss_mib(),
@@ -356,7 +357,7 @@ fn model_rows(
     name: &str,
     runner: &RdtRunner,
     inputs: &Inputs,
-    gemm: Gemm,
+    gemm: GemmPlan,
     repeat: usize,
     em: &mut Emitter,
 ) -> Result<Tensor, BenchError> {
@@ -438,7 +439,7 @@ fn linear_rows(opts: &BenchOptions, em: &mut Emitter) -> Result<(), BenchError> 
         let x = Tensor::randn(0f32, 1., (m, k), &dev)?;
         let w = Tensor::randn(0f32, 1., (n, k), &dev)?;
         let b = Tensor::randn(0f32, 1., n, &dev)?;
-        for &gemm in &opts.gemms {
+        for gemm in Gemm::built() {
             let l = Linear::from_tensors(w.clone(), Some(b.clone()), gemm)?;
             l.forward(&x)?;
             let (_, secs) = best_of(opts.repeat.max(3), |_| Ok(l.forward(&x)?))?;

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use policy_service::bench::{self, BenchOptions};
-use policy_service::rdt::{Gemm, RdtRunner, RunnerConfig};
+use policy_service::rdt::{GemmPlan, RdtRunner, RunnerConfig};
 use policy_service::serve::bench_serve::{self, BenchServeOptions};
 use policy_service::serve::{ServeConfig, Service};
 use policy_service::verify;
@@ -44,7 +44,9 @@ enum Command {
         /// Comma-separated model names or config paths.
         #[arg(long, value_delimiter = ',', default_value = "rdt-170m,rdt-1b")]
         models: Vec<String>,
-        /// Comma-separated GEMM backends (candle, openblas); default: all built in.
+        /// Comma-separated GEMM plans for the model rows: auto (packed kernel for the per-step
+        /// layers, candle/openblas for the image projections), packed, candle, openblas.
+        /// Default: auto. The single-layer rows always compare every backend built in.
         #[arg(long, value_delimiter = ',')]
         gemm: Vec<String>,
         /// Add a bf16 predict row with its error against f32.
@@ -146,22 +148,22 @@ fn main() -> anyhow::Result<ExitCode> {
             no_linear,
             repeat,
         } => {
-            let gemms = if gemm.is_empty() {
-                Gemm::built()
+            let plans = if gemm.is_empty() {
+                vec![GemmPlan::default()]
             } else {
                 let mut v = Vec::new();
                 for g in &gemm {
-                    let Some(b) = Gemm::parse(g) else {
-                        bail!("unknown GEMM backend `{g}` (candle, openblas)")
+                    let Some(p) = GemmPlan::parse(g) else {
+                        bail!("unknown GEMM plan `{g}` (auto, packed, candle, openblas)")
                     };
-                    b.ensure_built()?;
-                    v.push(b);
+                    p.ensure_built()?;
+                    v.push(p);
                 }
                 v
             };
             let opts = BenchOptions {
                 models,
-                gemms,
+                plans,
                 bf16,
                 steps,
                 linear_rows: !no_linear,

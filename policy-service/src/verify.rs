@@ -283,12 +283,12 @@ pub fn verify_file(path: &std::path::Path) -> Result<Vec<Check>, VerifyError> {
 
 /// `RDT.forward` against `outputs.out` and the `trace.*` hooks.
 fn verify_forward(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
-    use crate::rdt::{weights::VarStore, Gemm, Rdt, RdtConfig, Trace};
+    use crate::rdt::{weights::VarStore, GemmPlan, Rdt, RdtConfig, Trace};
     let cfg = RdtConfig::from_golden_json(g.meta("rdt_config")?, &format!("{} rdt_config", g.path))
         .map_err(|e| g.rdt_err(e))?;
     let dev = candle_core::Device::Cpu;
     let vs = VarStore::from_dict(g.weights(), candle_core::DType::F32, &dev);
-    let model = Rdt::new(&vs.root(), &cfg, Gemm::default()).map_err(|e| g.rdt_err(e))?;
+    let model = Rdt::new(&vs.root(), &cfg, GemmPlan::default()).map_err(|e| g.rdt_err(e))?;
     vs.finish().map_err(|e| g.rdt_err(e))?;
     let mask = g.tensors.get("inputs.lang_mask");
     let mut trace = Trace::new();

@@ -235,13 +235,13 @@ pub struct CrossAttention {
 }
 
 impl CrossAttention {
-    /// Loads `q`, `kv`, `q_norm`, `k_norm`, `proj` under `vp`.
-    pub fn new(vp: &VarPath, cfg: &RdtConfig, gemm: Gemm) -> Result<CrossAttention> {
+    /// Loads `q`, `kv`, `q_norm`, `k_norm`, `proj` under `vp`; `kv_gemm` runs `kv`.
+    pub fn new(vp: &VarPath, cfg: &RdtConfig, gemm: Gemm, kv_gemm: Gemm) -> Result<CrossAttention> {
         let h = cfg.hidden_size;
         let hd = cfg.head_dim();
         Ok(CrossAttention {
             q: Linear::new(&vp.pp("q"), h, h, true, gemm)?,
-            kv: Linear::new(&vp.pp("kv"), h, 2 * h, true, gemm)?,
+            kv: Linear::new(&vp.pp("kv"), h, 2 * h, true, kv_gemm)?,
             q_norm: RmsNorm::new(&vp.pp("q_norm"), hd, cfg.norm)?,
             k_norm: RmsNorm::new(&vp.pp("k_norm"), hd, cfg.norm)?,
             proj: Linear::new(&vp.pp("proj"), h, h, true, gemm)?,

@@ -47,13 +47,14 @@ pub struct RdtBlock {
 
 impl RdtBlock {
     /// Loads block `vp` (`blocks.{i}`).
-    pub fn new(vp: &VarPath, cfg: &RdtConfig, gemm: Gemm) -> Result<RdtBlock> {
+    /// `kv_gemm` runs the cross-attention K/V projection, `gemm` everything else.
+    pub fn new(vp: &VarPath, cfg: &RdtConfig, gemm: Gemm, kv_gemm: Gemm) -> Result<RdtBlock> {
         let h = cfg.hidden_size;
         Ok(RdtBlock {
             norm1: RmsNorm::new(&vp.pp("norm1"), h, cfg.norm)?,
             attn: SelfAttention::new(&vp.pp("attn"), cfg, gemm)?,
             norm2: RmsNorm::new(&vp.pp("norm2"), h, cfg.norm)?,
-            cross_attn: CrossAttention::new(&vp.pp("cross_attn"), cfg, gemm)?,
+            cross_attn: CrossAttention::new(&vp.pp("cross_attn"), cfg, gemm, kv_gemm)?,
             norm3: RmsNorm::new(&vp.pp("norm3"), h, cfg.norm)?,
             ffn: Mlp::new(&vp.pp("ffn"), (h, h, h), gemm)?,
         })

@@ -75,6 +75,62 @@ impl Gemm {
     }
 }
 
+/// Which backend runs which layers. The layers of a denoising step see ~67 tokens per batch
+/// item, where the packed kernel is fastest; the image adaptor and the image blocks' K/V
+/// projections only ever see the 4374 image tokens, where the `gemm` crate and OpenBLAS block
+/// large matrices better (`policy-service bench` measures both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GemmPlan {
+    /// Layers run every denoising step.
+    pub step: Gemm,
+    /// Layers run once per chunk on the image tokens.
+    pub bulk: Gemm,
+}
+
+impl Default for GemmPlan {
+    fn default() -> Self {
+        GemmPlan {
+            step: Gemm::Packed,
+            bulk: if Gemm::OpenBlas.is_built() {
+                Gemm::OpenBlas
+            } else {
+                Gemm::Candle
+            },
+        }
+    }
+}
+
+impl From<Gemm> for GemmPlan {
+    fn from(g: Gemm) -> Self {
+        GemmPlan { step: g, bulk: g }
+    }
+}
+
+impl GemmPlan {
+    /// `auto` (the default plan) or one backend for every layer.
+    pub fn parse(s: &str) -> Option<GemmPlan> {
+        match s {
+            "auto" => Some(GemmPlan::default()),
+            _ => Gemm::parse(s).map(GemmPlan::from),
+        }
+    }
+
+    /// `packed+openblas` (step+bulk), or the one backend's name.
+    pub fn name(&self) -> String {
+        if self.step == self.bulk {
+            self.step.name().to_string()
+        } else {
+            format!("{}+{}", self.step.name(), self.bulk.name())
+        }
+    }
+
+    /// Errors if a backend of the plan is not compiled in.
+    pub fn ensure_built(&self) -> Result<()> {
+        self.step.ensure_built()?;
+        self.bulk.ensure_built()
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Weight {
     /// (out, in), as in the checkpoint.

@@ -27,7 +27,7 @@ pub mod weights;
 pub use config::{AdaptorKind, NormKind, RdtConfig, RunnerConfig, SchedulerConfig};
 pub use error::{InputError, RdtError};
 pub use frame_cache::{FrameCacheStats, FrameId};
-pub use linear::Gemm;
+pub use linear::{Gemm, GemmPlan};
 pub use model::Rdt;
 pub use runner::{Conditions, Frame, ImageInput, InitialNoise, RdtRunner, RunnerOptions};
 pub use trace::Trace;

@@ -12,7 +12,7 @@ use super::block::{FinalLayer, RdtBlock};
 use super::config::RdtConfig;
 use super::embedding::{cond_pos_embed_init, x_pos_embed_init, TimestepEmbedder};
 use super::error::{check_dims, InputError, Result};
-use super::linear::Gemm;
+use super::linear::GemmPlan;
 use super::trace::{record, Trace};
 use super::weights::{Init, VarPath};
 
@@ -90,7 +90,9 @@ pub struct Rdt {
 
 impl Rdt {
     /// Builds the transformer from the tensors under `vp` (the `RDT` state-dict names).
-    pub fn new(vp: &VarPath, cfg: &RdtConfig, gemm: Gemm) -> Result<Rdt> {
+    pub fn new(vp: &VarPath, cfg: &RdtConfig, plan: impl Into<GemmPlan>) -> Result<Rdt> {
+        let plan = plan.into();
+        let gemm = plan.step;
         cfg.validate("model")?;
         let h = cfg.hidden_size;
         let x_pos = [1, cfg.horizon + 3, h];
@@ -120,7 +122,14 @@ impl Rdt {
                 )?),
             )?,
             blocks: (0..cfg.depth)
-                .map(|i| RdtBlock::new(&vp.pp(format!("blocks.{i}")), cfg, gemm))
+                .map(|i| {
+                    // Image blocks' K/V only ever project the image tokens.
+                    let kv_gemm = match CondKind::of_block(i) {
+                        CondKind::Language => plan.step,
+                        CondKind::Image => plan.bulk,
+                    };
+                    RdtBlock::new(&vp.pp(format!("blocks.{i}")), cfg, gemm, kv_gemm)
+                })
                 .collect::<Result<_>>()?,
             final_layer: FinalLayer::new(&vp.pp("final_layer"), cfg, gemm)?,
         })

@@ -18,7 +18,7 @@ use super::attention::CondKv;
 use super::config::RunnerConfig;
 use super::error::{check_dims, check_finite, InputError, Result};
 use super::frame_cache::{FrameCacheStats, FrameId, FrameKvCache};
-use super::linear::Gemm;
+use super::linear::{Gemm, GemmPlan};
 use super::model::{CondKind, PreparedConditions, Rdt};
 use super::scheduler::{DpmSolver, NoiseSchedule};
 use super::trace::{record, Trace};
@@ -27,8 +27,8 @@ use super::weights::{save_safetensors, StateDict, VarPath, VarStore};
 /// Execution options that do not change the model's meaning.
 #[derive(Debug, Clone, Copy)]
 pub struct RunnerOptions {
-    /// Matrix-multiply backend of the linear layers.
-    pub gemm: Gemm,
+    /// Matrix-multiply backends of the linear layers.
+    pub gemm: GemmPlan,
     /// Frames kept in the per-frame image K/V cache (0 disables it).
     pub frame_cache_frames: usize,
 }
@@ -36,7 +36,7 @@ pub struct RunnerOptions {
 impl Default for RunnerOptions {
     fn default() -> Self {
         RunnerOptions {
-            gemm: Gemm::default(),
+            gemm: GemmPlan::default(),
             frame_cache_frames: 12,
         }
     }
@@ -179,7 +179,7 @@ impl RdtRunner {
         let vs = VarStore::random_recorded(seed, DType::F32, &Device::Cpu);
         // Plain weights: packing them for the GEMM would only cost time and memory here.
         let opts = RunnerOptions {
-            gemm: Gemm::Candle,
+            gemm: GemmPlan::from(Gemm::Candle),
             ..RunnerOptions::default()
         };
         drop(Self::build(&vs.root(), cfg, opts)?);
@@ -208,21 +208,22 @@ impl RdtRunner {
             cfg.lang_adaptor,
             cfg.lang_token_dim,
             h,
-            g,
+            g.step,
         )?;
+        // The image adaptor only sees image tokens (4374 per item).
         let img_adaptor = Adaptor::new(
             &vp.pp("img_adaptor"),
             cfg.img_adaptor,
             cfg.img_token_dim,
             h,
-            g,
+            g.bulk,
         )?;
         let state_adaptor = Adaptor::new(
             &vp.pp("state_adaptor"),
             cfg.state_adaptor,
             2 * cfg.state_token_dim,
             h,
-            g,
+            g.step,
         )?;
         let schedule = NoiseSchedule::squaredcos_cap_v2(cfg.scheduler.num_train_timesteps)?;
         let solver = DpmSolver::new(&schedule, cfg.scheduler.num_inference_timesteps)?;
