@@ -342,6 +342,108 @@ impl CrossAttention {
         })
     }
 
+    /// K/V from projected parts: for every batch item, (rows, 2H) blocks that concatenate to its
+    /// L tokens (the cached projections of each frame slot), plus `add` (L, 2H). On the CPU the
+    /// rows are read where they are; elsewhere they are concatenated first.
+    pub fn cond_kv_from_parts(
+        &self,
+        parts: &[Vec<Tensor>],
+        add: Option<&Tensor>,
+    ) -> Result<CondKv> {
+        let b = parts.len();
+        let mut sizes = Vec::new();
+        let mut c2 = None;
+        for item in parts {
+            let mut rows = Vec::with_capacity(item.len());
+            for t in item {
+                let (r, w) = t.dims2()?;
+                if *c2.get_or_insert(w) != w {
+                    return Err(candle_core::Error::Msg(
+                        "cond_kv parts of different widths".into(),
+                    )
+                    .into());
+                }
+                rows.push(r);
+            }
+            sizes.push(rows);
+        }
+        let l: usize = sizes.first().map_or(0, |r| r.iter().sum());
+        if sizes.iter().any(|r| r.iter().sum::<usize>() != l) {
+            return Err(candle_core::Error::Msg(
+                "cond_kv parts cover different token counts".into(),
+            )
+            .into());
+        }
+        let c2 = c2.unwrap_or(0);
+        let h = c2 / 2;
+        let (heads, hd) = (self.heads, h / self.heads);
+        if let Some(a) = add {
+            if a.dims() != [l, c2] {
+                return Err(candle_core::Error::Msg(format!(
+                    "cond_kv add {:?}, expected ({l}, {c2})",
+                    a.dims()
+                ))
+                .into());
+            }
+        }
+        if cpu::attention_available() && b > 0 && l > 0 {
+            let flat: Vec<Tensor> = parts
+                .iter()
+                .flatten()
+                .map(Tensor::contiguous)
+                .collect::<candle_core::Result<_>>()?;
+            let add_c = add.map(Tensor::contiguous).transpose()?;
+            let mut ts: Vec<&Tensor> = vec![self.k_norm.weight()];
+            ts.extend(add_c.as_ref());
+            ts.extend(flat.iter());
+            let item_base: Vec<usize> = parts
+                .iter()
+                .scan(0, |acc, item| {
+                    let s = *acc;
+                    *acc += item.len();
+                    Some(s)
+                })
+                .collect();
+            let starts: Vec<Vec<usize>> = sizes
+                .iter()
+                .map(|r| {
+                    r.iter()
+                        .scan(0, |acc, &n| {
+                            let s = *acc;
+                            *acc += n;
+                            Some(s)
+                        })
+                        .collect()
+                })
+                .collect();
+            let packed = cpu::with_f32(&ts, |s| {
+                let off = 1 + add_c.is_some() as usize;
+                let add = add_c.as_ref().map(|_| s[1]);
+                let rows = |bi: usize, t: usize| {
+                    // The part holding token t: the last one starting at or before it.
+                    let pi = starts[bi].partition_point(|&st| st <= t) - 1;
+                    let r = t - starts[bi][pi];
+                    let data = s[off + item_base[bi] + pi];
+                    &data[r * c2..(r + 1) * c2]
+                };
+                PackedKv::pack_normed_rows(rows, add, b, l, heads, hd, s[0], self.k_norm.kind())
+            });
+            if let Some(p) = packed {
+                return Ok(CondKv {
+                    repr: KvRepr::Packed(Arc::new(p)),
+                    batch: b,
+                    len: l,
+                    bias: None,
+                });
+            }
+        }
+        let rows: Vec<Tensor> = parts
+            .iter()
+            .map(|item| Tensor::cat(item, 0))
+            .collect::<candle_core::Result<_>>()?;
+        self.cond_kv_from_projected(&Tensor::stack(&rows, 0)?, add, None)
+    }
+
     /// Attends from `x` (B, N, H) to the prepared condition, plus `residual` if given.
     pub fn forward(&self, x: &Tensor, cond: &CondKv, residual: Option<&Tensor>) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;

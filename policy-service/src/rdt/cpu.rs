@@ -518,44 +518,53 @@ impl PackedKv {
         k_norm: &[f32],
         kind: NormKind,
     ) -> PackedKv {
-        let width = heads * hd;
-        let row = 2 * width;
+        let row = 2 * heads * hd;
         assert!(
             kv.len() >= batch * l * row,
             "PackedKv: kv shorter than its shape"
         );
+        let rows = |bi: usize, t: usize| &kv[(bi * l + t) * row..(bi * l + t + 1) * row];
+        Self::pack_normed_rows(rows, add, batch, l, heads, hd, k_norm, kind)
+    }
+
+    /// [`PackedKv::pack_normed`] with token t of batch item b at `rows(b, t)` (each 2*heads*hd
+    /// long): the rows of cached frames are read where they are, without concatenating them.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn pack_normed_rows<'a>(
+        rows: impl Fn(usize, usize) -> &'a [f32] + Sync,
+        add: Option<&[f32]>,
+        batch: usize,
+        l: usize,
+        heads: usize,
+        hd: usize,
+        k_norm: &[f32],
+        kind: NormKind,
+    ) -> PackedKv {
+        let width = heads * hd;
+        let row = 2 * width;
         assert!(
             add.is_none_or(|a| a.len() >= l * row),
             "PackedKv: add shorter than (l, 2H)"
         );
         assert!(k_norm.len() >= hd, "PackedKv: k_norm shorter than head_dim");
         let true_rms = kind == NormKind::TrueRms;
-        let value = |bi: usize, t: usize, c: usize| -> f32 {
-            let v = kv[(bi * l + t) * row + c];
-            match add {
-                Some(a) => v + a[t * row + c],
-                None => v,
+        // Columns [c, c + hd) of token t (plus `add`) into `out`.
+        let head = |bi: usize, t: usize, c: usize, out: &mut [f32]| {
+            out.copy_from_slice(&rows(bi, t)[c..c + hd]);
+            if let Some(a) = add {
+                add_assign(out, &a[t * row + c..t * row + c + hd]);
             }
         };
         let one = |bh: usize| {
             let (bi, h) = (bh / heads, bh % heads);
+            let mut raw = vec![0f32; hd];
             let k = PackedInput::from_rows(l, hd, |t, out| {
-                let mut raw = [0f32; 256];
-                let raw = &mut raw[..hd.min(256)];
-                if hd <= 256 {
-                    for (d, r) in raw.iter_mut().enumerate() {
-                        *r = value(bi, t, h * hd + d);
-                    }
-                    norm_chunk(raw, &k_norm[..hd], out, true_rms);
-                } else {
-                    let src: Vec<f32> = (0..hd).map(|d| value(bi, t, h * hd + d)).collect();
-                    norm_chunk(&src, &k_norm[..hd], out, true_rms);
-                }
+                head(bi, t, h * hd, &mut raw);
+                norm_chunk(&raw, &k_norm[..hd], out, true_rms);
             });
             let vt = PackedWeights::from_columns(hd, l, |t, col| {
-                for (d, c) in col.iter_mut().enumerate() {
-                    *c = value(bi, t, width + h * hd + d);
-                }
+                head(bi, t, width + h * hd, &mut raw[..]);
+                col.copy_from_slice(&raw);
             });
             (k, vt)
         };

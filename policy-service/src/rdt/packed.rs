@@ -112,7 +112,7 @@ impl PackedWeights {
     pub fn from_columns(
         n: usize,
         k: usize,
-        fill: impl Fn(usize, &mut [f32]) + Sync,
+        mut fill: impl FnMut(usize, &mut [f32]),
     ) -> PackedWeights {
         let panels = n.div_ceil(MR);
         let mut data = vec![0f32; panels * k * MR];
@@ -222,7 +222,7 @@ impl PackedInput {
     pub(crate) fn from_rows(
         m: usize,
         k: usize,
-        fill: impl Fn(usize, &mut [f32]) + Sync,
+        mut fill: impl FnMut(usize, &mut [f32]),
     ) -> PackedInput {
         let mut data = vec![0f32; Self::layout_len(m, k)];
         let mut row = vec![0f32; k];

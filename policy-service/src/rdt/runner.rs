@@ -543,13 +543,11 @@ impl RdtRunner {
             .zip(pos_kv)
             .enumerate()
             .map(|(j, (blk, pos))| {
-                let rows: Vec<Tensor> = per_frame
+                let parts: Vec<Vec<Tensor>> = per_frame
                     .iter()
-                    .map(|row| Tensor::cat(&row.iter().map(|f| &f[j]).collect::<Vec<_>>(), 0))
-                    .collect::<candle_core::Result<_>>()?;
-                let kv = Tensor::stack(&rows, 0)?;
-                blk.cross_attn()
-                    .cond_kv_from_projected(&kv, Some(pos), None)
+                    .map(|row| row.iter().map(|f| f[j].clone()).collect())
+                    .collect();
+                blk.cross_attn().cond_kv_from_parts(&parts, Some(pos))
             })
             .collect()
     }
