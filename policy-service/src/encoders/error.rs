@@ -122,3 +122,11 @@ impl<T> TensorContext<T> for candle_core::Result<T> {
         self.map_err(|source| EncoderError::Tensor { context, source })
     }
 }
+
+/// Reads an encoder's `config.json` (or any text file), naming the file on failure.
+pub(crate) fn read_text(path: &std::path::Path) -> Result<String, EncoderError> {
+    std::fs::read_to_string(path).map_err(|e| EncoderError::File {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
+}

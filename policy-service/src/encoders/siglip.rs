@@ -161,10 +161,7 @@ impl SiglipVision {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let json = std::fs::read_to_string(config_json).map_err(|e| EncoderError::File {
-            path: config_json.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+        let json = super::error::read_text(config_json)?;
         let config = parse_vision_config(&json)?;
         Self::load(&config, WeightFiles::open(weights)?, "", device, dtype)
     }

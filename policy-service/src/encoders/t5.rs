@@ -260,10 +260,7 @@ impl T5Encoder {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let json = std::fs::read_to_string(config_json).map_err(|e| EncoderError::File {
-            path: config_json.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+        let json = super::error::read_text(config_json)?;
         Self::load(
             &T5Config::from_json(&json)?,
             WeightFiles::open(weights)?,
