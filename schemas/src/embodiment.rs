@@ -7,25 +7,15 @@
 //! command-unit limits follow from the scales ([`Joint::command_limits`]).
 
 use crate::action_space::{self, UNIFIED_DIM};
+use crate::config_file::{self, ConfigFileError};
 use serde::Deserialize;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// A bad embodiment file, naming the file and the field.
 #[derive(Debug, thiserror::Error)]
 pub enum EmbodimentError {
-    #[error("{path}: cannot read: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{origin}: {message}")]
-    Parse { origin: String, message: String },
-    #[error("{origin}: field `{field}`: {message}")]
-    Field {
-        origin: String,
-        field: String,
-        message: String,
-    },
+    #[error(transparent)]
+    File(#[from] ConfigFileError),
     #[error("unknown built-in embodiment {name:?}; built-in: {known}")]
     UnknownBuiltin { name: String, known: String },
 }
@@ -159,10 +149,7 @@ impl Embodiment {
     /// Loads an embodiment file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, EmbodimentError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| EmbodimentError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = config_file::read_text(path)?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
@@ -192,14 +179,9 @@ impl Embodiment {
 
     /// Parses and validates TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, EmbodimentError> {
-        let file: EmbodimentFile = toml::from_str(text).map_err(|e| EmbodimentError::Parse {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
-        let field = |field: String, message: String| EmbodimentError::Field {
-            origin: origin.to_string(),
-            field,
-            message,
+        let file: EmbodimentFile = config_file::parse_toml(text, origin)?;
+        let field = |field: String, message: String| {
+            EmbodimentError::File(ConfigFileError::field(origin, field, message))
         };
         if file.name.trim().is_empty() {
             return Err(field("name".into(), "must not be empty".into()));

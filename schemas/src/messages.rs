@@ -58,6 +58,18 @@ pub fn schema_for(type_name: &str) -> Option<MessageSchema> {
     })
 }
 
+impl Header {
+    /// A header of the current protocol version.
+    pub fn new(robot_id: impl Into<String>, seq: u64, stamp_ns: u64) -> Self {
+        Header {
+            protocol_version: crate::PROTOCOL_VERSION,
+            robot_id: robot_id.into(),
+            seq,
+            stamp_ns,
+        }
+    }
+}
+
 /// Hands out headers with increasing sequence numbers for one sender and topic.
 #[derive(Debug)]
 pub struct HeaderSource {
@@ -76,11 +88,10 @@ impl HeaderSource {
 
     /// The next header, stamped now.
     pub fn next(&self) -> Header {
-        Header {
-            protocol_version: crate::PROTOCOL_VERSION,
-            robot_id: self.robot_id.clone(),
-            seq: self.seq.fetch_add(1, Ordering::Relaxed) + 1,
-            stamp_ns: crate::time::now_ns(),
-        }
+        Header::new(
+            self.robot_id.clone(),
+            self.seq.fetch_add(1, Ordering::Relaxed) + 1,
+            crate::time::now_ns(),
+        )
     }
 }

@@ -16,6 +16,39 @@ pub enum TransportError {
     },
 }
 
+/// A Zenoh operation that failed, saying which (Zenoh's own errors are untyped boxes).
+#[derive(Debug, thiserror::Error)]
+#[error("zenoh: {what}: {source}")]
+pub struct ZenohError {
+    /// What was being done, e.g. `opening the session` or `declaring rdt/aloha_1/chunk`.
+    pub what: String,
+    pub source: zenoh::Error,
+}
+
+impl ZenohError {
+    /// `map_err(ZenohError::doing("opening the session"))`.
+    pub fn doing(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> ZenohError {
+        let what = what.into();
+        move |source| ZenohError { what, source }
+    }
+}
+
+/// A loopback TCP port nothing listens on now, never handed out twice by this process (the OS
+/// picks it; remembering the ones given out keeps two callers from racing onto the same one).
+pub fn free_local_port() -> std::io::Result<u16> {
+    static GIVEN: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut given = GIVEN.lock().unwrap_or_else(|p| p.into_inner());
+    loop {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        if !given.contains(&port) {
+            given.push(port);
+            return Ok(port);
+        }
+    }
+}
+
 /// How a program joins the Zenoh network. Used as a `[zenoh]` table in TOML configs and
 /// filled from `--zenoh-config`, `--connect` and `--listen` on command lines.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
@@ -125,6 +158,20 @@ mod tests {
             .get_json("connect/endpoints")
             .unwrap()
             .contains("tcp/127.0.0.1:17002"));
+    }
+
+    #[test]
+    fn free_ports_are_distinct_and_bindable() {
+        let a = free_local_port().unwrap();
+        let b = free_local_port().unwrap();
+        assert_ne!(a, b);
+        std::net::TcpListener::bind(("127.0.0.1", a)).unwrap();
+    }
+
+    #[test]
+    fn zenoh_errors_say_what_was_being_done() {
+        let e = ZenohError::doing("opening the session")("refused".into());
+        assert_eq!(e.to_string(), "zenoh: opening the session: refused");
     }
 
     #[test]
