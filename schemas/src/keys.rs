@@ -1,4 +1,4 @@
-//! Every Zenoh key expression of the system (design.md, "Key expressions"), built and parsed here.
+//! Every Zenoh key expression of the system (ARCHITECTURE.md, "Key expressions"), built and parsed here.
 //!
 //! Robot, camera and service ids are single key chunks of `[A-Za-z0-9_-]`; `policy` is not a
 //! valid robot id because `rdt/policy/...` is the policy services' namespace.

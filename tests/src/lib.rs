@@ -7,9 +7,12 @@
 //! - [`wait_until`]: polls a condition with a deadline; every wait in a test should have one.
 //! - [`wait_for_tcp`]: waits until something accepts connections on an address.
 //! - [`netns`]: network namespaces with delayed links; [`relay`]: the delaying TCP relay.
+//! - [`stack`]: the three programs wired together over loopback or namespaces, an observer
+//!   session, configs from the shipped files, recordings and reviews read back.
 
 pub mod netns;
 pub mod relay;
+pub mod stack;
 
 use std::fs::File;
 use std::io::{BufRead, BufReader, Write};

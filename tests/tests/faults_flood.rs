@@ -21,11 +21,10 @@
 //! outside the test, which hits its neighbours too, is not blamed on the flood; tolerance: see
 //! `JITTER_TOLERANCE_US`).
 
-mod stack_common;
 
 use schemas::codec;
 use schemas::messages::{Control, ControlCommand, Header, InferenceRequest, Instruction};
-use stack_common::*;
+use integration_tests::stack::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -55,12 +54,11 @@ struct Sent {
     put_failures: AtomicU64,
 }
 
+/// A header of protocol `version` (the current one, or a wrong one the agent must reject).
 fn header(version: u32) -> Header {
     Header {
         protocol_version: version,
-        robot_id: "flood".into(),
-        seq: 1,
-        stamp_ns: now_ns(),
+        ..Header::new("flood", 1, now_ns())
     }
 }
 

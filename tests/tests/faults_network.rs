@@ -15,11 +15,10 @@
 //!
 //! Both check every command against the embodiment's limits. The tests run one at a time.
 
-mod stack_common;
 
 use integration_tests::relay::{DelayModel, Relay, Route};
 use schemas::messages::{ActionChunk, JointCommand};
-use stack_common::*;
+use integration_tests::stack::*;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 

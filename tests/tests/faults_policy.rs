@@ -12,11 +12,10 @@
 //!
 //! Each test prints one summary line. The tests share two cores: they run one at a time.
 
-mod stack_common;
 
 use integration_tests::relay::{DelayModel, Relay, Route};
 use integration_tests::wait_until;
-use stack_common::*;
+use integration_tests::stack::*;
 use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};

@@ -11,10 +11,9 @@
 //!   recorder closes a chunk at least once a second); the gap between the kill and the last
 //!   recorded message is printed.
 
-mod stack_common;
 
 use schemas::messages::JointCommand;
-use stack_common::*;
+use integration_tests::stack::*;
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 

@@ -22,20 +22,12 @@
 //! `target/test-logs/netns_deploy/<test>/`.
 
 use integration_tests::netns::{DelayMethod, NetnsError, Topology, TopologySpec};
-use integration_tests::{release_bin, wait_until, HarnessError, Proc};
+use integration_tests::stack::{self, agent_config, policy_config, report, AgentSpec, Bins};
+use integration_tests::{wait_until, HarnessError, Proc};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
-
-/// Prints a line that CI logs show even for passing tests: the harness captures `print!` and
-/// `eprint!`, not writes to the stderr handle itself.
-macro_rules! report {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        let _ = writeln!(std::io::stderr(), $($arg)*);
-    }};
-}
 
 /// The tests share two cores: run them one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -47,20 +39,17 @@ const MODE_ESTOP: i64 = 5;
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
-struct Bins {
-    agent: PathBuf,
-    policy: PathBuf,
-    console: PathBuf,
+/// The three programs and the test's own helpers (built with this test, so `env!` finds them).
+struct NetBins {
+    programs: Bins,
     probe: PathBuf,
     relay: PathBuf,
     router: PathBuf,
 }
 
-fn bins() -> Result<Bins, HarnessError> {
-    Ok(Bins {
-        agent: release_bin("robot-agent", "robot-agent")?,
-        policy: release_bin("policy-service", "policy-service")?,
-        console: release_bin("operator-console", "operator-console")?,
+fn bins() -> Result<NetBins, HarnessError> {
+    Ok(NetBins {
+        programs: Bins::get()?,
         probe: PathBuf::from(env!("CARGO_BIN_EXE_netprobe")),
         relay: PathBuf::from(env!("CARGO_BIN_EXE_delay-relay")),
         router: PathBuf::from(env!("CARGO_BIN_EXE_zenoh-router")),
@@ -68,7 +57,7 @@ fn bins() -> Result<Bins, HarnessError> {
 }
 
 fn skip(test: &str, why: &str) {
-    report!("netns_deploy::{test}: SKIPPED: {why}");
+    report(&format!("netns_deploy::{test}: SKIPPED: {why}"));
 }
 
 /// Whether this machine can run the namespace tests at all; prints SKIPPED if not.
@@ -88,17 +77,8 @@ fn preflight(test: &str) -> bool {
     true
 }
 
-fn work_dir(test: &str) -> PathBuf {
-    let dir = integration_tests::workspace_root()
-        .join("target/test-logs/netns_deploy")
-        .join(test);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("creating the test's work dir");
-    dir
-}
-
 /// Builds robot/gpu/console with port 7447 exposed on robot and gpu, or `None` (skip).
-fn topology(test: &str, bins: &Bins, dir: &Path) -> Result<Option<Topology>, NetnsError> {
+fn topology(test: &str, bins: &NetBins, dir: &Path) -> Result<Option<Topology>, NetnsError> {
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
         skip(
@@ -117,14 +97,14 @@ fn topology(test: &str, bins: &Bins, dir: &Path) -> Result<Option<Topology>, Net
     };
     match Topology::create(&spec) {
         Ok(t) => {
-            report!(
+            report(&format!(
                 "netns_deploy::{test}: delay by {}",
                 match t.method {
                     DelayMethod::Netem => "tc netem (20ms 5ms) on each host's veth",
                     DelayMethod::Relay =>
                         "delay-relay in the wan namespace (this kernel has no netem)",
                 }
-            );
+            ));
             Ok(Some(t))
         }
         Err(NetnsError::Unavailable(why)) => {
@@ -185,73 +165,19 @@ fn deploy_config(
     Ok(path)
 }
 
-fn toml_list(items: &[String]) -> String {
-    let q: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
-    format!("[{}]", q.join(", "))
-}
-
+/// The shipped sim config at 320x240, idle until started, with the test's endpoints and the
+/// patience a 20 ms +/- 5 ms link needs.
 fn agent_toml(dir: &Path, zenoh_file: &Path, listen: &[String], connect: &[String]) -> PathBuf {
-    let text = format!(
-        r#"robot_id = "{ROBOT}"
-embodiment = "agilex_aloha"
-autostart = false
-
-[backend]
-kind = "sim"
-task = "lift_red_left"
-seed = 1
-width = 320
-height = 240
-
-[control]
-status_hz = 5.0
-
-[cameras]
-rate_hz = 10.0
-
-[executor]
-max_chunk_age_ms = 3000
-watchdog_ms = 4000
-
-[requester]
-service = "any"
-timeout_ms = 4000
-initial_rtt_ms = 800
-retry_backoff_ms = 200
-
-[zenoh]
-config_file = "{}"
-listen = {}
-connect = {}
-"#,
-        zenoh_file.display(),
-        toml_list(listen),
-        toml_list(connect)
-    );
-    let path = dir.join("agent.toml");
-    std::fs::write(&path, text).expect("writing agent.toml");
-    path
-}
-
-fn policy_toml(dir: &Path) -> PathBuf {
-    let text = r#"service_id = "netgpu"
-
-[model]
-config = "small"
-random_weights = true
-seed = 0
-device = "cpu"
-dtype = "f32"
-
-[batching]
-max_batch = 4
-max_wait_ms = 2.0
-queue_capacity = 16
-preprocess_workers = 1
-"#;
-    let path = dir.join("policy.toml");
-    std::fs::write(&path, text).expect("writing policy.toml");
-    path
+    let spec = AgentSpec::small(ROBOT)
+        .with("", "autostart", "false")
+        .with("control", "status_hz", "5.0")
+        .with("cameras", "rate_hz", "10.0")
+        .with("executor", "max_chunk_age_ms", "3000")
+        .with("requester", "timeout_ms", "4000")
+        .with("requester", "margin_ms", "200")
+        .with("requester", "initial_rtt_ms", "800")
+        .with("zenoh", "listen", stack::toml_list(listen));
+    agent_config(dir, &spec, zenoh_file, connect)
 }
 
 /// One `status ...` line of `netprobe watch`.
@@ -450,27 +376,27 @@ impl Wiring {
 
 fn start_policy(
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
 ) -> Result<Proc, HarnessError> {
     let cfg = w.config("gpu", None, dir, "gpu.json5");
-    let mut cmd = topo.command("gpu", &bins.policy);
-    cmd.arg("serve").arg("--config").arg(policy_toml(dir));
-    w.zenoh_args(&mut cmd, &cfg, &w.policy_connect, &w.policy_listen);
+    let toml = policy_config(dir, "netgpu", &cfg, &w.policy_listen, &w.policy_connect);
+    let mut cmd = topo.command("gpu", &bins.programs.policy);
+    cmd.arg("serve").arg("--config").arg(toml);
     Proc::spawn("policy-service", cmd, dir)
 }
 
 fn start_stack(
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
 ) -> Result<Stack, Box<dyn std::error::Error>> {
     let policy = start_policy(topo, bins, w, dir)?;
     let agent_cfg = w.config("robot", None, dir, "robot.json5");
     let toml = agent_toml(dir, &agent_cfg, &w.agent_listen, &w.agent_connect);
-    let mut cmd = topo.command("robot", &bins.agent);
+    let mut cmd = topo.command("robot", &bins.programs.agent);
     cmd.arg("--config").arg(&toml);
     let agent = Proc::spawn("robot-agent", cmd, dir)?;
 
@@ -501,7 +427,7 @@ fn start_stack(
 #[allow(clippy::too_many_arguments)]
 fn spawn_console_control(
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
     verb: &str,
@@ -510,7 +436,7 @@ fn spawn_console_control(
     timeout_s: f64,
 ) -> Result<Proc, HarnessError> {
     let cfg = w.config("console", swap, dir, &format!("console-{label}.json5"));
-    let mut cmd = topo.command("console", &bins.console);
+    let mut cmd = topo.command("console", &bins.programs.console);
     cmd.args([
         "control",
         "--robot",
@@ -540,7 +466,7 @@ fn console_result(p: &mut Proc, timeout_s: f64) -> Result<(bool, String), Harnes
 
 fn console_control(
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
     verb: &str,
@@ -553,13 +479,13 @@ fn console_control(
 /// `operator-console record` in the console namespace, recording the robot to `file`.
 fn start_recorder(
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
     file: &Path,
 ) -> Result<Proc, HarnessError> {
     let cfg = w.config("console", None, dir, "console-recorder.json5");
-    let mut cmd = topo.command("console", &bins.console);
+    let mut cmd = topo.command("console", &bins.programs.console);
     cmd.args(["record", "--robot", ROBOT, "--out"]).arg(file);
     w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
     let p = Proc::spawn("recorder", cmd, dir)?;
@@ -584,7 +510,7 @@ struct Review {
 /// Stops the recorder and summarises its file with `operator-console review --json`.
 fn stop_and_review(
     mut recorder: Proc,
-    bins: &Bins,
+    bins: &NetBins,
     file: &Path,
 ) -> Result<Review, Box<dyn std::error::Error>> {
     recorder.stop(Duration::from_secs(10));
@@ -595,22 +521,8 @@ fn stop_and_review(
         )
         .into());
     }
-    let out = Command::new(&bins.console)
-        .arg("review")
-        .arg("--json")
-        .arg(file)
-        .output()?;
-    if !out.status.success() {
-        return Err(format!("review failed: {}", String::from_utf8_lossy(&out.stderr)).into());
-    }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    let count = |topic: &str| {
-        v["topics"]
-            .as_array()
-            .and_then(|t| t.iter().find(|x| x["topic"] == topic))
-            .and_then(|x| x["count"].as_u64())
-            .unwrap_or(0)
-    };
+    let v = stack::console_json(&bins.programs, &["review", "--json", file.to_str().ok_or("the recording path is not UTF-8")?])?;
+    let count = |topic: &str| stack::review_topic(&v, topic).map_or(0, |(n, _)| n);
     Ok(Review {
         chunks: count(&format!("rdt/{ROBOT}/chunk")),
         statuses: count(&format!("rdt/{ROBOT}/status")),
@@ -627,7 +539,7 @@ fn stop_and_review(
 fn attack_suite(
     test: &str,
     topo: &Topology,
-    bins: &Bins,
+    bins: &NetBins,
     w: &Wiring,
     dir: &Path,
     stack: &mut Stack,
@@ -745,7 +657,7 @@ fn attack_suite(
     );
     assert!(rogue_connected, "the rogue certificate (right CA) should get a TLS session, so that the ACL is what stops it");
     assert!(gpu_connected, "the gpu certificate should get a session");
-    report!(
+    report(&format!(
         "netns_deploy::{test}: control attacks refused ({} statuses all RUNNING): intruder (other CA): no session; \
          rogue (CN rogue): session, {} puts, no effect; gpu cert: session, no effect; \
          a rogue observer saw 0 messages; operator-console with each: {}",
@@ -756,7 +668,7 @@ fn attack_suite(
             .map(|(l, _, outcome)| format!("{l}: {outcome:?}"))
             .collect::<Vec<_>>()
             .join("; ")
-    );
+    ));
     assert!(
         ever_connected(&rogue_watcher.0),
         "the rogue observer never got a session"
@@ -824,11 +736,11 @@ fn attack_suite(
         during.accepted, before.accepted,
         "chunks were accepted with no legitimate service"
     );
-    report!(
+    report(&format!(
         "netns_deploy::{test}: inference impostors refused: {} requests sent while only impostors \
          (CN rogue, CN console) served; they got 0 queries, 0 chunks executed",
         during.sent - before.sent
-    );
+    ));
     drop(evil);
 
     // 3. The legitimate console can.
@@ -838,7 +750,7 @@ fn attack_suite(
         .watcher
         .wait_mode(MODE_ESTOP, Duration::from_secs(5))?;
     assert!(s.estop);
-    report!("netns_deploy::{test}: the legitimate console's e-stop latched the agent");
+    report(&format!("netns_deploy::{test}: the legitimate console's e-stop latched the agent"));
     Ok(())
 }
 
@@ -850,7 +762,7 @@ fn peer_tcp_over_delayed_links() -> TestResult {
         return Ok(());
     }
     let bins = bins()?;
-    let dir = work_dir(test);
+    let dir = stack::work_dir("netns_deploy", test);
     let Some(topo) = topology(test, &bins, &dir)? else {
         return Ok(());
     };
@@ -901,12 +813,12 @@ fn peer_tcp_over_delayed_links() -> TestResult {
         }
         None => String::new(),
     };
-    report!(
+    report(&format!(
         "netns_deploy::{test}: agent executed {} chunks over the delayed links, round trip p50 {:.0} ms, \
          {} starved ticks (first chunk included){relay_note}; operator-console record: {} chunks, {} statuses, \
          chunk round trip p50 {:.0} ms of which transport {:.0} ms",
         s.accepted, s.rtt_p50_ms, s.starved, rec.chunks, rec.statuses, rec.rtt_p50_ms, rec.transport_p50_ms
-    );
+    ));
 
     // Control experiment: without access control an impostor's chunks are executed once it
     // is the only service (what the TLS tests must prevent).
@@ -921,16 +833,16 @@ fn peer_tcp_over_delayed_links() -> TestResult {
     stack
         .watcher
         .wait_chunks("evil-open", 1, Duration::from_secs(20))?;
-    report!(
+    report(&format!(
         "netns_deploy::{test}: control experiment: with no access control an impostor's chunk was executed \
          ({} queries answered)",
         evil.lines().iter().filter(|l| l.starts_with("replied")).count()
-    );
+    ));
     drop(evil);
-    report!(
+    report(&format!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
-    );
+    ));
     Ok(())
 }
 
@@ -942,7 +854,7 @@ fn peer_tls_access_control() -> TestResult {
         return Ok(());
     }
     let bins = bins()?;
-    let dir = work_dir(test);
+    let dir = stack::work_dir("netns_deploy", test);
     let Some(topo) = topology(test, &bins, &dir)? else {
         return Ok(());
     };
@@ -967,16 +879,16 @@ fn peer_tls_access_control() -> TestResult {
         rec.chunks,
         rec.statuses
     );
-    report!(
+    report(&format!(
         "netns_deploy::{test}: over mTLS + ACL the agent executed {} chunks, round trip p50 {:.0} ms; \
          operator-console record over TLS: {} chunks, {} statuses, chunk round trip p50 {:.0} ms of which transport {:.0} ms",
         s.accepted, s.rtt_p50_ms, rec.chunks, rec.statuses, rec.rtt_p50_ms, rec.transport_p50_ms
-    );
+    ));
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
-    report!(
+    report(&format!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
-    );
+    ));
     Ok(())
 }
 
@@ -988,7 +900,7 @@ fn router_tls_access_control() -> TestResult {
         return Ok(());
     }
     let bins = bins()?;
-    let dir = work_dir(test);
+    let dir = stack::work_dir("netns_deploy", test);
     let Some(topo) = topology(test, &bins, &dir)? else {
         return Ok(());
     };
@@ -1014,17 +926,17 @@ fn router_tls_access_control() -> TestResult {
         .wait_chunks("netgpu", 3, Duration::from_secs(45))?;
     assert!(s.rtt_p50_ms >= 30.0, "round trip {} ms", s.rtt_p50_ms);
     check_no_bypass(&topo)?;
-    report!(
+    report(&format!(
         "netns_deploy::{test}: through the router the agent executed {} chunks, round trip p50 {:.0} ms",
         s.accepted, s.rtt_p50_ms
-    );
+    ));
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
     drop(stack);
     drop(router);
-    report!(
+    report(&format!(
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
-    );
+    ));
     Ok(())
 }
 
@@ -1045,5 +957,5 @@ fn deploy_configs_parse() {
         }
     }
     assert!(n >= 10, "only {n} configs found");
-    report!("netns_deploy::deploy_configs_parse: RAN ({n} configs)");
+    report(&format!("netns_deploy::deploy_configs_parse: RAN ({n} configs)"));
 }

@@ -19,10 +19,9 @@
 //!   at 2-5 Hz, the policy status at ~1 Hz (0.8-1.2), and chunks;
 //! - every recorded command is within the embodiment's position and velocity limits.
 
-mod stack_common;
 
 use schemas::messages::{ActionChunk, AgentStatus, JointCommand};
-use stack_common::*;
+use integration_tests::stack::*;
 use std::time::{Duration, Instant};
 
 const ROBOT: &str = "ep_bot";

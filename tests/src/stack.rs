@@ -15,9 +15,7 @@
 //!
 //! Logs and configs of the last run stay in `target/test-logs/<group>/<test>/`.
 
-#![allow(dead_code)]
-
-use integration_tests::{release_bin, wait_until, HarnessError, Proc};
+use crate::{release_bin, wait_until, HarnessError, Proc};
 use schemas::codec::{self, WireMessage};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{
@@ -60,7 +58,7 @@ impl Bins {
 
 /// `target/test-logs/<group>/<test>/`, emptied.
 pub fn work_dir(group: &str, test: &str) -> PathBuf {
-    let dir = integration_tests::workspace_root()
+    let dir = crate::workspace_root()
         .join("target/test-logs")
         .join(group)
         .join(test);
@@ -71,16 +69,7 @@ pub fn work_dir(group: &str, test: &str) -> PathBuf {
 
 /// A loopback port nothing listens on now, never handed out twice in this process.
 pub fn free_port() -> u16 {
-    static USED: Mutex<Vec<u16>> = Mutex::new(Vec::new());
-    let mut used = USED.lock().unwrap_or_else(|p| p.into_inner());
-    loop {
-        let l = TcpListener::bind("127.0.0.1:0").expect("binding a loopback port");
-        let port = l.local_addr().expect("local addr").port();
-        if !used.contains(&port) {
-            used.push(port);
-            return port;
-        }
-    }
+    schemas::transport::free_local_port().expect("binding a loopback port")
 }
 
 pub fn endpoint(port: u16) -> String {
@@ -161,7 +150,8 @@ fn toml_str(s: &str) -> String {
     format!("{s:?}")
 }
 
-fn toml_list(items: &[String]) -> String {
+/// A TOML array of strings.
+pub fn toml_list(items: &[String]) -> String {
     let q: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
     format!("[{}]", q.join(", "))
 }
@@ -205,7 +195,7 @@ impl AgentSpec {
 
 /// The shipped sim config with the test's robot id, autostart, cameras and endpoints.
 pub fn agent_config(dir: &Path, spec: &AgentSpec, zenoh: &Path, connect: &[String]) -> PathBuf {
-    let shipped = integration_tests::workspace_root().join("robot-agent/configs/sim_aloha.toml");
+    let shipped = crate::workspace_root().join("robot-agent/configs/sim_aloha.toml");
     let mut text = std::fs::read_to_string(&shipped).expect("reading sim_aloha.toml");
     text = set_toml(&text, "", "robot_id", &toml_str(&spec.robot));
     text = set_toml(&text, "", "autostart", "true");
@@ -233,10 +223,10 @@ pub fn policy_config(
     dir: &Path,
     service: &str,
     zenoh: &Path,
-    listen: u16,
+    listen: &[String],
     connect: &[String],
 ) -> PathBuf {
-    let shipped = integration_tests::workspace_root().join("policy-service/configs/small.toml");
+    let shipped = crate::workspace_root().join("policy-service/configs/small.toml");
     let mut text = std::fs::read_to_string(&shipped).expect("reading small.toml");
     text = set_toml(&text, "", "service_id", &toml_str(service));
     text = set_toml(
@@ -245,7 +235,7 @@ pub fn policy_config(
         "config_file",
         &toml_str(&zenoh.display().to_string()),
     );
-    text = set_toml(&text, "zenoh", "listen", &toml_list(&[endpoint(listen)]));
+    text = set_toml(&text, "zenoh", "listen", &toml_list(listen));
     text = set_toml(&text, "zenoh", "connect", &toml_list(connect));
     let path = dir.join(format!("policy-{service}.toml"));
     std::fs::write(&path, text).expect("writing the policy config");
@@ -719,7 +709,7 @@ impl Stack {
             || out.exists().then_some(()),
         )
         .map_err(|e| p.with_log(e))?;
-        integration_tests::wait_for_tcp(addr(port), Duration::from_secs(10))
+        crate::wait_for_tcp(addr(port), Duration::from_secs(10))
             .map_err(|e| p.with_log(e))?;
         self.recorder = Some(p);
         self.recorder_port = Some(port);
@@ -740,7 +730,13 @@ impl Stack {
     /// PolicyStatus at the observer. Returns its index in `policies`.
     pub fn start_policy(&mut self, service: &str) -> Result<usize, BoxError> {
         let port = free_port();
-        let config = policy_config(&self.dir, service, &self.zenoh, port, &self.listeners());
+        let config = policy_config(
+            &self.dir,
+            service,
+            &self.zenoh,
+            &[endpoint(port)],
+            &self.listeners(),
+        );
         self.policies.push(PolicyProc {
             service: service.into(),
             port,
@@ -846,7 +842,7 @@ impl Stack {
 /// A TCP forwarder in front of one address that the test can sever (close every connection
 /// and refuse new ones) or stall (keep connections open but forward nothing, as a dead link
 /// with TCP retransmitting would), then restore. The delaying relay in
-/// `integration_tests::relay` delays but cannot do either.
+/// [`crate::relay`] delays but cannot do either.
 pub struct CutLink {
     local: SocketAddr,
     severed: Arc<AtomicBool>,
@@ -987,17 +983,6 @@ impl Drop for CutLink {
             let _ = a.join();
         }
     }
-}
-
-/// Quantile of a sample (nearest rank), `None` when empty.
-pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-    Some(v[i])
 }
 
 /// Staleness of what the agent accepted and executed, on the robot's clock.
