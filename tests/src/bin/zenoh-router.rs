@@ -8,9 +8,8 @@
 
 use clap::Parser;
 use schemas::transport::ZenohSettings;
+use schemas::shutdown::Shutdown;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -26,14 +25,9 @@ struct Cli {
     connect: Vec<String>,
 }
 
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::Relaxed);
-}
-
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
+    let shutdown = Shutdown::install()?;
     let settings = ZenohSettings {
         config_file: cli.config,
         connect: cli.connect,
@@ -51,14 +45,7 @@ fn main() -> anyhow::Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("opening the router: {e}"))?;
     println!("router zid={} listening={listening}", session.zid());
-    // SAFETY: installing an async-signal-safe handler that only stores to an atomic.
-    unsafe {
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-    }
-    while !STOP.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    shutdown.wait();
     session
         .close()
         .wait()
