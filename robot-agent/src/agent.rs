@@ -3,20 +3,22 @@
 //! [`AgentHandle`] stops them all (on [`AgentHandle::stop`] or drop). The binary is a thin
 //! wrapper around this, and an in-process demo can run several agents side by side.
 
-use crate::backend::{Backend, BackendError};
+use crate::backend::{self, BackendError};
 use crate::camera::{CameraThread, FrameStore};
 use crate::clock::{Clock, SystemClock};
-use crate::config::{AgentConfig, ConfigError};
+use crate::config::{AgentConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, Inbound, LoopLinks, LoopReport, LoopSettings};
 use crate::executor::ChunkExecutor;
 use crate::publish::{EventSink, Outbox, Publisher};
 use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
+use crate::robot::Robot;
 use crate::stats::Counters;
 use schemas::codec::{self, WireMessage};
 use schemas::keys;
 use schemas::messages::{
     AgentStatus, Control, ControlCommand, Counter, EventKind, Instruction, Severity,
 };
+use schemas::transport::ZenohError;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, SyncSender};
 use std::sync::{Arc, Mutex};
@@ -32,48 +34,51 @@ pub enum AgentError {
     Backend(#[from] BackendError),
     #[error("the robot's embodiment ({robot}) does not match the config's ({config})")]
     EmbodimentMismatch { robot: String, config: String },
-    #[error("zenoh: {what}: {message}")]
-    Zenoh { what: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error(transparent)]
+    Key(#[from] keys::KeyError),
     #[error("cannot start the {name} thread: {message}")]
     Thread { name: String, message: String },
-}
-
-fn zenoh_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> AgentError {
-    let what = what.into();
-    move |e| AgentError::Zenoh {
-        what,
-        message: e.to_string(),
-    }
 }
 
 /// Entry points.
 pub struct Agent;
 
 impl Agent {
-    /// Validates `config`, builds its backend and starts everything.
+    /// Validates `config`, builds the robot its `[backend]` names and starts everything.
     pub fn start(config: AgentConfig) -> Result<AgentHandle, AgentError> {
-        let validated = config.validate()?;
-        let backend = Backend::from_config(&config, &validated.embodiment)?;
-        Self::start_with_backend(config, backend)
+        let v = config.validate()?;
+        let robot = backend::robot_from_config(&config, &v.embodiment)?;
+        Self::start_validated(config, v, robot, Arc::new(SystemClock))
     }
 
-    /// Starts the agent on a given backend (a hardware driver, a prepared simulator).
-    pub fn start_with_backend(
+    /// Starts the agent on a given robot (a hardware driver, a prepared simulator).
+    pub fn start_with_robot(
         config: AgentConfig,
-        backend: Backend,
+        robot: Arc<dyn Robot>,
     ) -> Result<AgentHandle, AgentError> {
-        Self::start_with_clock(config, backend, Arc::new(SystemClock))
+        Self::start_with_clock(config, robot, Arc::new(SystemClock))
     }
 
-    /// As [`Agent::start_with_backend`], with the clock the executor compares due times against
+    /// As [`Agent::start_with_robot`], with the clock the executor compares due times against
     /// (it must agree with the robot's joint-reading stamps).
     pub fn start_with_clock(
         config: AgentConfig,
-        backend: Backend,
+        robot: Arc<dyn Robot>,
         clock: Arc<dyn Clock>,
     ) -> Result<AgentHandle, AgentError> {
         let v = config.validate()?;
-        let robot = backend.robot();
+        Self::start_validated(config, v, robot, clock)
+    }
+
+    /// Starts everything from a config `v` was validated from.
+    fn start_validated(
+        config: AgentConfig,
+        v: Validated,
+        robot: Arc<dyn Robot>,
+        clock: Arc<dyn Clock>,
+    ) -> Result<AgentHandle, AgentError> {
         if robot.embodiment().joint_names() != v.embodiment.joint_names()
             || robot.embodiment().cameras != v.embodiment.cameras
         {
@@ -85,7 +90,7 @@ impl Agent {
         let robot_id = config.robot_id.clone();
         let session = zenoh::open(config.zenoh_config()?)
             .wait()
-            .map_err(zenoh_err("opening the session"))?;
+            .map_err(ZenohError::doing("opening the session"))?;
         let stop = Arc::new(AtomicBool::new(false));
         let counters = Arc::new(Counters::new());
         let (outbox, out_rx) = Outbox::new(config.control.publish_queue, counters.clone());
@@ -105,18 +110,15 @@ impl Agent {
         };
         handle.publisher = Some(
             Publisher::spawn(&session, &robot_id, out_rx, counters.clone(), stop.clone())
-                .map_err(zenoh_err("declaring publishers"))?,
+                .map_err(ZenohError::doing("declaring publishers"))?,
         );
-        let alive = keys::robot_alive(&robot_id).map_err(|e| AgentError::Zenoh {
-            what: "alive key".into(),
-            message: e.to_string(),
-        })?;
+        let alive = keys::robot_alive(&robot_id)?;
         handle.token = Some(
             session
                 .liveliness()
                 .declare_token(alive)
                 .wait()
-                .map_err(zenoh_err("liveliness token"))?,
+                .map_err(ZenohError::doing("liveliness token"))?,
         );
 
         let frames = Arc::new(FrameStore::new(&v.embodiment.cameras));
@@ -135,7 +137,7 @@ impl Agent {
             };
             handle.threads.push(
                 cam.spawn(&session)
-                    .map_err(zenoh_err(format!("camera {name}")))?,
+                    .map_err(ZenohError::doing(format!("camera {name}")))?,
             );
         }
 
@@ -164,10 +166,7 @@ impl Agent {
         let request_stats = Arc::new(Mutex::new(RequestStats::default()));
         let (chunk_tx, chunk_rx) = mpsc::sync_channel(4);
         let selector = match &v.service {
-            Some(s) => keys::policy_infer(s).map_err(|e| AgentError::Zenoh {
-                what: "service key".into(),
-                message: e.to_string(),
-            })?,
+            Some(s) => keys::policy_infer(s)?,
             None => keys::ANY_POLICY_INFER.to_string(),
         };
         let r = &config.requester;
@@ -203,9 +202,9 @@ impl Agent {
         let instruction = config
             .instruction
             .clone()
-            .or_else(|| backend.default_instruction());
+            .or_else(|| robot.default_instruction());
         let control = ControlLoop::new(
-            backend,
+            robot,
             v.embodiment.clone(),
             ChunkExecutor::new(v.executor.clone()),
             v.safety.clone(),
@@ -256,10 +255,7 @@ fn subscribe<M: WireMessage + Send + 'static>(
     events: Arc<EventSink>,
     wrap: fn(M) -> Inbound,
 ) -> Result<zenoh::pubsub::Subscriber<()>, AgentError> {
-    let key = key.map_err(|e| AgentError::Zenoh {
-        what: format!("{topic} key"),
-        message: e.to_string(),
-    })?;
+    let key = key?;
     session
         .declare_subscriber(key)
         .callback(move |sample| {
@@ -283,7 +279,7 @@ fn subscribe<M: WireMessage + Send + 'static>(
             }
         })
         .wait()
-        .map_err(zenoh_err(format!("subscribing to {topic}")))
+        .map_err(|e| ZenohError::doing(format!("subscribing to {topic}"))(e).into())
 }
 
 /// A running agent. Dropping it stops every thread and closes the session.

@@ -9,8 +9,9 @@ use crate::sim::bench::{render_three, BenchError, Stats};
 use crate::sim::{tasks::Task, SimConfig};
 use schemas::codec;
 use schemas::embodiment::Embodiment;
+use schemas::keys;
 use schemas::messages::{ActionChunk, HeaderSource, InferenceRequest, StageTimings};
-use schemas::transport::ZenohSettings;
+use schemas::transport::{free_local_port, TransportError, ZenohError, ZenohSettings};
 use serde_json::json;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -55,8 +56,12 @@ pub enum BenchRunError {
     Render(#[from] BenchError),
     #[error("agent: {0}")]
     Agent(#[from] AgentError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    Key(#[from] keys::KeyError),
     #[error("embodiment: {0}")]
     Embodiment(String),
     #[error("no free loopback port: {0}")]
@@ -128,16 +133,9 @@ pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchR
     Ok(())
 }
 
-fn free_port() -> Result<u16, BenchRunError> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(BenchRunError::Port)?;
-    l.local_addr()
-        .map(|a| a.port())
-        .map_err(BenchRunError::Port)
-}
-
 /// Runs the agent at `rate` Hz for `opts.seconds` and reports its tick lateness.
 fn loop_jitter(opts: &BenchOptions, rate: f64) -> Result<Row, BenchRunError> {
-    let port = free_port()?;
+    let port = free_local_port().map_err(BenchRunError::Port)?;
     let robot_id = format!("bench_{}", rate as u32);
     let toml = format!(
         r#"robot_id = "{robot_id}"
@@ -161,31 +159,31 @@ service = "bench"
         cam = opts.camera_hz,
         rt = opts.realtime_priority,
     );
-    let mut config = AgentConfig::from_toml(&toml, "<bench>", Path::new("."))
+    let mut config = AgentConfig::from_toml(&toml, Path::new("<bench>"))
         .map_err(|e| BenchRunError::Agent(AgentError::Config(e)))?;
     config.zenoh = ZenohSettings::loopback(Some(port), &[]);
 
     // The far side: a second session that receives everything and answers inference requests.
-    let far = zenoh::open(
-        ZenohSettings::loopback(None, &[port])
-            .to_config()
-            .map_err(|e| BenchRunError::Zenoh(e.to_string()))?,
-    )
-    .wait()
-    .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
-    let frames = Arc::new(AtomicU64::new(0));
-    let f = frames.clone();
-    let _sub = far
-        .declare_subscriber(format!("rdt/{robot_id}/cam/*"))
-        .callback(move |_| {
-            f.fetch_add(1, Ordering::Relaxed);
-        })
+    let far = zenoh::open(ZenohSettings::loopback(None, &[port]).to_config()?)
         .wait()
-        .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+        .map_err(ZenohError::doing("opening the far session"))?;
     let embodiment = Embodiment::builtin("agilex_aloha")
         .map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
+    let frames = Arc::new(AtomicU64::new(0));
+    let mut _subs = Vec::new();
+    for camera in &embodiment.cameras {
+        let f = frames.clone();
+        _subs.push(
+            far.declare_subscriber(keys::camera(&robot_id, camera)?)
+                .callback(move |_| {
+                    f.fetch_add(1, Ordering::Relaxed);
+                })
+                .wait()
+                .map_err(ZenohError::doing(format!("subscribing to camera {camera}")))?,
+        );
+    }
     let _responder = declare_hold_responder(&far, "bench", embodiment)
-        .map_err(|e| BenchRunError::Zenoh(e.to_string()))?;
+        .map_err(ZenohError::doing("declaring the hold responder"))?;
 
     let agent = Agent::start(config)?;
     std::thread::sleep(Duration::from_secs_f64(opts.seconds));
@@ -241,7 +239,7 @@ pub fn declare_hold_responder(
     service: &str,
     embodiment: Embodiment,
 ) -> Result<zenoh::query::Queryable<()>, zenoh::Error> {
-    let key = schemas::keys::policy_infer(service)?;
+    let key = keys::policy_infer(service)?;
     let service = service.to_string();
     let headers = HeaderSource::new("");
     session

@@ -3,6 +3,7 @@
 
 use crate::executor::{Blend, BlendKind, ExecutorConfig};
 use crate::safety::{SafetyFilter, SafetyOverrides};
+use schemas::config_file::{self, ConfigFileError};
 use schemas::embodiment::{Embodiment, EmbodimentError};
 use schemas::transport::ZenohSettings;
 use serde::Deserialize;
@@ -73,19 +74,8 @@ pub const REFERENCE: &str = r#"CONFIG FILE (TOML; unknown keys are errors; paths
 /// A config that cannot be used, naming where and what.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{path}: cannot read: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{origin}: {message}")]
-    Parse { origin: String, message: String },
-    #[error("{origin}: field `{field}`: {message}")]
-    Field {
-        origin: String,
-        field: String,
-        message: String,
-    },
+    #[error(transparent)]
+    File(#[from] ConfigFileError),
     #[error("{origin}: field `embodiment`: {source}")]
     Embodiment {
         origin: String,
@@ -116,12 +106,10 @@ pub struct AgentConfig {
     pub safety: SafetyOverrides,
     #[serde(default)]
     pub zenoh: ZenohSettings,
-    /// Where relative paths are resolved from (the config file's directory).
+    /// The config file: named in errors, and relative paths inside it are taken from its
+    /// folder.
     #[serde(skip)]
-    pub base_dir: PathBuf,
-    /// The file name, for errors.
-    #[serde(skip)]
-    pub origin: String,
+    pub file: PathBuf,
 }
 
 fn default_embodiment() -> String {
@@ -272,50 +260,32 @@ impl AgentConfig {
     /// Reads, parses and validates a config file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
-        let config = Self::from_toml(&text, &path.display().to_string(), &base)?;
+        let config = Self::from_toml(&config_file::read_text(path)?, path)?;
         config.validate()?;
         Ok(config)
     }
 
-    /// Parses TOML text (not yet validated); `origin` names it in errors.
-    pub fn from_toml(text: &str, origin: &str, base_dir: &Path) -> Result<Self, ConfigError> {
-        let mut config: AgentConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
-        config.base_dir = base_dir.to_path_buf();
-        config.origin = origin.to_string();
+    /// Parses TOML text (not yet validated) read from `file`, which errors name and relative
+    /// paths are taken from (a text with no file can pass a name: its paths are then taken
+    /// from the working directory).
+    pub fn from_toml(text: &str, file: &Path) -> Result<Self, ConfigError> {
+        let origin = file.display().to_string();
+        let mut config: AgentConfig = config_file::parse_toml(text, &origin)?;
+        config.file = file.to_path_buf();
         Ok(config)
     }
 
     fn field(&self, field: &str, message: impl Into<String>) -> ConfigError {
-        ConfigError::Field {
-            origin: self.origin_name(),
-            field: field.to_string(),
-            message: message.into(),
-        }
+        ConfigFileError::field(&self.origin(), field, message).into()
     }
 
-    fn origin_name(&self) -> String {
-        if self.origin.is_empty() {
-            "<config>".into()
-        } else {
-            self.origin.clone()
-        }
+    fn origin(&self) -> String {
+        self.file.display().to_string()
     }
 
-    /// A path from the file, relative to its directory.
+    /// A path named in the file, relative to the file's folder.
     pub fn resolve_path(&self, p: &Path) -> PathBuf {
-        if p.is_absolute() {
-            p.to_path_buf()
-        } else {
-            self.base_dir.join(p)
-        }
+        config_file::relative_to_file(&self.file, p)
     }
 
     /// The embodiment named by `embodiment` (a built-in name or a file).
@@ -329,7 +299,7 @@ impl AgentConfig {
             Embodiment::load(self.resolve_path(Path::new(&self.embodiment)))
         };
         result.map_err(|source| ConfigError::Embodiment {
-            origin: self.origin_name(),
+            origin: self.origin(),
             source,
         })
     }
@@ -512,7 +482,7 @@ listen = ["tcp/127.0.0.1:0"]
 "#;
 
     fn parse(text: &str) -> Result<Validated, ConfigError> {
-        AgentConfig::from_toml(text, "agent.toml", Path::new("."))?.validate()
+        AgentConfig::from_toml(text, Path::new("agent.toml"))?.validate()
     }
 
     #[test]
@@ -589,6 +559,26 @@ listen = ["tcp/127.0.0.1:0"]
             err.to_string().contains("`embodiment`") && err.to_string().contains("nope.toml"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn paths_are_relative_to_the_file() {
+        let c = AgentConfig::from_toml(GOOD, Path::new("/etc/rdt/agent.toml")).unwrap();
+        assert_eq!(
+            c.resolve_path(Path::new("peer.json5")),
+            Path::new("/etc/rdt/peer.json5")
+        );
+        let err = AgentConfig::from_toml(
+            &GOOD.replace(
+                "robot_id = \"r1\"",
+                "robot_id = \"r1\"\nembodiment = \"e.toml\"",
+            ),
+            Path::new("/etc/rdt/agent.toml"),
+        )
+        .unwrap()
+        .validate()
+        .unwrap_err();
+        assert!(err.to_string().contains("/etc/rdt/e.toml"), "{err}");
     }
 
     #[test]

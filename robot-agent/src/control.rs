@@ -8,7 +8,6 @@
 //! A tick that starts late by more than a period skips the missed slots (counted as overruns)
 //! instead of bursting to catch up.
 
-use crate::backend::Backend;
 use crate::clock::Clock;
 use crate::executor::{ChunkExecutor, HoldReason, Tick};
 use crate::mode::{self, Effect, Mode};
@@ -16,7 +15,8 @@ use crate::publish::{EventSink, Outbox, Outgoing};
 use crate::requester::{Delivered, RequestContext, RequestStats};
 use crate::robot::{JointReading, Robot};
 use crate::safety::{Intervention, SafetyFilter};
-use crate::stats::{Counters, Window};
+use crate::stats::{Counters, LatenessHistogram};
+use crate::status::{LoopSnapshot, StatusBuilder};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{
     AgentStatus, CommandSource, Control, ControlCommand, EventKind, HeaderSource, Instruction,
@@ -32,59 +32,6 @@ use std::time::{Duration, Instant};
 pub enum Inbound {
     Control(Control),
     Instruction(Instruction),
-}
-
-/// Tick-start lateness histogram over a whole run: 10 µs buckets up to 1 s.
-#[derive(Debug, Clone)]
-pub struct LatenessHistogram {
-    buckets: Vec<u64>,
-    max_us: f64,
-    count: u64,
-}
-
-const BUCKET_US: f64 = 10.0;
-
-impl Default for LatenessHistogram {
-    fn default() -> Self {
-        LatenessHistogram {
-            buckets: vec![0; 100_000],
-            max_us: 0.0,
-            count: 0,
-        }
-    }
-}
-
-impl LatenessHistogram {
-    pub fn record(&mut self, us: f64) {
-        let i = ((us.max(0.0) / BUCKET_US) as usize).min(self.buckets.len() - 1);
-        self.buckets[i] += 1;
-        self.max_us = self.max_us.max(us);
-        self.count += 1;
-    }
-
-    pub fn count(&self) -> u64 {
-        self.count
-    }
-
-    pub fn max_us(&self) -> f64 {
-        self.max_us
-    }
-
-    /// Upper edge of the bucket holding quantile `q` (resolution 10 µs).
-    pub fn quantile_us(&self, q: f64) -> f64 {
-        if self.count == 0 {
-            return 0.0;
-        }
-        let target = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
-        let mut seen = 0;
-        for (i, &n) in self.buckets.iter().enumerate() {
-            seen += n;
-            if seen >= target {
-                return ((i + 1) as f64 * BUCKET_US).min(self.max_us.max(BUCKET_US));
-            }
-        }
-        self.max_us
-    }
 }
 
 /// Timing of the loop over its whole run (for `robot-agent bench`).
@@ -123,14 +70,47 @@ pub struct LoopSettings {
     pub instruction: Option<String>,
 }
 
-/// Ticks between lateness samples in the status window (a 10 s window at 25 Hz).
-const STATUS_WINDOW: usize = 250;
 /// Inbound messages handled per tick at most, so a flood cannot stretch a tick.
 const MAX_INBOUND_PER_TICK: usize = 16;
 
+/// What the loop knows of the joints: the latest reading and the last command.
+struct Joints {
+    last_reading: Option<JointReading>,
+    /// Whether this tick's joint reading succeeded.
+    state_ok: bool,
+    /// The last command sent (before the first, the pose to hold): the reference for every
+    /// velocity clamp.
+    last_command: Vec<f32>,
+    /// Whether `last_command` has been set from a measured pose (never command before).
+    holding_measured: bool,
+}
+
+/// The episode the loop is in and the instruction it follows.
+struct Episode {
+    id: u64,
+    instruction_id: u64,
+    instruction: Option<String>,
+    task_success: bool,
+}
+
+/// The safety filter's output for the current tick, in buffers reused from tick to tick.
+struct Filtered {
+    command: Vec<f32>,
+    interventions: Vec<Intervention>,
+}
+
+/// Header sources of the messages the loop publishes (AgentStatus has its own, in
+/// [`StatusBuilder`]).
+struct Headers {
+    state: HeaderSource,
+    command: HeaderSource,
+    /// Accepted chunks are republished under the agent's own header (its clock, its sequence),
+    /// so a recording measures their round trip on one clock.
+    chunk: HeaderSource,
+}
+
 /// The loop's state; [`ControlLoop::run`] drives it on the calling thread.
 pub struct ControlLoop {
-    backend: Backend,
     robot: Arc<dyn Robot>,
     embodiment: Embodiment,
     executor: ChunkExecutor,
@@ -138,37 +118,22 @@ pub struct ControlLoop {
     clock: Arc<dyn Clock>,
     settings: LoopSettings,
     links: LoopLinks,
-    mode: Mode,
     period: Duration,
-    last_command: Vec<f32>,
-    last_reading: Option<JointReading>,
-    /// Whether this tick's joint reading succeeded.
-    state_ok: bool,
-    /// Whether `last_command` has been set from a measured pose (never command before).
-    holding_measured: bool,
-    episode_id: u64,
-    instruction_id: u64,
-    instruction: Option<String>,
+    mode: Mode,
+    joints: Joints,
+    episode: Episode,
+    filtered: Filtered,
+    ticks: u64,
     chunks_handled: u64,
     last_timings: Option<StageTimings>,
-    task_success: bool,
-    lateness: Window,
-    tick_starts: Window,
-    ticks: u64,
-    out: Vec<f32>,
-    interventions: Vec<Intervention>,
-    h_state: HeaderSource,
-    h_command: HeaderSource,
-    h_status: HeaderSource,
-    /// Accepted chunks are republished under the agent's own header (its clock, its sequence),
-    /// so a recording measures their round trip on one clock.
-    h_chunk: HeaderSource,
+    headers: Headers,
+    status: StatusBuilder,
 }
 
 impl ControlLoop {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        backend: Backend,
+        robot: Arc<dyn Robot>,
         embodiment: Embodiment,
         executor: ChunkExecutor,
         safety: SafetyFilter,
@@ -178,36 +143,40 @@ impl ControlLoop {
     ) -> Self {
         let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
         let id = settings.robot_id.clone();
-        let instruction = settings.instruction.clone();
         ControlLoop {
-            robot: backend.robot(),
-            backend,
-            last_command: safety.home(),
+            robot,
+            joints: Joints {
+                last_reading: None,
+                state_ok: false,
+                last_command: safety.home(),
+                holding_measured: false,
+            },
+            episode: Episode {
+                id: 0,
+                instruction_id: 0,
+                instruction: settings.instruction.clone(),
+                task_success: false,
+            },
+            filtered: Filtered {
+                command: Vec::new(),
+                interventions: Vec::new(),
+            },
             embodiment,
             executor,
             safety,
             clock,
             links,
-            mode: Mode::Idle,
             period,
-            last_reading: None,
-            state_ok: false,
-            holding_measured: false,
-            episode_id: 0,
-            instruction_id: 0,
-            instruction,
+            mode: Mode::Idle,
+            ticks: 0,
             chunks_handled: 0,
             last_timings: None,
-            task_success: false,
-            lateness: Window::new(STATUS_WINDOW),
-            tick_starts: Window::new(STATUS_WINDOW),
-            ticks: 0,
-            out: Vec::new(),
-            interventions: Vec::new(),
-            h_state: HeaderSource::new(id.clone()),
-            h_command: HeaderSource::new(id.clone()),
-            h_chunk: HeaderSource::new(id.clone()),
-            h_status: HeaderSource::new(id),
+            headers: Headers {
+                state: HeaderSource::new(id.clone()),
+                command: HeaderSource::new(id.clone()),
+                chunk: HeaderSource::new(id.clone()),
+            },
+            status: StatusBuilder::new(id),
             settings,
         }
     }
@@ -218,7 +187,7 @@ impl ControlLoop {
 
     /// Measured joints in command units (the e-stop hold and the start-up hold).
     fn measured_command(&self) -> Vec<f32> {
-        match &self.last_reading {
+        match &self.joints.last_reading {
             Some(r) => self
                 .embodiment
                 .joints
@@ -226,7 +195,7 @@ impl ControlLoop {
                 .zip(&r.positions)
                 .map(|(j, &p)| j.state_to_command(p))
                 .collect(),
-            None => self.last_command.clone(),
+            None => self.joints.last_command.clone(),
         }
     }
 
@@ -234,20 +203,20 @@ impl ControlLoop {
     /// Without a reading there is nothing safe to hold: the loop does not command at all
     /// until the first one arrives.
     fn hold_measured(&mut self) {
-        if self.last_reading.is_some() {
+        if self.joints.last_reading.is_some() {
             let measured = self.measured_command();
-            self.last_command = self.safety.clamp_pose(&measured);
-            self.holding_measured = true;
+            self.joints.last_command = self.safety.clamp_pose(&measured);
+            self.joints.holding_measured = true;
         }
     }
 
     /// Reads the joints; `state_ok` says whether this tick has a fresh reading.
     fn read_state(&mut self) {
-        self.state_ok = false;
+        self.joints.state_ok = false;
         match self.robot.read_state() {
             Ok(r) if r.positions.len() == self.embodiment.dims() => {
-                self.last_reading = Some(r);
-                self.state_ok = true;
+                self.joints.last_reading = Some(r);
+                self.joints.state_ok = true;
             }
             Ok(r) => {
                 self.links.counters.incr("robot_error.state_length");
@@ -308,9 +277,8 @@ impl ControlLoop {
             last_k = Some(k);
             self.robot.advance(self.period * steps as u32);
             let late_us = late.as_secs_f64() * 1e6;
-            self.lateness.push(late_us);
-            self.tick_starts
-                .push(began.duration_since(start).as_secs_f64());
+            self.status
+                .record_tick(late_us, began.duration_since(start).as_secs_f64());
             self.tick();
             let work_us = began.elapsed().as_secs_f64() * 1e6;
             {
@@ -329,36 +297,36 @@ impl ControlLoop {
         self.read_state();
         let now_ns = self.clock.now_ns();
         self.drain_inbound(now_ns);
-        if !self.holding_measured {
+        if !self.joints.holding_measured {
             self.hold_measured();
         }
-        if !self.holding_measured {
+        if !self.joints.holding_measured {
             self.links.counters.incr("tick_without_state");
             self.update_context(now_ns);
             return;
         }
         let measured = self.measured_command();
         // A tick without a fresh reading holds: chunk actions assume a known arm state.
-        let (target, source, request_id) = if self.state_ok || self.mode == Mode::Estop {
+        let (target, source, request_id) = if self.joints.state_ok || self.mode == Mode::Estop {
             self.choose_target(now_ns)
         } else {
-            (self.last_command.clone(), CommandSource::Hold, 0)
+            (self.joints.last_command.clone(), CommandSource::Hold, 0)
         };
         let latched = self.safety.apply(
             &target,
-            &self.last_command,
+            &self.joints.last_command,
             &measured,
-            &mut self.out,
-            &mut self.interventions,
+            &mut self.filtered.command,
+            &mut self.filtered.interventions,
         );
         let source = if latched {
             CommandSource::Estop
         } else {
             source
         };
-        let clamped = !self.interventions.is_empty();
+        let clamped = !self.filtered.interventions.is_empty();
         self.report_interventions();
-        if let Err(e) = self.robot.command(&self.out) {
+        if let Err(e) = self.robot.command(&self.filtered.command) {
             self.links.counters.incr("robot_error.command");
             self.event(
                 EventKind::BadMessage,
@@ -367,7 +335,7 @@ impl ControlLoop {
                 format!("commanding the joints failed: {e}"),
             );
         }
-        self.last_command.clone_from(&self.out);
+        self.joints.last_command.clone_from(&self.filtered.command);
         if self.mode == Mode::Homing && self.at_home() {
             self.set_mode(Mode::Idle, "home reached");
         }
@@ -419,8 +387,8 @@ impl ControlLoop {
             Ok((next, effect)) => {
                 match effect {
                     Effect::NewEpisode => {
-                        self.episode_id += 1;
-                        if let Err(e) = self.backend.new_episode(self.episode_id) {
+                        self.episode.id += 1;
+                        if let Err(e) = self.robot.new_episode(self.episode.id) {
                             self.links.counters.incr("episode_reset_failed");
                             self.event(
                                 EventKind::BadMessage,
@@ -431,9 +399,9 @@ impl ControlLoop {
                         }
                         self.read_state();
                         self.hold_measured();
-                        self.executor.start_episode(self.episode_id, now_ns);
-                        self.executor.set_instruction(self.instruction_id);
-                        self.task_success = false;
+                        self.executor.start_episode(self.episode.id, now_ns);
+                        self.executor.set_instruction(self.episode.instruction_id);
+                        self.episode.task_success = false;
                     }
                     Effect::Resume => self.executor.feed_watchdog(now_ns),
                     Effect::Hold | Effect::Home => self.executor.clear(),
@@ -471,12 +439,12 @@ impl ControlLoop {
     }
 
     fn apply_instruction(&mut self, i: Instruction) {
-        if i.instruction_id == self.instruction_id
-            && self.instruction.as_deref() == Some(i.text.as_str())
+        if i.instruction_id == self.episode.instruction_id
+            && self.episode.instruction.as_deref() == Some(i.text.as_str())
         {
             return;
         }
-        self.instruction_id = i.instruction_id;
+        self.episode.instruction_id = i.instruction_id;
         self.executor.set_instruction(i.instruction_id);
         self.links.counters.incr("instructions");
         self.event(
@@ -485,7 +453,7 @@ impl ControlLoop {
             "instruction",
             format!("instruction {}: {}", i.instruction_id, i.text),
         );
-        self.instruction = Some(i.text);
+        self.episode.instruction = Some(i.text);
     }
 
     fn accept_chunk(&mut self, d: Delivered, now_ns: u64) {
@@ -514,7 +482,10 @@ impl ControlLoop {
                 format!("chunk {}: {e}", d.chunk.request_id),
             );
         }
-        match self.executor.accept(&d.chunk, now_ns, &self.last_command) {
+        match self
+            .executor
+            .accept(&d.chunk, now_ns, &self.joints.last_command)
+        {
             Ok(a) => {
                 self.links.counters.incr("chunk_accepted");
                 self.links
@@ -522,7 +493,7 @@ impl ControlLoop {
                     .add("chunk_steps_dropped_late", a.dropped_past as u64);
                 self.last_timings = d.chunk.timings;
                 let mut chunk = d.chunk;
-                chunk.header = Some(self.h_chunk.next());
+                chunk.header = Some(self.headers.chunk.next());
                 self.links.outbox.send(Outgoing::Chunk(chunk));
             }
             Err(e) => reject(
@@ -565,7 +536,7 @@ impl ControlLoop {
                             }
                         }
                     }
-                    (self.last_command.clone(), CommandSource::Hold, 0)
+                    (self.joints.last_command.clone(), CommandSource::Hold, 0)
                 }
             },
             Mode::Homing => {
@@ -573,7 +544,7 @@ impl ControlLoop {
                 let target = (0..home.len())
                     .map(|i| {
                         let step = self.safety.max_step(i) * self.settings.homing_speed;
-                        let prev = self.last_command[i];
+                        let prev = self.joints.last_command[i];
                         prev + (home[i] - prev).clamp(-step, step)
                     })
                     .collect();
@@ -581,21 +552,22 @@ impl ControlLoop {
             }
             Mode::Estop => (self.measured_command(), CommandSource::Estop, 0),
             Mode::Idle | Mode::Paused | Mode::Stopped => {
-                (self.last_command.clone(), CommandSource::Hold, 0)
+                (self.joints.last_command.clone(), CommandSource::Hold, 0)
             }
         }
     }
 
     fn at_home(&self) -> bool {
         let home = self.safety.home();
-        self.last_command
+        self.joints
+            .last_command
             .iter()
             .zip(&home)
             .all(|(c, h)| (c - h).abs() <= 1e-4)
     }
 
     fn report_interventions(&mut self) {
-        for iv in self.interventions.drain(..) {
+        for iv in self.filtered.interventions.drain(..) {
             let reason = iv.kind.reason();
             self.links.counters.incr(&format!("safety.{reason}"));
             let joint = &self.embodiment.joints[iv.joint].name;
@@ -614,9 +586,9 @@ impl ControlLoop {
 
     fn publish_tick(&mut self, source: CommandSource, request_id: u64, clamped: bool) {
         let names = self.embodiment.joint_names();
-        if let Some(r) = &self.last_reading {
+        if let Some(r) = &self.joints.last_reading {
             self.links.outbox.send(Outgoing::JointState(JointState {
-                header: Some(self.h_state.next()),
+                header: Some(self.headers.state.next()),
                 names: names.clone(),
                 position: r.positions.clone(),
                 velocity: if r.velocities.len() == names.len() {
@@ -627,9 +599,9 @@ impl ControlLoop {
             }));
         }
         self.links.outbox.send(Outgoing::Command(JointCommand {
-            header: Some(self.h_command.next()),
+            header: Some(self.headers.command.next()),
             names,
-            position: self.out.clone(),
+            position: self.filtered.command.clone(),
             source: source as i32,
             request_id,
             clamped,
@@ -638,89 +610,52 @@ impl ControlLoop {
 
     fn update_context(&mut self, now_ns: u64) {
         let mut ctx = self.links.context.lock().unwrap_or_else(|p| p.into_inner());
-        ctx.running = self.mode == Mode::Running && self.state_ok;
+        ctx.running = self.mode == Mode::Running && self.joints.state_ok;
         ctx.queue_remaining = Duration::from_nanos(self.executor.remaining_ns(now_ns));
-        if let Some(r) = &self.last_reading {
+        if let Some(r) = &self.joints.last_reading {
             ctx.state.clone_from(&r.positions);
             ctx.state_stamp_ns = r.stamp_ns;
         }
-        ctx.instruction_id = self.instruction_id;
-        ctx.instruction.clone_from(&self.instruction);
-        ctx.episode_id = self.episode_id;
+        ctx.instruction_id = self.episode.instruction_id;
+        ctx.instruction.clone_from(&self.episode.instruction);
+        ctx.episode_id = self.episode.id;
         ctx.chunks_handled = self.chunks_handled;
     }
 
     fn check_success(&mut self) {
-        if self.mode != Mode::Running || self.task_success {
+        if self.mode != Mode::Running || self.episode.task_success {
             return;
         }
-        if self.backend.task_success() == Some(true) {
-            self.task_success = true;
+        if self.robot.task_success() == Some(true) {
+            self.episode.task_success = true;
             self.links.counters.incr("task_success");
             self.event(
                 EventKind::TaskSuccess,
                 Severity::Info,
                 "task_success",
-                format!("episode {}: task succeeded", self.episode_id),
+                format!("episode {}: task succeeded", self.episode.id),
             );
         }
     }
 
     fn publish_status(&mut self, now_ns: u64) {
-        let [p50, p99] = self.lateness.quantiles([0.5, 0.99]).unwrap_or([0.0; 2]);
-        let loop_hz = match (
-            self.tick_starts.len(),
-            self.tick_starts.max(),
-            self.tick_starts.quantiles([0.0]),
-        ) {
-            (n, Some(last), Some([first])) if n > 1 && last > first => {
-                (n - 1) as f64 / (last - first)
-            }
-            _ => 0.0,
-        };
-        let c = self.executor.counters();
-        let (rtt, req) = {
-            let s = self
-                .links
-                .request_stats
-                .lock()
-                .unwrap_or_else(|p| p.into_inner());
-            (
-                s.rtt_p50_p95(),
-                (s.sent, s.failed, s.timed_out, s.last_service.clone()),
-            )
-        };
-        let counters = &self.links.counters;
-        let status = AgentStatus {
-            header: Some(self.h_status.next()),
-            mode: self.mode.to_wire() as i32,
-            embodiment: self.embodiment.name.clone(),
-            rate_hz: self.settings.rate_hz as f32,
-            loop_hz: loop_hz as f32,
-            jitter_p50_us: p50 as f32,
-            jitter_p99_us: p99 as f32,
-            jitter_max_us: self.lateness.max().unwrap_or(0.0) as f32,
-            queue_depth: self.executor.depth() as u32,
-            queue_seconds: self.executor.remaining_ns(now_ns) as f32 / 1e9,
+        let snapshot = LoopSnapshot {
+            mode: self.mode,
+            embodiment: &self.embodiment.name,
+            rate_hz: self.settings.rate_hz,
             ticks: self.ticks,
-            starved_ticks: c.starved_ticks,
-            requests_sent: req.0,
-            requests_failed: req.1,
-            requests_timed_out: req.2,
-            chunks_accepted: c.accepted,
-            chunks_rejected: counters.sum_prefix("chunk_rejected."),
-            safety_interventions: counters.sum_prefix("safety."),
-            rtt_p50_ms: rtt.map_or(0.0, |r| r.0 as f32),
-            rtt_p95_ms: rtt.map_or(0.0, |r| r.1 as f32),
+            executor: &self.executor,
+            now_ns,
             last_timings: self.last_timings,
-            last_service_id: req.3,
-            instruction: self.instruction.clone().unwrap_or_default(),
-            instruction_id: self.instruction_id,
-            episode_id: self.episode_id,
+            instruction: self.episode.instruction.as_deref(),
+            instruction_id: self.episode.instruction_id,
+            episode_id: self.episode.id,
             estop_latched: self.safety.estop_latched(),
-            counters: counters.snapshot(),
-            task_success: self.task_success,
+            task_success: self.episode.task_success,
         };
+        let status = self
+            .status
+            .build(snapshot, &self.links.request_stats, &self.links.counters);
         *self.links.status.lock().unwrap_or_else(|p| p.into_inner()) = status.clone();
         self.links.outbox.send(Outgoing::Status(status));
     }

@@ -18,6 +18,7 @@ pub mod publish;
 pub mod requester;
 pub mod safety;
 pub mod stats;
+pub mod status;
 
 pub use agent::{Agent, AgentError, AgentHandle};
 pub use config::AgentConfig;

@@ -5,10 +5,8 @@ use clap::{Parser, Subcommand};
 use robot_agent::bench::{self, BenchOptions};
 use robot_agent::config::REFERENCE;
 use robot_agent::{Agent, AgentConfig};
+use schemas::shutdown::Shutdown;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::Duration;
 
 /// Drives a robot (or the built-in simulator): publishes cameras and joint state over Zenoh,
 /// asks a policy service for action chunks and plays them through the safety filter.
@@ -102,40 +100,12 @@ fn main() -> anyhow::Result<()> {
             let robot_id = config.robot_id.clone();
             let agent = Agent::start(config)
                 .with_context(|| format!("starting the agent from {}", path.display()))?;
+            let shutdown = Shutdown::install().context("installing the signal handlers")?;
             tracing::info!(robot = %robot_id, "running; Ctrl-C to stop");
-            let stop = Arc::new(AtomicBool::new(false));
-            let s = stop.clone();
-            ctrlc_handler(move || s.store(true, Ordering::Relaxed))?;
-            while !stop.load(Ordering::Relaxed) {
-                std::thread::sleep(Duration::from_millis(100));
-            }
+            shutdown.wait();
             tracing::info!("stopping");
             agent.stop();
             Ok(())
         }
     }
-}
-
-/// Ctrl-C / SIGTERM without another dependency: tokio's signal handling on a small runtime.
-fn ctrlc_handler(f: impl FnOnce() + Send + 'static) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    std::thread::Builder::new().name("signals".into()).spawn(move || {
-        rt.block_on(async {
-            #[cfg(unix)]
-            {
-                let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending().await } } => {}
-                }
-            }
-            #[cfg(not(unix))]
-            let _ = tokio::signal::ctrl_c().await;
-        });
-        f();
-    })?;
-    Ok(())
 }

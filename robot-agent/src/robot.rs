@@ -1,4 +1,7 @@
 //! The boundary between the agent and a robot: joint state in, joint targets out, camera frames.
+//! What only a simulator can do (judge task success, lay out a fresh scene per episode, name its
+//! task's instruction) are default methods that hardware leaves as they are, so the simulator is
+//! just another implementation (as ros2_control's mock hardware is just another plugin).
 //!
 //! Every method takes `&self` so one robot can be shared (`Arc<dyn Robot>`) by the control thread
 //! and the camera threads; implementations use interior mutability and keep the locks the control
@@ -40,6 +43,9 @@ pub enum RobotError {
     Encode { camera: String, message: String },
     #[error("robot hardware: {0}")]
     Hardware(String),
+    /// A new episode could not be prepared (a simulator could not lay out its scene).
+    #[error("{0}")]
+    Episode(String),
 }
 
 /// A bimanual (or any) robot as the agent drives it.
@@ -62,5 +68,22 @@ pub trait Robot: Send + Sync {
     /// runs in step with it.
     fn advance(&self, dt: Duration) {
         let _ = dt;
+    }
+
+    /// Prepares episode `episode` (1, 2, ...) before it starts. Hardware is left as it is.
+    fn new_episode(&self, episode: u64) -> Result<(), RobotError> {
+        let _ = episode;
+        Ok(())
+    }
+
+    /// Whether the task is done, where the robot can judge it (a simulator knows its scene);
+    /// `None` for hardware.
+    fn task_success(&self) -> Option<bool> {
+        None
+    }
+
+    /// The instruction to use when the config gives none (a simulated task's own text).
+    fn default_instruction(&self) -> Option<String> {
+        None
     }
 }

@@ -1,4 +1,5 @@
-//! Counters and rolling percentiles shared by the agent's threads and reported in AgentStatus.
+//! Counters, rolling percentiles and the run-long lateness histogram: what the agent's threads
+//! measure and AgentStatus and `robot-agent bench` report.
 
 use schemas::messages::Counter;
 use std::collections::BTreeMap;
@@ -109,7 +110,8 @@ impl Window {
 
     /// Percentiles `qs` (each in [0, 1], nearest-rank) in one sort; `None` when empty.
     pub fn quantiles<const N: usize>(&self, qs: [f64; N]) -> Option<[f64; N]> {
-        quantiles(&self.samples, qs)
+        let values = schemas::stats::quantiles(&self.samples, &qs)?;
+        Some(std::array::from_fn(|i| values[i]))
     }
 
     /// Largest sample.
@@ -124,18 +126,57 @@ impl Window {
     }
 }
 
-/// Nearest-rank percentiles of `samples` (unsorted); `None` when empty.
-pub fn quantiles<const N: usize>(samples: &[f64], qs: [f64; N]) -> Option<[f64; N]> {
-    if samples.is_empty() {
-        return None;
+/// Tick-start lateness histogram over a whole run: 10 µs buckets up to 1 s.
+#[derive(Debug, Clone)]
+pub struct LatenessHistogram {
+    buckets: Vec<u64>,
+    max_us: f64,
+    count: u64,
+}
+
+const BUCKET_US: f64 = 10.0;
+
+impl Default for LatenessHistogram {
+    fn default() -> Self {
+        LatenessHistogram {
+            buckets: vec![0; 100_000],
+            max_us: 0.0,
+            count: 0,
+        }
     }
-    let mut sorted = samples.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let n = sorted.len();
-    Some(qs.map(|q| {
-        let rank = (q.clamp(0.0, 1.0) * n as f64).ceil() as usize;
-        sorted[rank.clamp(1, n) - 1]
-    }))
+}
+
+impl LatenessHistogram {
+    pub fn record(&mut self, us: f64) {
+        let i = ((us.max(0.0) / BUCKET_US) as usize).min(self.buckets.len() - 1);
+        self.buckets[i] += 1;
+        self.max_us = self.max_us.max(us);
+        self.count += 1;
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    pub fn max_us(&self) -> f64 {
+        self.max_us
+    }
+
+    /// Upper edge of the bucket holding quantile `q` (resolution 10 µs).
+    pub fn quantile_us(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        let target = ((q.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
+        let mut seen = 0;
+        for (i, &n) in self.buckets.iter().enumerate() {
+            seen += n;
+            if seen >= target {
+                return ((i + 1) as f64 * BUCKET_US).min(self.max_us.max(BUCKET_US));
+            }
+        }
+        self.max_us
+    }
 }
 
 #[cfg(test)]

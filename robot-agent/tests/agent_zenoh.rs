@@ -2,6 +2,9 @@
 //! queryable answers with chunks computed from each request (a slow sine around home), and a
 //! second session watches every key the agent publishes.
 
+mod common;
+
+use common::aloha;
 use robot_agent::{Agent, AgentConfig, AgentHandle};
 use schemas::codec;
 use schemas::embodiment::Embodiment;
@@ -10,7 +13,7 @@ use schemas::messages::{
     ActionChunk, AgentStatus, CommandSource, Control, ControlCommand, ErrorKind, ErrorReply, Event,
     EventKind, HeaderSource, InferenceRequest, Instruction, JointCommand, JointState, Mode,
 };
-use schemas::transport::ZenohSettings;
+use schemas::transport::{free_local_port, ZenohSettings};
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -19,11 +22,6 @@ use zenoh::Wait;
 
 const AMPLITUDE: f32 = 0.1;
 const FREQ_HZ: f32 = 0.25;
-
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    l.local_addr().unwrap().port()
-}
 
 fn start_agent(robot_id: &str, port: u16, extra: &str) -> AgentHandle {
     let text = format!(
@@ -40,7 +38,7 @@ rate_hz = 10.0
 service = "test"
 {extra}"#
     );
-    let mut config = AgentConfig::from_toml(&text, "test.toml", Path::new(".")).unwrap();
+    let mut config = AgentConfig::from_toml(&text, Path::new("test.toml")).unwrap();
     config.zenoh = ZenohSettings::loopback(Some(port), &[]);
     Agent::start(config).unwrap()
 }
@@ -79,7 +77,7 @@ fn responder(
     t0_ns: u64,
     behaviour: impl Fn(u64) -> Behaviour + Send + Sync + 'static,
 ) -> (zenoh::query::Queryable<()>, Arc<Mutex<Seen>>) {
-    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let e = aloha();
     let home: Vec<f32> = e
         .joints
         .iter()
@@ -253,7 +251,7 @@ fn alive(session: &zenoh::Session, robot: &str) -> bool {
 #[test]
 fn the_agent_executes_policy_chunks_and_publishes_every_key() {
     let robot = "zt_main";
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let t0 = schemas::time::now_ns();
     let agent = start_agent(robot, port, "");
     let far = peer(port);
@@ -298,7 +296,7 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
             && agent.counter("decode_error.instruction.wrong_type") == 1
     });
 
-    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let e = aloha();
     let home: Vec<f32> = e
         .joints
         .iter()
@@ -447,7 +445,7 @@ fn the_agent_executes_policy_chunks_and_publishes_every_key() {
 #[test]
 fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
     let robot = "zt_fail";
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let t0 = schemas::time::now_ns();
     let agent = start_agent(
         robot,
@@ -576,8 +574,8 @@ impl robot_agent::robot::Robot for SlowStartRobot {
 
 #[test]
 fn a_robot_is_never_commanded_before_its_joints_are_read() {
-    let port = free_port();
-    let embodiment = Embodiment::builtin("agilex_aloha").unwrap();
+    let port = free_local_port().unwrap();
+    let embodiment = aloha();
     // Away from home, so a command toward home would show.
     let mut pose = embodiment.home_state();
     pose[0] = 0.4;
@@ -590,11 +588,9 @@ fn a_robot_is_never_commanded_before_its_joints_are_read() {
         reads: Mutex::new(0),
     });
     let text = "robot_id = \"zt_slow\"\nautostart = true\n[backend]\nkind = \"sim\"\n";
-    let mut config = AgentConfig::from_toml(text, "test.toml", Path::new(".")).unwrap();
+    let mut config = AgentConfig::from_toml(text, Path::new("test.toml")).unwrap();
     config.zenoh = ZenohSettings::loopback(Some(port), &[]);
-    let agent =
-        Agent::start_with_backend(config, robot_agent::backend::Backend::Robot(robot.clone()))
-            .unwrap();
+    let agent = Agent::start_with_robot(config, robot.clone()).unwrap();
     wait_for("commands", Duration::from_secs(10), || {
         robot.commands.lock().unwrap().len() >= 10
     });
@@ -606,7 +602,7 @@ fn a_robot_is_never_commanded_before_its_joints_are_read() {
         agent.counters()
     );
     let commands = robot.commands.lock().unwrap().clone();
-    let e = Embodiment::builtin("agilex_aloha").unwrap();
+    let e = aloha();
     let held: Vec<f32> = e
         .joints
         .iter()

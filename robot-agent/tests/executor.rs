@@ -1,16 +1,14 @@
 //! The chunk executor on a fake clock: alignment under latency, seams within the velocity
 //! limit, stale rejection, starvation hold and the watchdog.
 
+mod common;
+
+use common::{aloha, chunk, HZ, T0, TICK};
 use robot_agent::clock::{Clock, FakeClock};
 use robot_agent::executor::{Blend, ChunkExecutor, ExecutorConfig, HoldReason, Rejection, Tick};
 use robot_agent::safety::{SafetyFilter, SafetyOverrides};
-use schemas::embodiment::Embodiment;
 use schemas::messages::ActionChunk;
 use std::time::Duration;
-
-const HZ: f64 = 25.0;
-const PERIOD: Duration = Duration::from_millis(40);
-const T0: u64 = 1_700_000_000_000_000_000;
 
 fn config(blend: Blend) -> ExecutorConfig {
     ExecutorConfig {
@@ -19,25 +17,6 @@ fn config(blend: Blend) -> ExecutorConfig {
         blend,
         max_chunk_age_ns: 1_500_000_000,
         watchdog_ns: 3_000_000_000,
-    }
-}
-
-fn aloha() -> Embodiment {
-    Embodiment::builtin("agilex_aloha").unwrap()
-}
-
-/// A chunk whose step k is `f(k)` on every joint.
-fn chunk(request_id: u64, stamp: u64, steps: usize, f: impl Fn(usize) -> f32) -> ActionChunk {
-    ActionChunk {
-        request_id,
-        steps: steps as u32,
-        dims: 14,
-        values: (0..steps)
-            .flat_map(|k| std::iter::repeat_n(f(k), 14))
-            .collect(),
-        state_stamp_ns: stamp,
-        control_hz: HZ as f32,
-        ..Default::default()
     }
 }
 
@@ -76,7 +55,7 @@ fn replies_are_aligned_to_now_under_0_100_and_400_ms_latency() {
             assert_eq!(request_id, 1);
             // The action executed is the one due nearest to now.
             assert!(
-                due.abs_diff(now) <= PERIOD.as_nanos() as u64 / 2,
+                due.abs_diff(now) <= TICK.as_nanos() as u64 / 2,
                 "latency {latency_ms}: due {due} now {now}"
             );
             let step = values[0];
@@ -85,7 +64,7 @@ fn replies_are_aligned_to_now_under_0_100_and_400_ms_latency() {
                 assert_eq!(step, p + 1.0, "one step per tick, none skipped or repeated");
             }
             previous = Some(step);
-            clock.advance(PERIOD);
+            clock.advance(TICK);
         }
         // The first executed step is the first one kept.
         assert_eq!(previous.unwrap(), expected_dropped as f32 + 19.0);
@@ -159,7 +138,7 @@ fn seam_run(blend: Blend, with_filter: bool) -> (Vec<f32>, f32) {
             last = target;
         }
         trace.push(last[0]);
-        clock.advance(PERIOD);
+        clock.advance(TICK);
     }
     (trace, max_step)
 }
@@ -304,7 +283,7 @@ fn an_empty_queue_holds_and_counts_starved_ticks() {
         .unwrap();
     for _ in 0..5 {
         act(ex.tick(clock.now_ns()));
-        clock.advance(PERIOD);
+        clock.advance(TICK);
     }
     assert_eq!(
         ex.tick(clock.now_ns()),
@@ -313,7 +292,7 @@ fn an_empty_queue_holds_and_counts_starved_ticks() {
             first: true
         }
     );
-    clock.advance(PERIOD);
+    clock.advance(TICK);
     assert_eq!(
         ex.tick(clock.now_ns()),
         Tick::Hold {
@@ -346,9 +325,9 @@ fn the_watchdog_holds_and_trips_once_until_a_chunk_arrives() {
         .unwrap();
     for _ in 0..25 {
         act(ex.tick(clock.now_ns()));
-        clock.advance(PERIOD);
+        clock.advance(TICK);
     }
-    clock.advance(PERIOD);
+    clock.advance(TICK);
     assert_eq!(
         ex.tick(clock.now_ns()),
         Tick::Hold {
@@ -357,7 +336,7 @@ fn the_watchdog_holds_and_trips_once_until_a_chunk_arrives() {
         }
     );
     assert_eq!(ex.depth(), 0, "the watchdog drops what was queued");
-    clock.advance(PERIOD);
+    clock.advance(TICK);
     assert_eq!(
         ex.tick(clock.now_ns()),
         Tick::Hold {

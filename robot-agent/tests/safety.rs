@@ -1,14 +1,12 @@
 //! Safety-filter properties: whatever the target (NaN, infinities, huge values, wrong length),
 //! no command leaves the position limits or moves faster than the velocity limit allows.
 
+mod common;
+
+use common::aloha;
 use proptest::prelude::*;
 use robot_agent::safety::{InterventionKind, JointOverride, SafetyFilter, SafetyOverrides};
-use schemas::embodiment::Embodiment;
 use schemas::messages::ActionChunk;
-
-fn aloha() -> Embodiment {
-    Embodiment::builtin("agilex_aloha").unwrap()
-}
 
 /// Any f32 a buggy policy, a bit flip or a bad decoder could produce.
 fn wild() -> impl Strategy<Value = f32> {

@@ -1,13 +1,13 @@
 //! The scripted expert solves every task in the simulator, from several seeds, within a bounded
 //! number of control ticks, and its commands are feasible demonstrations.
 
-mod sim_common;
+mod common;
 
+use common::{run_expert, sim, TICK};
 use robot_agent::robot::Robot;
 use robot_agent::sim::scene::{CubeColor, Side};
 use robot_agent::sim::tasks::{Task, LIFT_HEIGHT};
 use robot_agent::sim::Expert;
-use sim_common::{run_expert, sim, TICK};
 
 const SEEDS: [u64; 5] = [0, 1, 2, 7, 42];
 
@@ -78,7 +78,7 @@ fn the_task_stays_solved_while_the_expert_keeps_holding() {
 
 #[test]
 fn expert_commands_are_within_limits_and_speed() {
-    let embodiment = sim_common::aloha();
+    let embodiment = common::aloha();
     let dt = TICK.as_secs_f32();
     for task in Task::ALL {
         let s = sim(task, 5);

@@ -1,14 +1,14 @@
 //! Joint tracking, command handling, grasping and dropping in the simulator.
 
-mod sim_common;
+mod common;
 
+use common::{sim, TICK};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use robot_agent::robot::{Robot, RobotError};
 use robot_agent::sim::kinematics::IkOptions;
 use robot_agent::sim::scene::{CubeColor, Side, CUBE_SIZE, FLOOR_Z, GRIPPER_MAX_GAP};
 use robot_agent::sim::tasks::Task;
 use robot_agent::sim::SimRobot;
-use sim_common::{sim, TICK};
 use std::sync::Arc;
 
 /// The robot's current state as a command that holds it there.

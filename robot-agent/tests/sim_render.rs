@@ -1,15 +1,15 @@
 //! Rendering sanity and determinism of the simulated cameras, checked by decoding the JPEG
 //! frames with a real decoder.
 
-mod sim_common;
+mod common;
 
+use common::{aloha, decode, mean_rgb, run_expert, sim, sim_sized, TICK};
 use glam::Vec3;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use robot_agent::robot::{Robot, RobotError};
 use robot_agent::sim::scene::{CubeColor, Side, CUBE_SIZE};
 use robot_agent::sim::tasks::Task;
 use robot_agent::sim::{SimConfig, SimError, SimRobot};
-use sim_common::{aloha, decode, mean_rgb, run_expert, sim, sim_sized, TICK};
 use std::sync::Arc;
 
 fn resting_at(x: f64, y: f64) -> Isometry3<f64> {

@@ -4,6 +4,7 @@
 use super::{Expert, SimConfig, SimError, SimRobot};
 use crate::robot::{Robot, RobotError};
 use schemas::embodiment::Embodiment;
+use schemas::stats::nearest_rank;
 use std::time::Duration;
 
 /// Summary of a set of durations, in milliseconds.
@@ -18,17 +19,18 @@ pub struct Stats {
 impl Stats {
     /// Nearest-rank percentiles; zeros for an empty set.
     pub fn of(samples: &[Duration]) -> Self {
-        if samples.is_empty() {
-            return Self::default();
-        }
         let mut ms: Vec<f64> = samples.iter().map(|d| d.as_secs_f64() * 1e3).collect();
         ms.sort_by(f64::total_cmp);
-        let rank = |p: f64| ms[((p * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+        let (Some(p50_ms), Some(p99_ms), Some(&max_ms)) =
+            (nearest_rank(&ms, 0.50), nearest_rank(&ms, 0.99), ms.last())
+        else {
+            return Self::default();
+        };
         Self {
             mean_ms: ms.iter().sum::<f64>() / ms.len() as f64,
-            p50_ms: rank(0.50),
-            p99_ms: rank(0.99),
-            max_ms: ms[ms.len() - 1],
+            p50_ms,
+            p99_ms,
+            max_ms,
         }
     }
 }

@@ -11,12 +11,14 @@ pub mod bench;
 pub mod camera;
 pub mod expert;
 pub mod kinematics;
+pub mod mount;
 pub mod render;
 pub mod scene;
 pub mod tasks;
 
 use crate::robot::{CameraFrame, JointReading, Robot, RobotError};
-use camera::{CameraView, Mount};
+use camera::CameraView;
+use mount::Mount;
 use render::{encode_jpeg, Raster, Solid};
 use scene::{CubeColor, World};
 use schemas::embodiment::Embodiment;
@@ -300,5 +302,23 @@ impl Robot for SimRobot {
 
     fn advance(&self, dt: Duration) {
         self.step(dt);
+    }
+
+    /// Lays out a fresh scene from `seed + episode - 1` for every episode after the first (the
+    /// first uses the scene the simulator was built with).
+    fn new_episode(&self, episode: u64) -> Result<(), RobotError> {
+        if episode > 1 {
+            self.reset(self.config.seed.wrapping_add(episode - 1))
+                .map_err(|e| RobotError::Episode(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    fn task_success(&self) -> Option<bool> {
+        Some(self.success())
+    }
+
+    fn default_instruction(&self) -> Option<String> {
+        Some(self.task().instruction().to_string())
     }
 }

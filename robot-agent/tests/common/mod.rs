@@ -1,17 +1,39 @@
-//! Shared set-up for the simulator tests.
+//! Shared set-up for the agent's tests: the embodiment, message fixtures and the simulator.
+//! Each test file uses part of it.
 
 #![allow(dead_code)]
 
 use robot_agent::robot::{CameraFrame, Robot};
 use robot_agent::sim::{tasks::Task, Expert, SimClock, SimConfig, SimRobot};
 use schemas::embodiment::Embodiment;
+use schemas::messages::ActionChunk;
 use std::time::Duration;
 
+/// The AgileX embodiment's control rate.
+pub const HZ: f64 = 25.0;
 /// One control period of the AgileX embodiment (25 Hz).
 pub const TICK: Duration = Duration::from_millis(40);
+/// Where reproducible clocks start (Nov 2023, nanoseconds since the UNIX epoch).
+pub const T0: u64 = 1_700_000_000_000_000_000;
 
 pub fn aloha() -> Embodiment {
     Embodiment::builtin("agilex_aloha").expect("built-in embodiment")
+}
+
+/// A 25 Hz chunk for the AgileX arms (14 joints), observed at `stamp`, whose step k is `f(k)`
+/// on every joint.
+pub fn chunk(request_id: u64, stamp: u64, steps: usize, f: impl Fn(usize) -> f32) -> ActionChunk {
+    ActionChunk {
+        request_id,
+        steps: steps as u32,
+        dims: 14,
+        values: (0..steps)
+            .flat_map(|k| std::iter::repeat_n(f(k), 14))
+            .collect(),
+        state_stamp_ns: stamp,
+        control_hz: HZ as f32,
+        ..Default::default()
+    }
 }
 
 /// A simulator with reproducible stamps at the given resolution.
@@ -21,9 +43,7 @@ pub fn sim_sized(task: Task, seed: u64, width: u32, height: u32) -> SimRobot {
         seed,
         width,
         height,
-        clock: SimClock::Simulated {
-            start_ns: 1_700_000_000_000_000_000,
-        },
+        clock: SimClock::Simulated { start_ns: T0 },
         ..SimConfig::default()
     };
     SimRobot::new(aloha(), config).expect("sim config is valid")
