@@ -256,7 +256,7 @@ fn subscribe<M: WireMessage + Send + 'static>(
     wrap: fn(M) -> Inbound,
 ) -> Result<zenoh::pubsub::Subscriber<()>, AgentError> {
     let key = key?;
-    session
+    let subscriber = session
         .declare_subscriber(key)
         .callback(move |sample| {
             let bytes = sample.payload().to_bytes();
@@ -279,7 +279,8 @@ fn subscribe<M: WireMessage + Send + 'static>(
             }
         })
         .wait()
-        .map_err(|e| ZenohError::doing(format!("subscribing to {topic}"))(e).into())
+        .map_err(ZenohError::doing(format!("subscribing to {topic}")))?;
+    Ok(subscriber)
 }
 
 /// A running agent. Dropping it stops every thread and closes the session.

@@ -170,10 +170,11 @@ service = "bench"
     let embodiment = Embodiment::builtin("agilex_aloha")
         .map_err(|e| BenchRunError::Embodiment(e.to_string()))?;
     let frames = Arc::new(AtomicU64::new(0));
-    let mut _subs = Vec::new();
+    // Held until the run ends: one subscriber per camera key, counting frames.
+    let mut camera_subscribers = Vec::new();
     for camera in &embodiment.cameras {
         let f = frames.clone();
-        _subs.push(
+        camera_subscribers.push(
             far.declare_subscriber(keys::camera(&robot_id, camera)?)
                 .callback(move |_| {
                     f.fetch_add(1, Ordering::Relaxed);

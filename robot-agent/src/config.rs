@@ -266,8 +266,8 @@ impl AgentConfig {
     }
 
     /// Parses TOML text (not yet validated) read from `file`, which errors name and relative
-    /// paths are taken from (a text with no file can pass a name: its paths are then taken
-    /// from the working directory).
+    /// paths are taken from. Text from no file passes a bare name such as `<bench>`: its
+    /// relative paths are then taken from the working directory.
     pub fn from_toml(text: &str, file: &Path) -> Result<Self, ConfigError> {
         let origin = file.display().to_string();
         let mut config: AgentConfig = config_file::parse_toml(text, &origin)?;
