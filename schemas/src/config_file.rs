@@ -83,7 +83,9 @@ mod tests {
     fn missing_files_name_the_path() {
         let e = read_text(Path::new("/nonexistent/agent.toml")).unwrap_err();
         assert!(matches!(e, ConfigFileError::Io { .. }));
-        assert!(e.to_string().starts_with("/nonexistent/agent.toml: cannot read"));
+        assert!(e
+            .to_string()
+            .starts_with("/nonexistent/agent.toml: cannot read"));
     }
 
     #[test]

@@ -20,7 +20,8 @@ impl Shutdown {
         #[cfg(unix)]
         for sig in [libc::SIGINT, libc::SIGTERM] {
             // SAFETY: the handler is async-signal-safe: it only stores to an atomic.
-            let previous = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
+            let previous =
+                unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
             if previous == libc::SIG_ERR {
                 return Err(std::io::Error::last_os_error());
             }

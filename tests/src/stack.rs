@@ -709,8 +709,7 @@ impl Stack {
             || out.exists().then_some(()),
         )
         .map_err(|e| p.with_log(e))?;
-        crate::wait_for_tcp(addr(port), Duration::from_secs(10))
-            .map_err(|e| p.with_log(e))?;
+        crate::wait_for_tcp(addr(port), Duration::from_secs(10)).map_err(|e| p.with_log(e))?;
         self.recorder = Some(p);
         self.recorder_port = Some(port);
         Ok(())

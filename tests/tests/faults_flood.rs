@@ -21,10 +21,9 @@
 //! outside the test, which hits its neighbours too, is not blamed on the flood; tolerance: see
 //! `JITTER_TOLERANCE_US`).
 
-
+use integration_tests::stack::*;
 use schemas::codec;
 use schemas::messages::{Control, ControlCommand, Header, InferenceRequest, Instruction};
-use integration_tests::stack::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};

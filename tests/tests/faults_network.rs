@@ -15,10 +15,9 @@
 //!
 //! Both check every command against the embodiment's limits. The tests run one at a time.
 
-
 use integration_tests::relay::{DelayModel, Relay, Route};
-use schemas::messages::{ActionChunk, JointCommand};
 use integration_tests::stack::*;
+use schemas::messages::{ActionChunk, JointCommand};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 

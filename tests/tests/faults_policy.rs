@@ -12,10 +12,9 @@
 //!
 //! Each test prints one summary line. The tests share two cores: they run one at a time.
 
-
 use integration_tests::relay::{DelayModel, Relay, Route};
-use integration_tests::wait_until;
 use integration_tests::stack::*;
+use integration_tests::wait_until;
 use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};

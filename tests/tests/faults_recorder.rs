@@ -11,9 +11,8 @@
 //!   recorder closes a chunk at least once a second); the gap between the kill and the last
 //!   recorded message is printed.
 
-
-use schemas::messages::JointCommand;
 use integration_tests::stack::*;
+use schemas::messages::JointCommand;
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 

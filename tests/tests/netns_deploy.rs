@@ -521,7 +521,14 @@ fn stop_and_review(
         )
         .into());
     }
-    let v = stack::console_json(&bins.programs, &["review", "--json", file.to_str().ok_or("the recording path is not UTF-8")?])?;
+    let v = stack::console_json(
+        &bins.programs,
+        &[
+            "review",
+            "--json",
+            file.to_str().ok_or("the recording path is not UTF-8")?,
+        ],
+    )?;
     let count = |topic: &str| stack::review_topic(&v, topic).map_or(0, |(n, _)| n);
     Ok(Review {
         chunks: count(&format!("rdt/{ROBOT}/chunk")),
@@ -750,7 +757,9 @@ fn attack_suite(
         .watcher
         .wait_mode(MODE_ESTOP, Duration::from_secs(5))?;
     assert!(s.estop);
-    report(&format!("netns_deploy::{test}: the legitimate console's e-stop latched the agent"));
+    report(&format!(
+        "netns_deploy::{test}: the legitimate console's e-stop latched the agent"
+    ));
     Ok(())
 }
 
@@ -957,5 +966,7 @@ fn deploy_configs_parse() {
         }
     }
     assert!(n >= 10, "only {n} configs found");
-    report(&format!("netns_deploy::deploy_configs_parse: RAN ({n} configs)"));
+    report(&format!(
+        "netns_deploy::deploy_configs_parse: RAN ({n} configs)"
+    ));
 }

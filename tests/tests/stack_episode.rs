@@ -19,9 +19,8 @@
 //!   at 2-5 Hz, the policy status at ~1 Hz (0.8-1.2), and chunks;
 //! - every recorded command is within the embodiment's position and velocity limits.
 
-
-use schemas::messages::{ActionChunk, AgentStatus, JointCommand};
 use integration_tests::stack::*;
+use schemas::messages::{ActionChunk, AgentStatus, JointCommand};
 use std::time::{Duration, Instant};
 
 const ROBOT: &str = "ep_bot";

@@ -7,8 +7,8 @@
 //! Prints `router zid=<zid> listening=<endpoints>` once it is up.
 
 use clap::Parser;
-use schemas::transport::ZenohSettings;
 use schemas::shutdown::Shutdown;
+use schemas::transport::ZenohSettings;
 use std::path::PathBuf;
 use zenoh::Wait;
 
