@@ -13,19 +13,25 @@ use std::time::{Duration, Instant};
 use schemas::codec;
 use schemas::keys;
 use schemas::messages::{HeaderSource, JointState};
+use schemas::transport::{free_local_port, ZenohError, ZenohSettings};
 use serde::Serialize;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 use crate::record::{RecordError, RecordOptions, Recorder, RecorderHandle};
+use crate::zenoh_config::{self, ZenohConfigError};
 
 /// A benchmark that could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
     #[error(transparent)]
     Record(#[from] RecordError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Session(#[from] ZenohConfigError),
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error("finding a free loopback port: {0}")]
+    Port(std::io::Error),
     #[error("bench folder {path}: {source}")]
     Io {
         path: PathBuf,
@@ -236,25 +242,6 @@ fn process_cpu_time() -> Duration {
     tv(usage.ru_utime) + tv(usage.ru_stime)
 }
 
-fn free_port() -> Result<u16, BenchError> {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .map_err(|source| BenchError::Io {
-            path: "127.0.0.1:0".into(),
-            source,
-        })
-}
-
-fn open_session(listen: Option<u16>, connect: &[u16]) -> Result<zenoh::Session, BenchError> {
-    let config = schemas::transport::ZenohSettings::loopback(listen, connect)
-        .to_config()
-        .map_err(|e| BenchError::Zenoh(e.to_string()))?;
-    zenoh::open(config)
-        .wait()
-        .map_err(|e| BenchError::Zenoh(e.to_string()))
-}
-
 /// One row being measured: wall time and process CPU from its start.
 struct Measurement {
     path: &'static str,
@@ -350,9 +337,9 @@ pub fn run(
             std::process::id()
         ));
         let _ = std::fs::remove_file(&file);
-        let port = free_port()?;
-        let publisher_session = open_session(Some(port), &[])?;
-        let recorder_session = open_session(None, &[port])?;
+        let port = free_local_port().map_err(BenchError::Port)?;
+        let publisher_session = zenoh_config::open(&ZenohSettings::loopback(Some(port), &[]))?;
+        let recorder_session = zenoh_config::open(&ZenohSettings::loopback(None, &[port]))?;
         let recorder = Recorder::start(&recorder_session, RecordOptions::new(ROBOT, &file))?;
         let mut publishers = std::collections::HashMap::new();
         for key in load.camera_keys.iter().chain([&load.state_key]) {
@@ -367,7 +354,7 @@ pub fn run(
                 .encoding(encoding)
                 .congestion_control(CongestionControl::Block)
                 .wait()
-                .map_err(|e| BenchError::Zenoh(e.to_string()))?;
+                .map_err(ZenohError::doing(format!("declaring a publisher on {key}")))?;
             publishers.insert(key.clone(), p);
         }
         // Wait until the recorder's subscription reaches the publisher.
@@ -391,7 +378,12 @@ pub fn run(
             if let Some(a) = att {
                 put = put.attachment(a.to_vec());
             }
-            put.wait().map_err(|e| BenchError::Zenoh(e.to_string()))
+            put.wait().map_err(|source| {
+                BenchError::from(ZenohError {
+                    what: format!("publishing on {key}"),
+                    source,
+                })
+            })
         })?;
         // Let the last samples cross the loopback before stopping (the transport does not
         // drop: the publishers block), giving up after a second.

@@ -6,7 +6,7 @@
 //! `sessions/<UTC time>.mcap`. The TUI opens on the robot; `--headless` runs for a fixed time
 //! and prints a summary instead.
 
-use std::net::{SocketAddr, TcpListener};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -15,12 +15,13 @@ use policy_service::serve::{ServeConfig, Service};
 use robot_agent::config::{AgentConfig, BackendConfig, ConfigError as AgentConfigError};
 use robot_agent::Agent;
 use schemas::messages::{AgentStatus, PolicyStatus};
-use schemas::transport::ZenohSettings;
+use schemas::transport::{free_local_port, ZenohSettings};
 use zenoh::Wait;
 
-use crate::record::{RecordError, RecordOptions, Recorder};
+use crate::record::{record_path, RecordError, RecordOptions, RecordTarget, Recorder};
 use crate::review::{review, ReviewError};
-use crate::tui::{self, RecordTarget, TuiError, TuiOptions};
+use crate::tui::{self, TuiError, TuiOptions};
+use crate::zenoh_config::{self, ZenohConfigError};
 
 /// The agent config the demo starts from (the sim config shipped with the agent).
 const SIM_CONFIG: &str = include_str!("../../robot-agent/configs/sim_aloha.toml");
@@ -59,8 +60,8 @@ pub enum DemoError {
     AgentConfig(#[from] AgentConfigError),
     #[error("starting the robot agent: {0}")]
     Agent(String),
-    #[error("opening the console's Zenoh session: {0}")]
-    Zenoh(String),
+    #[error("the console's session: {0}")]
+    Zenoh(#[from] ZenohConfigError),
     #[error("creating {path}: {source}")]
     SessionsDir {
         path: PathBuf,
@@ -145,7 +146,8 @@ impl std::fmt::Display for DemoSummary {
 
 /// Starts everything; with the TUI, returns when the operator quits.
 pub fn run(options: &DemoOptions) -> Result<Option<DemoSummary>, DemoError> {
-    let [policy_port, agent_port] = free_ports()?;
+    let policy_port = free_local_port().map_err(DemoError::Ports)?;
+    let agent_port = free_local_port().map_err(DemoError::Ports)?;
 
     let mut agent_config =
         AgentConfig::from_toml(SIM_CONFIG, "built-in sim_aloha.toml", Path::new("."))?;
@@ -177,12 +179,7 @@ pub fn run(options: &DemoOptions) -> Result<Option<DemoSummary>, DemoError> {
     );
     let agent = Agent::start(agent_config).map_err(|e| DemoError::Agent(e.to_string()))?;
 
-    let console_config = ZenohSettings::loopback(None, &[policy_port, agent_port])
-        .to_config()
-        .map_err(|e| DemoError::Zenoh(e.to_string()))?;
-    let session = zenoh::open(console_config)
-        .wait()
-        .map_err(|e| DemoError::Zenoh(e.to_string()))?;
+    let session = zenoh_config::open(&ZenohSettings::loopback(None, &[policy_port, agent_port]))?;
 
     let summary = if options.headless {
         Some(run_headless(
@@ -298,24 +295,13 @@ fn summarise(
     }
 }
 
-/// Two loopback ports that were free a moment ago (the OS picks them).
-fn free_ports() -> Result<[u16; 2], DemoError> {
-    let a = TcpListener::bind("127.0.0.1:0").map_err(DemoError::Ports)?;
-    let b = TcpListener::bind("127.0.0.1:0").map_err(DemoError::Ports)?;
-    let ports = [
-        a.local_addr().map_err(DemoError::Ports)?.port(),
-        b.local_addr().map_err(DemoError::Ports)?.port(),
-    ];
-    Ok(ports)
-}
-
 /// `DIR/rdt-<robot>-<UTC time>.mcap` (the TUI's naming), creating DIR.
 fn default_session_path(dir: &Path, robot: &str) -> Result<PathBuf, DemoError> {
     std::fs::create_dir_all(dir).map_err(|source| DemoError::SessionsDir {
         path: dir.to_path_buf(),
         source,
     })?;
-    Ok(tui::record_path(
+    Ok(record_path(
         &RecordTarget::Auto(dir.to_path_buf()),
         robot,
         0,

@@ -1,6 +1,7 @@
 //! operator-console
 pub mod bench_record;
 pub mod commands;
+#[cfg(feature = "demo")]
 pub mod demo;
 pub mod foxglove_ws;
 pub mod live;

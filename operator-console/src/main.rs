@@ -2,14 +2,16 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
 use operator_console::commands::{Commander, ControlVerb};
 use operator_console::foxglove_ws::{self, FoxgloveLive, DEFAULT_ADDR};
-use operator_console::tui::{self, RecordTarget, TuiOptions};
+use operator_console::record::RecordTarget;
+use operator_console::tui::{self, TuiOptions};
 use operator_console::zenoh_config::ZenohArgs;
+use schemas::shutdown::Shutdown;
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -26,6 +28,7 @@ enum Command {
     /// The whole stack on this machine: simulated robot, policy service (small model with
     /// RANDOM weights unless --policy-config gives real ones) and this console, recorded to
     /// sessions/. Opens the TUI; --headless runs for --duration seconds and prints a summary.
+    /// Needs the `demo` cargo feature (on by default).
     Demo(DemoArgs),
     /// Send an instruction to a robot and exit once an agent has received it.
     Send(SendArgs),
@@ -63,6 +66,8 @@ struct RecordArgs {
 }
 
 #[derive(Args)]
+// Parsed but unused in a console built without the `demo` feature (which refuses the command).
+#[cfg_attr(not(feature = "demo"), allow(dead_code))]
 struct DemoArgs {
     /// No TUI: run for --duration seconds, then print a summary and the review of the file.
     #[arg(long)]
@@ -291,6 +296,9 @@ fn print_report<T: serde::Serialize + std::fmt::Display>(
     Ok(())
 }
 
+/// How often `record` prints its progress line.
+const STATS_PERIOD: Duration = Duration::from_secs(1);
+
 fn record(args: RecordArgs) -> anyhow::Result<()> {
     use operator_console::record::{RecordOptions, Recorder};
     let session = args.zenoh.open()?;
@@ -318,37 +326,25 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
         .map(Duration::try_from_secs_f64)
         .transpose()
         .with_context(|| format!("--duration {:?}", args.duration))?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    runtime.block_on(async {
-        let mut sigterm =
-            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        let until = async {
-            match duration {
-                Some(d) => tokio::time::sleep(d).await,
-                None => std::future::pending().await,
-            }
-        };
-        tokio::pin!(until);
-        let mut tick = tokio::time::interval(Duration::from_secs(1));
-        loop {
-            tokio::select! {
-                _ = &mut until => break,
-                _ = tokio::signal::ctrl_c() => break,
-                _ = sigterm.recv() => break,
-                _ = tick.tick() => {
-                    let s = recorder.stats();
-                    eprintln!(
-                        "recording {}: {} messages, {:.1} MB, {:.0} s, {} dropped",
-                        s.file.display(), s.messages, s.bytes as f64 / 1e6, s.duration_s, s.dropped
-                    );
-                }
-            }
+    let shutdown = Shutdown::install().context("installing the SIGINT/SIGTERM handlers")?;
+    let deadline = duration.map(|d| Instant::now() + d);
+    loop {
+        let s = recorder.stats();
+        eprintln!(
+            "recording {}: {} messages, {:.1} MB, {:.0} s, {} dropped",
+            s.file.display(),
+            s.messages,
+            s.bytes as f64 / 1e6,
+            s.duration_s,
+            s.dropped
+        );
+        let wait = deadline.map_or(STATS_PERIOD, |d| {
+            d.saturating_duration_since(Instant::now()).min(STATS_PERIOD)
+        });
+        if shutdown.wait_timeout(wait) || deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
         }
-        anyhow::Ok(())
-    })?;
+    }
     drop(live);
     let summary = recorder.stop()?;
     let _ = session.close().wait();
@@ -417,6 +413,16 @@ fn log_to_file(path: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[cfg(not(feature = "demo"))]
+fn demo(_: DemoArgs) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this operator-console was built without the `demo` feature (the simulated robot and \
+         the policy service); build it with default features: \
+         cargo build --release -p operator-console"
+    )
+}
+
+#[cfg(feature = "demo")]
 fn demo(args: DemoArgs) -> anyhow::Result<()> {
     match (&args.log, args.headless) {
         (Some(path), _) => log_to_file(path)?,

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use schemas::transport::{TransportError, ZenohSettings};
+use schemas::transport::{TransportError, ZenohError, ZenohSettings};
 use zenoh::Wait;
 
 /// Zenoh endpoint options, flattened into each subcommand that opens a session.
@@ -29,8 +29,8 @@ pub struct ZenohArgs {
 pub enum ZenohConfigError {
     #[error(transparent)]
     Config(#[from] TransportError),
-    #[error("opening the zenoh session: {0}")]
-    Open(String),
+    #[error(transparent)]
+    Open(#[from] ZenohError),
 }
 
 impl ZenohArgs {
@@ -52,9 +52,9 @@ impl ZenohArgs {
 
 /// Opens a session from workspace settings (the TUI's in-process demo passes its own).
 pub fn open(settings: &ZenohSettings) -> Result<zenoh::Session, ZenohConfigError> {
-    zenoh::open(settings.to_config()?)
+    Ok(zenoh::open(settings.to_config()?)
         .wait()
-        .map_err(|e| ZenohConfigError::Open(e.to_string()))
+        .map_err(ZenohError::doing("opening the session"))?)
 }
 
 #[cfg(test)]

@@ -15,6 +15,7 @@
 //! ```
 
 pub mod ingest;
+pub mod naming;
 pub mod reader;
 pub mod writer;
 
@@ -32,6 +33,7 @@ use serde::Serialize;
 use zenoh::Wait;
 
 pub use ingest::{Entry, Rejection};
+pub use naming::{record_path, RecordTarget};
 pub use writer::{ChunkPolicy, SessionWriter, WriteError, WrittenSummary};
 
 /// Metadata record names written by the recorder (read back by `review`).
