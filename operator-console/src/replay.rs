@@ -112,12 +112,7 @@ pub fn replay(
         }
         let mut put = publisher.put(m.data.into_owned());
         if let Ok(Key::Camera { robot, .. }) = Key::parse(&m.channel.topic) {
-            let header = Header {
-                protocol_version: schemas::PROTOCOL_VERSION,
-                robot_id: robot,
-                seq: u64::from(m.sequence),
-                stamp_ns: m.publish_time,
-            };
+            let header = Header::new(robot, u64::from(m.sequence), m.publish_time);
             put = put.attachment(schemas::codec::frame_attachment(&header));
         }
         put.wait().map_err(|e| ReplayError::Publish {

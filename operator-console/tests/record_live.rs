@@ -10,13 +10,14 @@ use operator_console::record::reader::{read_all, End, FileRecord};
 use operator_console::record::{metadata_names, RecordOptions, Recorder};
 use prost_reflect::ReflectMessage;
 use record_common::*;
+use schemas::transport::free_local_port;
 use zenoh::Wait;
 
 #[test]
 fn live_session_is_recorded_and_reads_back() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("session.mcap");
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let agent = peer(Some(port), &[]);
     let console = peer(None, &[port]);
 

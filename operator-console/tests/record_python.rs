@@ -7,12 +7,13 @@ use std::collections::BTreeMap;
 
 use operator_console::record::{RecordOptions, Recorder};
 use record_common::*;
+use schemas::transport::free_local_port;
 
 #[test]
 fn python_mcap_reader_decodes_every_message_from_the_file_alone() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("for-python.mcap");
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let agent = peer(Some(port), &[]);
     let console = peer(None, &[port]);
     let recorder = Recorder::start(&console, RecordOptions::new(ROBOT, &file)).unwrap();

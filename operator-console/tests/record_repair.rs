@@ -10,6 +10,7 @@ use operator_console::record::reader::{read_all, End, FileRecord};
 use operator_console::record::{metadata_names, ChunkPolicy, RecordOptions, Recorder};
 use operator_console::repair::repair;
 use record_common::*;
+use schemas::transport::free_local_port;
 use schemas::codec;
 use schemas::messages::{Header, JointState};
 
@@ -141,7 +142,7 @@ fn file_cut_mid_chunk_reads_to_the_cut_and_repairs() {
 fn sigkilled_recorder_leaves_a_readable_file() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("killed.mcap");
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_operator-console"))
         .args(["record", "--robot", ROBOT, "--out"])
         .arg(&file)
@@ -167,12 +168,7 @@ fn sigkilled_recorder_leaves_a_readable_file() {
     while start.elapsed() < Duration::from_millis(2500) {
         sent += 1;
         let msg = JointState {
-            header: Some(Header {
-                protocol_version: schemas::PROTOCOL_VERSION,
-                robot_id: ROBOT.into(),
-                seq: sent,
-                stamp_ns: schemas::time::now_ns(),
-            }),
+            header: Some(Header::new(ROBOT, sent, schemas::time::now_ns())),
             names: vec!["a".into()],
             position: vec![sent as f32],
             velocity: vec![],

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use operator_console::record::{ChunkPolicy, SessionWriter};
 use operator_console::replay::{replay, ReplayOptions};
 use record_common::*;
+use schemas::transport::free_local_port;
 use zenoh::Wait;
 
 const MS: u64 = 1_000_000;
@@ -44,7 +45,7 @@ fn replay_republishes_in_order_with_scaled_timing() {
         w.finish().unwrap();
     }
 
-    let port = free_port();
+    let port = free_local_port().unwrap();
     let listener = peer(Some(port), &[]);
     let arrivals: Arc<Mutex<Vec<Arrival>>> = Arc::default();
     let sink = arrivals.clone();

@@ -16,15 +16,6 @@ const T0: u64 = 1_700_000_000_000_000_000;
 const MS: u64 = 1_000_000;
 const R: &str = "r1";
 
-fn header(seq: u64, stamp_ns: u64) -> Option<Header> {
-    Some(Header {
-        protocol_version: schemas::PROTOCOL_VERSION,
-        robot_id: R.into(),
-        seq,
-        stamp_ns,
-    })
-}
-
 struct Known {
     w: SessionWriter,
 }
@@ -54,7 +45,7 @@ fn write_known(path: &Path) {
                 i + 1,
                 t,
                 &JointState {
-                    header: header(i + 1, t),
+                    header: Some(Header::new(R, i + 1, t)),
                     names: names.clone(),
                     position: vec![i as f32 * 0.01, -(i as f32) * 0.01],
                     velocity: vec![],
@@ -66,7 +57,7 @@ fn write_known(path: &Path) {
             i + 1,
             t + MS,
             &JointCommand {
-                header: header(i + 1, t + MS),
+                header: Some(Header::new(R, i + 1, t + MS)),
                 names: names.clone(),
                 position: vec![i as f32 * 0.01 + 0.05, -(i as f32) * 0.01],
                 source: CommandSource::Chunk as i32,
@@ -81,7 +72,7 @@ fn write_known(path: &Path) {
                 s + 1,
                 t + 2 * MS,
                 &AgentStatus {
-                    header: header(s + 1, t + 2 * MS),
+                    header: Some(Header::new(R, s + 1, t + 2 * MS)),
                     mode: Mode::Running as i32,
                     embodiment: "agilex_aloha".into(),
                     queue_depth: (s % 4) as u32 * 8,
@@ -110,7 +101,7 @@ fn write_known(path: &Path) {
                 c,
                 accepted,
                 &ActionChunk {
-                    header: header(c, accepted),
+                    header: Some(Header::new(R, c, accepted)),
                     request_id: c,
                     model_id: "rdt-1b".into(),
                     service_id: "gpu-0".into(),
@@ -142,7 +133,7 @@ fn write_known(path: &Path) {
             seq,
             t,
             &Event {
-                header: header(seq, t),
+                header: Some(Header::new(R, seq, t)),
                 kind: kind as i32,
                 severity: Severity::Warning as i32,
                 message: text.into(),
@@ -158,7 +149,7 @@ fn write_known(path: &Path) {
             seq,
             t,
             &Instruction {
-                header: header(seq, t),
+                header: Some(Header::new(R, seq, t)),
                 instruction_id: seq,
                 text: text.into(),
             },
@@ -170,7 +161,7 @@ fn write_known(path: &Path) {
         1,
         t,
         &Control {
-            header: header(1, t),
+            header: Some(Header::new(R, 1, t)),
             command: ControlCommand::Start as i32,
         },
     );
@@ -296,12 +287,7 @@ fn round_trip_from_first_command_when_the_chunk_has_the_services_header() {
             r,
             t,
             &ActionChunk {
-                header: Some(Header {
-                    protocol_version: schemas::PROTOCOL_VERSION,
-                    robot_id: String::new(),
-                    seq: r,
-                    stamp_ns: service_clock + r * MS,
-                }),
+                header: Some(Header::new("", r, service_clock + r * MS)),
                 request_id: r,
                 service_id: "gpu-0".into(),
                 steps: 1,
@@ -334,7 +320,7 @@ fn round_trip_from_first_command_when_the_chunk_has_the_services_header() {
                 cmd_seq,
                 at,
                 &JointCommand {
-                    header: header(cmd_seq, at),
+                    header: Some(Header::new(R, cmd_seq, at)),
                     names: vec!["j".into()],
                     position: vec![0.0],
                     source: source as i32,

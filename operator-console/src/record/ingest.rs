@@ -170,21 +170,12 @@ pub fn classify(sample: RawSample<'_>) -> Result<Entry, Rejection> {
 mod tests {
     use super::*;
     use schemas::messages::{Instruction, JointState};
-    use schemas::{codec, PROTOCOL_VERSION};
-
-    fn header(seq: u64, stamp: u64) -> Header {
-        Header {
-            protocol_version: PROTOCOL_VERSION,
-            robot_id: "r1".into(),
-            seq,
-            stamp_ns: stamp,
-        }
-    }
+    use schemas::codec;
 
     #[test]
     fn header_stamp_becomes_publish_time() {
         let msg = JointState {
-            header: Some(header(7, 1_234)),
+            header: Some(Header::new("r1", 7, 1_234)),
             names: vec!["j".into()],
             position: vec![0.5],
             velocity: vec![],
@@ -202,7 +193,7 @@ mod tests {
     #[test]
     fn bad_samples_are_typed_rejections() {
         let bytes = codec::encode(&Instruction {
-            header: Some(header(1, 5)),
+            header: Some(Header::new("r1", 1, 5)),
             instruction_id: 1,
             text: "pick".into(),
         });

@@ -16,15 +16,6 @@ use zenoh::Wait;
 pub const ROBOT: &str = "r1";
 pub const SERVICE: &str = "gpu-0";
 
-/// A free TCP port on loopback (bound and released).
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// A peer on loopback with scouting off.
 pub fn peer(listen: Option<u16>, connect: &[u16]) -> zenoh::Session {
     let listen: Vec<String> = listen
@@ -70,12 +61,7 @@ fn sample<M: WireMessage>(key: String, msg: &M, header: &Header) -> WireSample {
 
 /// `rounds` messages of every type the system publishes, on their keys, in a plausible order.
 pub fn session_messages(rounds: u64) -> Vec<WireSample> {
-    let h = |seq: u64| Header {
-        protocol_version: schemas::PROTOCOL_VERSION,
-        robot_id: ROBOT.into(),
-        seq,
-        stamp_ns: schemas::time::now_ns(),
-    };
+    let h = |seq: u64| Header::new(ROBOT, seq, schemas::time::now_ns());
     let names: Vec<String> = ["left_waist", "left_gripper", "right_waist", "right_gripper"]
         .iter()
         .map(|s| s.to_string())

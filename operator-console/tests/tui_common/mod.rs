@@ -18,19 +18,12 @@ use schemas::messages::{
 pub const ROBOT: &str = "aloha_1";
 pub const SERVICE: &str = "gpu-0";
 
-pub fn header(seq: u64) -> Option<Header> {
-    Some(Header {
-        protocol_version: schemas::PROTOCOL_VERSION,
-        robot_id: ROBOT.into(),
-        seq,
-        // 2024-02-29T13:05:09Z
-        stamp_ns: 1_709_211_909_000_000_000,
-    })
-}
+/// When every fixture message was stamped: 2024-02-29T13:05:09Z.
+pub const STAMP_NS: u64 = 1_709_211_909_000_000_000;
 
 pub fn status() -> AgentStatus {
     AgentStatus {
-        header: header(1),
+        header: Some(Header::new(ROBOT, 1, STAMP_NS)),
         mode: Mode::Running as i32,
         embodiment: "agilex_aloha".into(),
         rate_hz: 25.0,
@@ -71,7 +64,7 @@ pub fn status() -> AgentStatus {
 
 pub fn policy(trained: bool) -> PolicyStatus {
     PolicyStatus {
-        header: header(1),
+        header: Some(Header::new(ROBOT, 1, STAMP_NS)),
         service_id: SERVICE.into(),
         model_id: "rdt-170m".into(),
         device: "cpu".into(),
@@ -99,13 +92,13 @@ pub fn joints() -> (JointState, JointCommand) {
     let names = vec!["left_joint1".to_string(), "left_joint2".to_string()];
     (
         JointState {
-            header: header(5),
+            header: Some(Header::new(ROBOT, 5, STAMP_NS)),
             names: names.clone(),
             position: vec![0.1, 1.0],
             velocity: vec![0.0, 0.0],
         },
         JointCommand {
-            header: header(5),
+            header: Some(Header::new(ROBOT, 5, STAMP_NS)),
             names,
             position: vec![0.25, 1.0],
             source: 1,
@@ -117,7 +110,7 @@ pub fn joints() -> (JointState, JointCommand) {
 
 pub fn event(text: &str, severity: Severity) -> Event {
     Event {
-        header: header(3),
+        header: Some(Header::new(ROBOT, 3, STAMP_NS)),
         kind: EventKind::SafetyClamp as i32,
         severity: severity as i32,
         message: text.into(),
