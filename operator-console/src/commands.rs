@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use schemas::codec::{self, WireMessage};
 use schemas::keys::{self, KeyError};
 use schemas::messages::{Control, ControlCommand, HeaderSource, Instruction};
+use schemas::transport::ZenohError;
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::{CongestionControl, Priority};
@@ -71,12 +72,8 @@ pub enum CommandError {
         key: String,
         waited_ms: u64,
     },
-    #[error("zenoh: {what} on {key}: {message}")]
-    Zenoh {
-        what: &'static str,
-        key: String,
-        message: String,
-    },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
 }
 
 /// One message as it went on the wire.
@@ -223,11 +220,7 @@ impl Commander {
                 .priority(priority)
                 .express(true)
                 .wait()
-                .map_err(|e| CommandError::Zenoh {
-                    what: "declaring a publisher",
-                    key: key.clone(),
-                    message: e.to_string(),
-                })?;
+                .map_err(ZenohError::doing(format!("declaring a publisher on {key}")))?;
             let outlet = Outlet {
                 publisher,
                 headers: HeaderSource::new(robot),
@@ -244,10 +237,14 @@ fn matching(outlet: &Outlet) -> Result<bool, CommandError> {
         .matching_status()
         .wait()
         .map(|status| status.matching())
-        .map_err(|e| CommandError::Zenoh {
-            what: "reading the matching status",
-            key: outlet.publisher.key_expr().to_string(),
-            message: e.to_string(),
+        .map_err(|source| {
+            CommandError::from(ZenohError {
+                what: format!(
+                    "reading the matching status on {}",
+                    outlet.publisher.key_expr()
+                ),
+                source,
+            })
         })
 }
 
@@ -264,11 +261,7 @@ fn publish<M: WireMessage>(
         .publisher
         .put(payload.clone())
         .wait()
-        .map_err(|e| CommandError::Zenoh {
-            what: "publishing",
-            key: key.clone(),
-            message: e.to_string(),
-        })?;
+        .map_err(ZenohError::doing(format!("publishing on {key}")))?;
     Ok(Sent {
         robot: robot.to_string(),
         key,

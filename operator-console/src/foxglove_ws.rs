@@ -15,6 +15,7 @@ use std::sync::{Arc, Mutex};
 use foxglove::messages::CompressedImage;
 use foxglove::{Context, RawChannel, WebSocketServerHandle};
 use schemas::keys::{self, Key, KeyError};
+use schemas::transport::ZenohError;
 use zenoh::bytes::Encoding;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
@@ -30,8 +31,8 @@ pub enum FoxgloveWsError {
     Server { addr: SocketAddr, message: String },
     #[error(transparent)]
     Key(#[from] KeyError),
-    #[error("zenoh: subscribing {key}: {message}")]
-    Zenoh { key: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
 }
 
 /// Why one sample was not forwarded.
@@ -198,10 +199,7 @@ impl FoxgloveLive {
                 let _ = forwarder.forward(sample.key_expr().as_str(), sample.encoding(), &payload);
             })
             .wait()
-            .map_err(|e| FoxgloveWsError::Zenoh {
-                key,
-                message: e.to_string(),
-            })?;
+            .map_err(ZenohError::doing(format!("subscribing {key}")))?;
         self.subscribers.push(subscriber);
         Ok(())
     }

@@ -13,6 +13,7 @@ use std::thread::JoinHandle;
 use schemas::codec::{self, WireMessage};
 use schemas::keys::{self, Key, KeyError};
 use schemas::messages::{AgentStatus, Event, JointCommand, JointState, PolicyStatus};
+use schemas::transport::ZenohError;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
@@ -66,8 +67,10 @@ pub type Sink = Arc<dyn Fn(LiveUpdate) + Send + Sync>;
 pub enum LiveError {
     #[error(transparent)]
     Key(#[from] KeyError),
-    #[error("zenoh: declaring {what}: {message}")]
-    Zenoh { what: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error("starting the live-feed thread: {0}")]
+    Spawn(std::io::Error),
 }
 
 enum Watch {
@@ -97,10 +100,7 @@ impl LiveFeed {
         let manager = std::thread::Builder::new()
             .name("live-feed".into())
             .spawn(move || manage(session, sink, watch_rx))
-            .map_err(|e| LiveError::Zenoh {
-                what: "the live-feed thread".into(),
-                message: e.to_string(),
-            })?;
+            .map_err(LiveError::Spawn)?;
         Ok(LiveFeed {
             watch,
             _robots_alive: robots_alive,
@@ -160,10 +160,8 @@ fn liveliness_subscriber(
             }
         })
         .wait()
-        .map_err(|e| LiveError::Zenoh {
-            what: key.to_string(),
-            message: e.to_string(),
-        })
+        .map_err(ZenohError::doing(format!("declaring {key}")))
+        .map_err(LiveError::from)
 }
 
 fn manage(session: Session, sink: Sink, watch: mpsc::Receiver<Watch>) {
@@ -267,8 +265,6 @@ fn subscribe<M: WireMessage>(
             }
         })
         .wait()
-        .map_err(|e| LiveError::Zenoh {
-            what: key,
-            message: e.to_string(),
-        })
+        .map_err(ZenohError::doing(format!("declaring {key}")))
+        .map_err(LiveError::from)
 }

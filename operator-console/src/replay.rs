@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use schemas::keys::Key;
 use schemas::messages::Header;
+use schemas::transport::ZenohError;
 use serde::Serialize;
 use zenoh::key_expr::KeyExpr;
 use zenoh::qos::CongestionControl;
@@ -32,10 +33,8 @@ pub enum ReplayError {
     BadRate(f64),
     #[error("--topics {0:?} is not a valid key expression: {1}")]
     BadFilter(String, String),
-    #[error("declaring a publisher on {key}: {message}")]
-    Publisher { key: String, message: String },
-    #[error("publishing on {key}: {message}")]
-    Publish { key: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
 }
 
 /// What to replay and how fast.
@@ -115,9 +114,9 @@ pub fn replay(
             let header = Header::new(robot, u64::from(m.sequence), m.publish_time);
             put = put.attachment(schemas::codec::frame_attachment(&header));
         }
-        put.wait().map_err(|e| ReplayError::Publish {
-            key: m.channel.topic.clone(),
-            message: e.to_string(),
+        put.wait().map_err(|source| ZenohError {
+            what: format!("publishing on {}", m.channel.topic),
+            source,
         })?;
         report.published += 1;
     }
@@ -159,9 +158,11 @@ fn declare(
         .congestion_control(CongestionControl::Block)
         .wait()
         .map(Some)
-        .map_err(|e| ReplayError::Publisher {
-            key: channel.topic.clone(),
-            message: e.to_string(),
+        .map_err(|source| {
+            ReplayError::from(ZenohError {
+                what: format!("declaring a publisher on {}", channel.topic),
+                source,
+            })
         })
 }
 

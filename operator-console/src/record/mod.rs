@@ -29,6 +29,7 @@ use std::time::{Duration, Instant};
 
 use schemas::keys::{self, KeyError};
 use schemas::messages::{ActionChunk, AgentStatus, Instruction, PolicyStatus};
+use schemas::transport::ZenohError;
 use serde::Serialize;
 use zenoh::Wait;
 
@@ -57,8 +58,8 @@ pub enum RecordError {
     Key(#[from] KeyError),
     #[error(transparent)]
     Write(#[from] WriteError),
-    #[error("subscribing to {key}: {message}")]
-    Subscribe { key: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
     #[error("cannot record a message on {key:?}: {reason}")]
     Rejected { key: String, reason: Rejection },
     #[error("starting the recorder's disk thread: {0}")]
@@ -242,10 +243,7 @@ impl Recorder {
                     let _ = f.offer(ingest::RawSample::from_zenoh(&sample));
                 })
                 .wait()
-                .map_err(|e| RecordError::Subscribe {
-                    key: key.clone(),
-                    message: e.to_string(),
-                })?;
+                .map_err(ZenohError::doing(format!("subscribing to {key}")))?;
             subscribers.push(sub);
         }
         Ok(RecorderHandle {
