@@ -72,7 +72,7 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
 }
 
 /// The review of what `acc` gathered from `file`, which ended as `end`.
-fn report(file: &Path, end: End, acc: &Accumulator, trips: &RoundTrips) -> Review {
+fn report(file: &Path, end: &End, acc: &Accumulator, trips: &RoundTrips) -> Review {
     let (complete, cut) = match end {
         End::Complete => (true, None),
         End::Cut {

@@ -1,7 +1,7 @@
 //! Spans and blocks every panel uses: the e-stop and mode badges, the untrained marker,
 //! labels, bordered blocks, severity colours.
 
-use ratatui::style::{Color, Modifier, Style, Stylize};
+use ratatui::style::{Color, Modifier, Style};
 use ratatui::text::{Line, Span};
 use ratatui::widgets::Block;
 
