@@ -339,7 +339,8 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
             s.dropped
         );
         let wait = deadline.map_or(STATS_PERIOD, |d| {
-            d.saturating_duration_since(Instant::now()).min(STATS_PERIOD)
+            d.saturating_duration_since(Instant::now())
+                .min(STATS_PERIOD)
         });
         if shutdown.wait_timeout(wait) || deadline.is_some_and(|d| Instant::now() >= d) {
             break;

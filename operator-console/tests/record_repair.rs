@@ -10,9 +10,9 @@ use operator_console::record::reader::{read_all, End, FileRecord};
 use operator_console::record::{metadata_names, ChunkPolicy, RecordOptions, Recorder};
 use operator_console::repair::repair;
 use record_common::*;
-use schemas::transport::free_local_port;
 use schemas::codec;
 use schemas::messages::{Header, JointState};
+use schemas::transport::free_local_port;
 
 fn messages(records: &[FileRecord]) -> Vec<&mcap::Message<'static>> {
     records

@@ -169,8 +169,8 @@ pub fn classify(sample: RawSample<'_>) -> Result<Entry, Rejection> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use schemas::messages::{Instruction, JointState};
     use schemas::codec;
+    use schemas::messages::{Instruction, JointState};
 
     #[test]
     fn header_stamp_becomes_publish_time() {

@@ -354,7 +354,9 @@ impl Accumulator {
             if !e.joint.is_empty() {
                 detail.push_str(&format!(" (joint {})", e.joint));
             }
-            self.safety.safety_events.push(Stamped::new(t, name, detail));
+            self.safety
+                .safety_events
+                .push(Stamped::new(t, name, detail));
         }
     }
 }

@@ -118,9 +118,8 @@ fn report(file: &Path, end: &End, acc: &Accumulator, trips: &RoundTrips) -> Revi
             .unwrap_or_default(),
         sequence_gaps: topics.iter().map(|t| t.sequence_gaps).sum(),
     };
-    let timed = |v: &[accumulate::Stamped]| -> Vec<Timed> {
-        v.iter().map(|s| s.timed(start)).collect()
-    };
+    let timed =
+        |v: &[accumulate::Stamped]| -> Vec<Timed> { v.iter().map(|s| s.timed(start)).collect() };
     let agent = &acc.agent;
     let last = agent.last_status.as_ref();
     Review {
