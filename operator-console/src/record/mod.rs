@@ -15,6 +15,7 @@
 //! ```
 
 pub mod ingest;
+pub mod naming;
 pub mod reader;
 pub mod writer;
 
@@ -28,10 +29,12 @@ use std::time::{Duration, Instant};
 
 use schemas::keys::{self, KeyError};
 use schemas::messages::{ActionChunk, AgentStatus, Instruction, PolicyStatus};
+use schemas::transport::ZenohError;
 use serde::Serialize;
 use zenoh::Wait;
 
 pub use ingest::{Entry, Rejection};
+pub use naming::{record_path, RecordTarget};
 pub use writer::{ChunkPolicy, SessionWriter, WriteError, WrittenSummary};
 
 /// Metadata record names written by the recorder (read back by `review`).
@@ -55,8 +58,8 @@ pub enum RecordError {
     Key(#[from] KeyError),
     #[error(transparent)]
     Write(#[from] WriteError),
-    #[error("subscribing to {key}: {message}")]
-    Subscribe { key: String, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
     #[error("cannot record a message on {key:?}: {reason}")]
     Rejected { key: String, reason: Rejection },
     #[error("starting the recorder's disk thread: {0}")]
@@ -240,10 +243,7 @@ impl Recorder {
                     let _ = f.offer(ingest::RawSample::from_zenoh(&sample));
                 })
                 .wait()
-                .map_err(|e| RecordError::Subscribe {
-                    key: key.clone(),
-                    message: e.to_string(),
-                })?;
+                .map_err(ZenohError::doing(format!("subscribing to {key}")))?;
             subscribers.push(sub);
         }
         Ok(RecorderHandle {
