@@ -150,7 +150,7 @@ pub fn run(options: &DemoOptions) -> Result<Option<DemoSummary>, DemoError> {
     let agent_port = free_local_port().map_err(DemoError::Ports)?;
 
     let mut agent_config =
-        AgentConfig::from_toml(SIM_CONFIG, "built-in sim_aloha.toml", Path::new("."))?;
+        AgentConfig::from_toml(SIM_CONFIG, Path::new("built-in sim_aloha.toml"))?;
     agent_config.autostart = true;
     let BackendConfig::Sim(sim) = &mut agent_config.backend;
     sim.task = options.task.clone();
