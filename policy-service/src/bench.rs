@@ -11,10 +11,11 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::kernels::{Gemm, GemmPlan};
 use crate::rdt::linear::Linear;
 use crate::rdt::{
-    Conditions, Frame, FrameId, Gemm, GemmPlan, ImageInput, InitialNoise, RdtError, RdtRunner,
-    RunnerConfig, RunnerOptions,
+    Conditions, Frame, FrameId, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
+    RunnerOptions,
 };
 
 /// What to measure.

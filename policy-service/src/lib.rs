@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod encoders;
+pub mod kernels;
 pub mod rdt;
 pub mod serve;
 pub mod verify;

@@ -6,10 +6,12 @@ use std::process::ExitCode;
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
 use policy_service::bench::{self, BenchOptions};
-use policy_service::rdt::{GemmPlan, RdtRunner, RunnerConfig};
+use policy_service::kernels::GemmPlan;
+use policy_service::rdt::{RdtRunner, RunnerConfig};
 use policy_service::serve::bench_serve::{self, BenchServeOptions};
 use policy_service::serve::{ServeConfig, Service};
 use policy_service::verify;
+use schemas::shutdown::Shutdown;
 
 #[derive(Parser)]
 #[command(name = "policy-service", about = "RDT policy service", version)]
@@ -198,7 +200,9 @@ fn main() -> anyhow::Result<ExitCode> {
                 cfg.zenoh.config_file = zenoh_config;
             }
             let handle = Service::start(cfg).context("starting the service")?;
-            wait_for_shutdown_signal()?;
+            Shutdown::install()
+                .context("installing the SIGINT/SIGTERM handlers")?
+                .wait();
             tracing::info!(service = handle.service_id(), "stopping");
             handle.stop();
             Ok(ExitCode::SUCCESS)
@@ -235,18 +239,3 @@ fn init_logging() {
         .init();
 }
 
-/// Blocks until SIGINT (Ctrl-C) or SIGTERM.
-fn wait_for_shutdown_signal() -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        tokio::select! {
-            r = tokio::signal::ctrl_c() => r,
-            _ = term.recv() => Ok(()),
-        }
-    })?;
-    Ok(())
-}

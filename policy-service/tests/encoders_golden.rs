@@ -1,6 +1,6 @@
 //! The encoders against `golden/encoders.safetensors` (HF transformers + Pillow outputs).
 
-use policy_service::encoders::golden;
+use policy_service::verify::encoders as golden;
 use std::path::PathBuf;
 
 fn golden_path() -> PathBuf {

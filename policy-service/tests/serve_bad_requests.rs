@@ -42,9 +42,7 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
     let mut cfg = small_config("bad-0", PORT);
     cfg.limits.max_image_bytes = 64 * 1024;
     cfg.limits.max_request_bytes = 1 << 20;
-    let service = start(cfg);
-    let session = client(&[PORT]);
-    wait_for_services(&session, 1);
+    let (service, session) = start_with_client(cfg, PORT);
     let mut robot = SimulatedRobot::new("r1", "agilex_aloha", 160, 120).unwrap();
     let mut good = robot.next_request("wave", 0).unwrap();
     let mut expected: BTreeMap<ErrorKind, u64> = BTreeMap::new();
@@ -208,9 +206,7 @@ fn a_full_queue_answers_overloaded_and_recovers() {
     cfg.batching.max_batch = 1;
     cfg.batching.queue_capacity = 1;
     cfg.batching.max_wait_ms = 0.0;
-    let service = start(cfg);
-    let session = client(&[OVERLOAD_PORT]);
-    wait_for_services(&session, 1);
+    let (service, session) = start_with_client(cfg, OVERLOAD_PORT);
     let payloads: Vec<Vec<u8>> = (0..16)
         .map(|i| {
             let mut robot =

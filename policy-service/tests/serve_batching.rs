@@ -38,9 +38,7 @@ fn a_batched_chunk_equals_the_same_request_alone() {
     // batched run stored, so the whole path is compared.
     cfg.caches.frames = 0;
     cfg.caches.instructions = 0;
-    let service = start(cfg);
-    let session = client(&[PORT]);
-    wait_for_services(&session, 1);
+    let (service, session) = start_with_client(cfg, PORT);
 
     // Different robots, embodiments, instruction lengths (so padding and masking matter),
     // states, frames and seeds; the second request of each robot has real t-1 frames.

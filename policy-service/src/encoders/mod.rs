@@ -46,13 +46,12 @@
 //!
 //! # Parity
 //!
-//! [`golden::verify`] checks all of it against `golden/encoders.safetensors` (HF `transformers`
-//! outputs); `policy-service verify` dispatches kind `encoders` to it.
+//! [`crate::verify::encoders::verify`] checks all of it against `golden/encoders.safetensors` (HF
+//! `transformers` outputs); `policy-service verify` dispatches kind `encoders` to it.
 
 pub mod bench;
 pub mod cache;
 pub mod error;
-pub mod golden;
 pub mod image;
 pub mod image_encoder;
 pub mod instruction;

@@ -5,8 +5,9 @@ use candle_core::Tensor;
 
 use super::config::AdaptorKind;
 use super::error::Result;
-use super::linear::{Act, Gemm, Linear};
+use super::linear::Linear;
 use super::weights::VarPath;
+use crate::kernels::{Act, Gemm};
 
 /// `nn.Linear`, or `nn.Sequential(Linear, GELU(tanh), Linear, ...)` with Linear at indices 0, 2, 4...
 #[derive(Debug, Clone)]

@@ -9,11 +9,12 @@ use std::sync::Arc;
 use candle_core::{DType, Tensor};
 
 use super::config::RdtConfig;
-use super::cpu::{self, Heads, PackedKv, Segment};
 use super::error::{InputError, Result};
-use super::linear::{Act, Gemm, Linear};
+use super::linear::Linear;
 use super::norm::RmsNorm;
 use super::weights::VarPath;
+use crate::kernels::cpu::{self, Heads, PackedKv, Segment};
+use crate::kernels::{Act, Gemm};
 
 /// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors, with candle ops. Half-precision
 /// inputs are computed in f32 and cast back, as torch's SDPA accumulates in float.
@@ -134,7 +135,7 @@ impl SelfAttention {
                             weight: s[2],
                         },
                     ];
-                    let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kind(), None);
+                    let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kernel_form(), None);
                     let at = |col| Heads {
                         data: &normed,
                         row_stride: 3 * c,
@@ -273,7 +274,7 @@ impl CrossAttention {
                             heads,
                             hd,
                             w[0],
-                            self.k_norm.kind(),
+                            self.k_norm.kernel_form(),
                         )
                     })
                 })?
@@ -320,7 +321,7 @@ impl CrossAttention {
             .then(|| {
                 cpu::with_f32(&ts, |s| {
                     let add = add_c.as_ref().map(|_| s[2]);
-                    PackedKv::pack_normed(s[0], add, b, l, heads, hd, s[1], self.k_norm.kind())
+                    PackedKv::pack_normed(s[0], add, b, l, heads, hd, s[1], self.k_norm.kernel_form())
                 })
             })
             .flatten();
@@ -426,7 +427,7 @@ impl CrossAttention {
                     let data = s[off + item_base[bi] + pi];
                     &data[r * c2..(r + 1) * c2]
                 };
-                PackedKv::pack_normed_rows(rows, add, b, l, heads, hd, s[0], self.k_norm.kind())
+                PackedKv::pack_normed_rows(rows, add, b, l, heads, hd, s[0], self.k_norm.kernel_form())
             });
             if let Some(p) = packed {
                 return Ok(CondKv {
@@ -468,7 +469,7 @@ impl CrossAttention {
                         chunk: hd,
                         weight: s[1],
                     }];
-                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kind(), None);
+                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kernel_form(), None);
                     let bias = cond.bias.as_ref().map(|_| s[2]);
                     cpu::attention_packed(
                         Heads {

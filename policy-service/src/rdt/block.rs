@@ -6,9 +6,10 @@ use candle_core::Tensor;
 use super::attention::{CondKv, CrossAttention, SelfAttention};
 use super::config::RdtConfig;
 use super::error::Result;
-use super::linear::{Act, Gemm, Linear};
+use super::linear::Linear;
 use super::norm::RmsNorm;
 use super::weights::VarPath;
+use crate::kernels::{Act, Gemm};
 
 /// timm `Mlp`: fc1 -> GELU(tanh) -> fc2. RDT uses hidden = in (ratio 1, not 4).
 #[derive(Debug, Clone)]

@@ -8,8 +8,9 @@ use candle_core::{DType, Device, Tensor};
 
 use super::config::{PosEntry, PosSize, RdtConfig};
 use super::error::Result;
-use super::linear::{Gemm, Linear};
+use super::linear::Linear;
 use super::weights::VarPath;
+use crate::kernels::Gemm;
 
 /// Width of the sinusoid fed to the embedder MLP.
 pub const FREQ_EMBED_DIM: usize = 256;

@@ -60,9 +60,8 @@ pub enum RdtError {
     Input(#[from] InputError),
     #[error("scheduler: {0}")]
     Scheduler(#[from] super::scheduler::SchedulerError),
-    /// The requested matrix-multiply backend was not compiled in.
-    #[error("GEMM backend `{0}` is not built into this binary (enable the cargo feature `{0}`)")]
-    BackendNotBuilt(&'static str),
+    #[error(transparent)]
+    BackendNotBuilt(#[from] crate::kernels::BackendNotBuilt),
     #[error("tensor op: {0}")]
     Candle(#[from] candle_core::Error),
 }

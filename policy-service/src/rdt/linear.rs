@@ -1,135 +1,17 @@
-//! `nn.Linear` with a choice of matrix-multiply backend.
+//! `nn.Linear` with a choice of matrix-multiply backend ([`Gemm`]).
 //!
-//! Almost all of RDT's arithmetic is in linear layers, so the GEMM decides the speed on a CPU.
-//! The default packs f32 weights once at load time for the AVX-512 kernel in `packed.rs`; the
-//! `gemm` crate that candle uses and OpenBLAS (cargo feature `openblas`) are the alternatives the
-//! benchmark compares. Other dtypes and devices go through candle's matmul.
+//! f32 on the CPU runs the fused kernels of [`crate::kernels`] (weights packed once at load time
+//! for [`Gemm::Packed`]); other dtypes and devices go through candle's matmul.
 
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 
-pub use super::cpu::Act;
-use super::cpu::{self, WeightRef};
-use super::error::{RdtError, Result};
-use super::packed::{self, PackedWeights};
+use super::error::{InputError, RdtError, Result};
 use super::weights::{Init, VarPath};
-
-/// Matrix-multiply backend for the linear layers (f32 on the CPU; other dtypes and devices use
-/// candle's matmul whatever is chosen).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Gemm {
-    /// Weights packed at load time for our AVX-512 micro-kernel; the `gemm` crate on CPUs
-    /// without AVX-512.
-    #[default]
-    Packed,
-    /// The pure-Rust `gemm` crate that candle's CPU matmul uses, on the plain weights.
-    Candle,
-    /// OpenBLAS `cblas_sgemm` on the plain weights.
-    OpenBlas,
-}
-
-impl Gemm {
-    /// Parses `packed`, `candle` or `openblas`.
-    pub fn parse(s: &str) -> Option<Gemm> {
-        match s {
-            "packed" => Some(Gemm::Packed),
-            "candle" => Some(Gemm::Candle),
-            "openblas" => Some(Gemm::OpenBlas),
-            _ => None,
-        }
-    }
-
-    /// The name used on the command line and in benchmark rows.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Gemm::Packed => "packed",
-            Gemm::Candle => "candle",
-            Gemm::OpenBlas => "openblas",
-        }
-    }
-
-    /// Whether this backend is compiled into the binary.
-    pub fn is_built(&self) -> bool {
-        match self {
-            Gemm::Packed | Gemm::Candle => true,
-            Gemm::OpenBlas => cfg!(feature = "openblas"),
-        }
-    }
-
-    /// Errors if the backend is not compiled in.
-    pub fn ensure_built(&self) -> Result<()> {
-        if self.is_built() {
-            Ok(())
-        } else {
-            Err(RdtError::BackendNotBuilt(self.name()))
-        }
-    }
-
-    /// Every backend compiled into this binary.
-    pub fn built() -> Vec<Gemm> {
-        [Gemm::Packed, Gemm::Candle, Gemm::OpenBlas]
-            .into_iter()
-            .filter(Gemm::is_built)
-            .collect()
-    }
-}
-
-/// Which backend runs which layers. The layers of a denoising step see ~67 tokens per batch
-/// item, where the packed kernel is fastest; the image adaptor and the image blocks' K/V
-/// projections only ever see the 4374 image tokens, where the `gemm` crate and OpenBLAS block
-/// large matrices better (`policy-service bench` measures both).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct GemmPlan {
-    /// Layers run every denoising step.
-    pub step: Gemm,
-    /// Layers run once per chunk on the image tokens.
-    pub bulk: Gemm,
-}
-
-impl Default for GemmPlan {
-    fn default() -> Self {
-        GemmPlan {
-            step: Gemm::Packed,
-            bulk: if Gemm::OpenBlas.is_built() {
-                Gemm::OpenBlas
-            } else {
-                Gemm::Candle
-            },
-        }
-    }
-}
-
-impl From<Gemm> for GemmPlan {
-    fn from(g: Gemm) -> Self {
-        GemmPlan { step: g, bulk: g }
-    }
-}
-
-impl GemmPlan {
-    /// `auto` (the default plan) or one backend for every layer.
-    pub fn parse(s: &str) -> Option<GemmPlan> {
-        match s {
-            "auto" => Some(GemmPlan::default()),
-            _ => Gemm::parse(s).map(GemmPlan::from),
-        }
-    }
-
-    /// `packed+openblas` (step+bulk), or the one backend's name.
-    pub fn name(&self) -> String {
-        if self.step == self.bulk {
-            self.step.name().to_string()
-        } else {
-            format!("{}+{}", self.step.name(), self.bulk.name())
-        }
-    }
-
-    /// Errors if a backend of the plan is not compiled in.
-    pub fn ensure_built(&self) -> Result<()> {
-        self.step.ensure_built()?;
-        self.bulk.ensure_built()
-    }
-}
+use crate::kernels::cpu;
+use crate::kernels::packed::{self, PackedWeights};
+use crate::kernels::{Act, Gemm, WeightRef};
 
 #[derive(Debug, Clone)]
 enum Weight {
@@ -331,7 +213,7 @@ impl Linear {
         let w = match plain {
             Some(w) => w,
             None => {
-                return Err(RdtError::Input(super::error::InputError::DType {
+                return Err(RdtError::Input(InputError::DType {
                     what: "linear input (packed f32 weights)",
                     dtype: x.dtype(),
                 }))
@@ -405,7 +287,7 @@ mod tests {
         if !Gemm::OpenBlas.is_built() {
             assert!(matches!(
                 Gemm::OpenBlas.ensure_built(),
-                Err(RdtError::BackendNotBuilt(_))
+                Err(crate::kernels::BackendNotBuilt("openblas"))
             ));
         }
     }

@@ -6,19 +6,20 @@
 //! - [`weights`]: safetensors / torch-pickle state dicts, strict loading, random init.
 //! - [`model::Rdt`]: the transformer; [`runner::RdtRunner`]: adaptors + sampler (`predict`).
 //! - [`scheduler`]: `squaredcos_cap_v2`, DDPM `add_noise`, DPM-Solver++ 2M.
+//!
+//! The layers run f32 on the CPU through the fused kernels of [`crate::kernels`], and through
+//! candle's ops otherwise.
 
 pub mod adaptor;
 pub mod attention;
 pub mod block;
 pub mod config;
-mod cpu;
 pub mod embedding;
 pub mod error;
 pub mod frame_cache;
 pub mod linear;
 pub mod model;
 pub mod norm;
-mod packed;
 pub mod runner;
 pub mod scheduler;
 pub mod trace;
@@ -27,7 +28,6 @@ pub mod weights;
 pub use config::{AdaptorKind, NormKind, RdtConfig, RunnerConfig, SchedulerConfig};
 pub use error::{InputError, RdtError};
 pub use frame_cache::{FrameCacheStats, FrameId};
-pub use linear::{Gemm, GemmPlan};
 pub use model::Rdt;
 pub use runner::{Conditions, Frame, ImageInput, InitialNoise, RdtRunner, RunnerOptions};
 pub use trace::Trace;

@@ -12,9 +12,9 @@ use super::block::{FinalLayer, RdtBlock};
 use super::config::RdtConfig;
 use super::embedding::{cond_pos_embed_init, x_pos_embed_init, TimestepEmbedder};
 use super::error::{check_dims, InputError, Result};
-use super::linear::GemmPlan;
 use super::trace::{record, Trace};
 use super::weights::{Init, VarPath};
+use crate::kernels::GemmPlan;
 
 /// What block `i` cross-attends to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

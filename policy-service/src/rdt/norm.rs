@@ -7,9 +7,9 @@
 use candle_core::{DType, Tensor, D};
 
 use super::config::NormKind;
-use super::cpu;
 use super::error::Result;
 use super::weights::{Init, VarPath};
+use crate::kernels::cpu::{self, NormDenominator, NormForm};
 
 /// RDT's eps everywhere.
 pub const EPS: f64 = 1e-6;
@@ -40,6 +40,17 @@ impl RmsNorm {
         self.kind
     }
 
+    /// The form and eps as the CPU kernels take them.
+    pub(crate) fn kernel_form(&self) -> NormForm {
+        NormForm {
+            denominator: match self.kind {
+                NormKind::TimmVar => NormDenominator::UnbiasedVariance,
+                NormKind::TrueRms => NormDenominator::MeanSquare,
+            },
+            eps: EPS as f32,
+        }
+    }
+
     /// Applies the norm to the last dimension of `x`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.contiguous()?;
@@ -51,7 +62,7 @@ impl RmsNorm {
                 chunk: dim,
                 weight: s[1],
             }];
-            cpu::norm_segments(s[0], dim, &seg, self.kind, None)
+            cpu::norm_segments(s[0], dim, &seg, self.kernel_form(), None)
         });
         if let Some(y) = fast {
             return Ok(Tensor::from_vec(y, x.shape(), x.device())?);

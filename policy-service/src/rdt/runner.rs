@@ -18,11 +18,11 @@ use super::attention::CondKv;
 use super::config::RunnerConfig;
 use super::error::{check_dims, check_finite, InputError, Result};
 use super::frame_cache::{FrameCacheStats, FrameId, FrameKvCache};
-use super::linear::{Gemm, GemmPlan};
 use super::model::{CondKind, PreparedConditions, Rdt};
 use super::scheduler::{DpmSolver, NoiseSchedule};
 use super::trace::{record, Trace};
 use super::weights::{save_safetensors, StateDict, VarPath, VarStore};
+use crate::kernels::{Gemm, GemmPlan};
 
 /// Execution options that do not change the model's meaning.
 #[derive(Debug, Clone, Copy)]

@@ -12,11 +12,12 @@
 use super::client::{self, ClientError};
 use super::config::ServeConfig;
 use super::service::{ServeError, Service};
-use super::status::percentile;
 use schemas::codec;
 use schemas::embodiment::{Embodiment, EmbodimentError};
 use schemas::messages::HeaderSource;
 use schemas::messages::{CameraImage, InferenceRequest};
+use schemas::stats::nearest_rank;
+use schemas::transport::{TransportError, ZenohError, ZenohSettings};
 use std::io::Write;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -30,16 +31,16 @@ pub enum BenchServeError {
     Embodiment(#[from] EmbodimentError),
     #[error("request failed: {0}")]
     Client(#[from] ClientError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    #[error("zenoh config: {0}")]
+    ZenohConfig(#[from] TransportError),
+    #[error("a simulated robot's thread panicked")]
+    RobotPanicked,
     #[error("writing the table: {0}")]
     Io(#[from] std::io::Error),
     #[error("encoding a test image: {0}")]
     Jpeg(String),
-}
-
-fn zerr(e: zenoh::Error) -> BenchServeError {
-    BenchServeError::Zenoh(e.to_string())
 }
 
 /// A robot that only exists to send realistic requests: real JPEG frames (new ones every
@@ -235,6 +236,11 @@ fn ms(ns: u64) -> f64 {
     ns as f64 / 1e6
 }
 
+/// The `q` quantile of ascending `sorted` nanoseconds, in ms (0 for no values).
+fn ms_at(sorted: &[u64], q: f64) -> f64 {
+    ms(nearest_rank(sorted, q).unwrap_or(0))
+}
+
 /// Per-request measurements of one row.
 #[derive(Default)]
 struct Samples {
@@ -284,7 +290,7 @@ impl Samples {
     fn row(mut self, scenario: &str, model: &str, robots: usize, wall: Duration) -> Row {
         let p = |v: &mut Vec<u64>, q: f64| {
             v.sort_unstable();
-            ms(percentile(v, q))
+            ms_at(v, q)
         };
         let n = self.rtt.len();
         Row {
@@ -337,7 +343,7 @@ pub fn run(
     let mut cfg = ServeConfig::random("bench-small", super::small::NAME);
     cfg.batching.max_wait_ms = opts.max_wait_ms;
     cfg.batching.preprocess_workers = 1;
-    cfg.zenoh = schemas::transport::ZenohSettings::loopback(Some(opts.port), &[]);
+    cfg.zenoh = ZenohSettings::loopback(Some(opts.port), &[]);
     let (small_rows, bare) = run_service(cfg, opts, &opts.robots, opts.requests, true)?;
     for r in small_rows {
         emit(r, out)?;
@@ -347,7 +353,7 @@ pub fn run(
     }
     if opts.rdt170m_requests > 0 {
         let mut cfg = ServeConfig::random("bench-170m", "rdt-170m");
-        cfg.zenoh = schemas::transport::ZenohSettings::loopback(Some(opts.port + 1), &[]);
+        cfg.zenoh = ZenohSettings::loopback(Some(opts.port + 1), &[]);
         let mut o = opts.clone();
         o.port += 1;
         let (r, _) = run_service(cfg, &o, &[1], opts.rdt170m_requests, false)?;
@@ -368,10 +374,10 @@ fn run_service(
 ) -> Result<(Vec<Row>, Option<Row>), BenchServeError> {
     let model = cfg.model_id();
     let service = Service::start(cfg)?;
-    let client_cfg = schemas::transport::ZenohSettings::loopback(None, &[opts.port])
-        .to_config()
-        .map_err(|e| BenchServeError::Zenoh(e.to_string()))?;
-    let session = zenoh::open(client_cfg).wait().map_err(zerr)?;
+    let client_cfg = ZenohSettings::loopback(None, &[opts.port]).to_config()?;
+    let session = zenoh::open(client_cfg)
+        .wait()
+        .map_err(ZenohError::doing("opening the client session"))?;
     let key = schemas::keys::ANY_POLICY_INFER;
     wait_for_service(&session, key)?;
     let mut rows = Vec::new();
@@ -408,7 +414,8 @@ fn wait_for_service(session: &zenoh::Session, key: &str) -> Result<(), BenchServ
             .get(schemas::keys::ANY_POLICY_ALIVE)
             .timeout(Duration::from_secs(1))
             .wait();
-        if replies.map_err(zerr)?.recv().is_ok() {
+        let replies = replies.map_err(ZenohError::doing("querying the services' liveliness"))?;
+        if replies.recv().is_ok() {
             return Ok(());
         }
         if Instant::now() > deadline {
@@ -449,7 +456,7 @@ fn run_robots(
             .collect::<Result<Vec<_>, _>>()?;
         payloads.push(reqs);
     }
-    let results: Vec<Result<(Samples, Instant), ClientError>> = std::thread::scope(|scope| {
+    let results: Vec<Result<(Samples, Instant), BenchServeError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = payloads
             .into_iter()
             .map(|reqs| {
@@ -465,7 +472,7 @@ fn run_robots(
                             Ok(a) if k >= WARMUP => s.add(&a, len),
                             Ok(_) => {}
                             Err(ClientError::Refused { .. }) => s.errors += 1,
-                            Err(e) => return Err(e),
+                            Err(e) => return Err(BenchServeError::Client(e)),
                         }
                     }
                     Ok((s, counted_from))
@@ -476,7 +483,7 @@ fn run_robots(
             .into_iter()
             .map(|h| {
                 h.join()
-                    .unwrap_or_else(|_| Err(ClientError::Zenoh("robot thread panicked".into())))
+                    .unwrap_or(Err(BenchServeError::RobotPanicked))
             })
             .collect()
     });
@@ -510,7 +517,7 @@ fn bare_zenoh(
             }
         })
         .wait()
-        .map_err(zerr)?;
+        .map_err(ZenohError::doing("declaring the bare queryable"))?;
     std::thread::sleep(Duration::from_millis(200));
     let payload = vec![0xa5u8; request_bytes];
     let mut rtt = Vec::with_capacity(n);
@@ -522,16 +529,18 @@ fn bare_zenoh(
             .consolidation(zenoh::query::ConsolidationMode::None)
             .timeout(TIMEOUT)
             .wait()
-            .map_err(zerr)?;
+            .map_err(ZenohError::doing("sending the bare query"))?;
         let r = replies
             .recv()
-            .map_err(|e| BenchServeError::Zenoh(format!("bare query: {e}")))?;
+            .map_err(ZenohError::doing("receiving the bare reply"))?;
         let elapsed = t.elapsed().as_nanos() as u64;
         if r.result().is_ok() && k >= 5 {
             rtt.push(elapsed);
         }
     }
-    q.undeclare().wait().map_err(zerr)?;
+    q.undeclare()
+        .wait()
+        .map_err(ZenohError::doing("undeclaring the bare queryable"))?;
     rtt.sort_unstable();
     Ok(Row {
         scenario: "bare zenoh query/reply".into(),
@@ -540,11 +549,11 @@ fn bare_zenoh(
         requests: rtt.len(),
         errors: n - rtt.len(),
         requests_per_s: rtt.len() as f64 / (rtt.iter().sum::<u64>() as f64 / 1e9).max(1e-9),
-        rtt_p50_ms: ms(percentile(&rtt, 0.5)),
-        rtt_p99_ms: ms(percentile(&rtt, 0.99)),
+        rtt_p50_ms: ms_at(&rtt, 0.5),
+        rtt_p99_ms: ms_at(&rtt, 0.99),
         service_p50_ms: 0.0,
-        transport_p50_ms: ms(percentile(&rtt, 0.5)),
-        transport_p99_ms: ms(percentile(&rtt, 0.99)),
+        transport_p50_ms: ms_at(&rtt, 0.5),
+        transport_p99_ms: ms_at(&rtt, 0.99),
         queue_p50_ms: 0.0,
         preprocess_p50_ms: 0.0,
         image_p50_ms: 0.0,

@@ -10,6 +10,7 @@
 //! The benchmark and the tests use this; an agent can too.
 
 use schemas::codec::{self, DecodeError};
+use schemas::transport::ZenohError;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, InferenceRequest};
 use std::time::{Duration, Instant};
 use zenoh::query::ConsolidationMode;
@@ -30,8 +31,8 @@ pub enum ClientError {
     /// The reply was not a valid ActionChunk.
     #[error("bad reply: {0}")]
     Decode(#[from] DecodeError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
 }
 
 fn refusal(r: &ErrorReply) -> String {
@@ -88,7 +89,7 @@ pub fn infer_bytes(
         .consolidation(ConsolidationMode::None)
         .timeout(timeout)
         .wait()
-        .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+        .map_err(ZenohError::doing(format!("querying {key}")))?;
     let reply = replies.recv().map_err(|_| ClientError::NoReply {
         key: key.to_string(),
         timeout,

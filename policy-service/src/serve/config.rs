@@ -1,10 +1,12 @@
 //! `policy.toml`: what a service loads, where it listens, and how it batches.
 //!
 //! Every section but `[model]` has defaults, so the smallest useful file is two lines
-//! (`service_id` and `model.config`). Paths are taken as written (relative to the working
-//! directory of the process).
+//! (`service_id` and `model.config`). Paths in a file (checkpoints, model and tower configs,
+//! encoders, embodiments, the Zenoh config file) are relative to the file's folder, as in the
+//! agent's config, so a config works from any working directory.
 
-use schemas::transport::ZenohSettings;
+use schemas::config_file::{parse_toml, read_text, relative_to_file, ConfigFileError};
+use schemas::transport::{TransportError, ZenohSettings};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -12,22 +14,20 @@ use std::time::Duration;
 /// A `policy.toml` that cannot be used, naming the file and the field.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{path}: cannot read: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{origin}: {message}")]
-    Parse { origin: String, message: String },
-    #[error("{origin}: field `{field}`: {message}")]
-    Field {
-        origin: String,
-        field: &'static str,
-        message: String,
-    },
+    #[error(transparent)]
+    File(#[from] ConfigFileError),
     #[error("zenoh config: {0}")]
-    Zenoh(String),
+    Zenoh(#[from] TransportError),
 }
+
+/// The `model.config` values that name a built-in model rather than a file.
+const MODEL_NAMES: [&str; 3] = [super::small::NAME, "rdt-1b", "rdt-170m"];
+/// The `vision.config` values that name a built-in tower rather than a file.
+const VISION_NAMES: [&str; 3] = [
+    super::small::NAME,
+    "so400m-patch14-384",
+    super::small::SO400M_SHAPE,
+];
 
 /// The whole service configuration.
 #[derive(Debug, Clone, Deserialize)]
@@ -264,24 +264,48 @@ fn default_status_period_ms() -> u64 {
 }
 
 impl ServeConfig {
-    /// Reads and checks a `policy.toml`.
+    /// Reads and checks a `policy.toml`; its paths are taken from the file's folder.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml(&text, &path.display().to_string())
+        let origin = path.display().to_string();
+        let mut cfg: ServeConfig = parse_toml(&read_text(path)?, &origin)?;
+        cfg.make_paths_relative_to(path);
+        cfg.validate(&origin)?;
+        Ok(cfg)
     }
 
-    /// Parses and checks TOML text; `origin` names it in errors.
+    /// Parses and checks TOML text; `origin` names it in errors. With no file to be relative
+    /// to, paths are taken as written (from the working directory).
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: ServeConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
+        let cfg: ServeConfig = parse_toml(text, origin)?;
         cfg.validate(origin)?;
         Ok(cfg)
+    }
+
+    /// Takes every relative path of the config from the folder of `file`. `model.config` and
+    /// `vision.config` are paths only when they are not a built-in name.
+    fn make_paths_relative_to(&mut self, file: &Path) {
+        let name_or_path = |s: &mut String, names: &[&str]| {
+            if !names.contains(&s.as_str()) {
+                *s = relative_to_file(file, Path::new(s.as_str()))
+                    .display()
+                    .to_string();
+            }
+        };
+        name_or_path(&mut self.model.config, &MODEL_NAMES);
+        if let Some(c) = &mut self.vision.config {
+            name_or_path(c, &VISION_NAMES);
+        }
+        let paths = [
+            &mut self.model.weights,
+            &mut self.vision.weights,
+            &mut self.language.t5,
+            &mut self.language.embeddings,
+            &mut self.zenoh.config_file,
+        ];
+        for p in paths.into_iter().flatten().chain(&mut self.embodiments) {
+            *p = relative_to_file(file, p);
+        }
     }
 
     /// The configuration `--random-weights <model>` stands for: seeded random weights of
@@ -319,10 +343,8 @@ impl ServeConfig {
 
     /// Checks the fields that do not need any file.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let field = |field: &'static str, message: String| ConfigError::Field {
-            origin: origin.to_string(),
-            field,
-            message,
+        let field = |field: &str, message: String| -> ConfigError {
+            ConfigFileError::field(origin, field, message).into()
         };
         schemas::keys::policy_infer(&self.service_id)
             .map_err(|e| field("service_id", e.to_string()))?;
@@ -440,9 +462,7 @@ impl ServeConfig {
 
     /// The Zenoh session config.
     pub fn zenoh_config(&self) -> Result<zenoh::Config, ConfigError> {
-        self.zenoh
-            .to_config()
-            .map_err(|e| ConfigError::Zenoh(e.to_string()))
+        Ok(self.zenoh.to_config()?)
     }
 }
 
@@ -492,6 +512,26 @@ mod tests {
         assert_eq!(cfg.batching.max_batch, 8);
         assert_eq!(cfg.model.device, "cpu");
         assert_eq!(cfg.model_id(), "small-random");
+    }
+
+    #[test]
+    fn paths_are_relative_to_the_file() {
+        let dir = std::env::temp_dir().join(format!("policy_config_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("policy.toml");
+        let text = "service_id = \"a\"\n[model]\nconfig = \"rdt/config.json\"\nweights = \"rdt\"\n\
+                    [vision]\nconfig = \"so400m-patch14-384\"\nweights = \"/abs/siglip\"\n\
+                    [language]\nkind = \"precomputed\"\nembeddings = \"lang.safetensors\"\n";
+        std::fs::write(&file, text).unwrap();
+        let cfg = ServeConfig::load(&file).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        let in_dir = |p: &str| dir.join(p);
+        assert_eq!(cfg.model.config, in_dir("rdt/config.json").display().to_string());
+        assert_eq!(cfg.model.weights, Some(in_dir("rdt")));
+        assert_eq!(cfg.vision.config.as_deref(), Some("so400m-patch14-384"));
+        assert_eq!(cfg.vision.weights, Some(PathBuf::from("/abs/siglip")));
+        assert_eq!(cfg.language.embeddings, Some(in_dir("lang.safetensors")));
+        assert_eq!(cfg.model_id(), "config");
     }
 
     #[test]

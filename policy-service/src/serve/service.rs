@@ -18,6 +18,8 @@ use super::request::{
 };
 use super::status::{policy_status, CacheCounts, ServiceInfo, ServiceStats, StatsSnapshot};
 use schemas::codec;
+use schemas::config_file::ConfigFileError;
+use schemas::transport::ZenohError;
 use schemas::messages::HeaderSource;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -39,8 +41,8 @@ pub enum ServeError {
     Embodiment(#[from] EmbodimentFileError),
     #[error("loading the model: {0}")]
     Model(#[from] ModelError),
-    #[error("zenoh: {what}: {message}")]
-    Zenoh { what: &'static str, message: String },
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
     #[error("cannot start the {what} thread: {source}")]
     Thread {
         what: &'static str,
@@ -48,11 +50,9 @@ pub enum ServeError {
     },
 }
 
-fn zenoh_err(what: &'static str) -> impl FnOnce(zenoh::Error) -> ServeError {
-    move |e| ServeError::Zenoh {
-        what,
-        message: e.to_string(),
-    }
+/// A service id that makes no valid key.
+fn service_id_error(e: schemas::keys::KeyError) -> ServeError {
+    ConfigError::from(ConfigFileError::field("config", "service_id", e.to_string())).into()
 }
 
 /// A query waiting for a preprocess worker.
@@ -372,7 +372,7 @@ impl Service {
         let zconfig = config.zenoh_config()?;
         let session = zenoh::open(zconfig)
             .wait()
-            .map_err(zenoh_err("opening the session"))?;
+            .map_err(ZenohError::doing("opening the session"))?;
         Self::start_on(config, session, true)
     }
 
@@ -409,13 +409,9 @@ impl Service {
             );
         }
         let infer_key = KeyExpr::try_from(
-            schemas::keys::policy_infer(&config.service_id).map_err(|e| ConfigError::Field {
-                origin: "config".into(),
-                field: "service_id",
-                message: e.to_string(),
-            })?,
+            schemas::keys::policy_infer(&config.service_id).map_err(service_id_error)?,
         )
-        .map_err(zenoh_err("infer key"))?;
+        .map_err(ZenohError::doing("infer key"))?;
         let capacity = config.batching.queue_capacity;
         let shared = Arc::new(Shared {
             info,
@@ -485,19 +481,15 @@ impl Service {
             .complete(true)
             .callback(move |query| s.accept(query))
             .wait()
-            .map_err(zenoh_err("declaring the infer queryable"))?;
+            .map_err(ZenohError::doing("declaring the infer queryable"))?;
         handle.queryables.push(queryable);
-        let alive = schemas::keys::policy_alive(&shared.info.service_id).map_err(|e| {
-            ServeError::Zenoh {
-                what: "alive key",
-                message: e.to_string(),
-            }
-        })?;
+        let alive =
+            schemas::keys::policy_alive(&shared.info.service_id).map_err(service_id_error)?;
         let token = session
             .liveliness()
             .declare_token(alive)
             .wait()
-            .map_err(zenoh_err("declaring the liveliness token"))?;
+            .map_err(ZenohError::doing("declaring the liveliness token"))?;
         handle.token = Some(token);
         tracing::info!(key = %shared.infer_key, "serving");
         Ok(handle)

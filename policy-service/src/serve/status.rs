@@ -5,6 +5,7 @@
 
 use super::request::kind_name;
 use schemas::messages::{Counter, ErrorKind, Header, PolicyStatus};
+use schemas::stats::nearest_rank;
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -122,19 +123,10 @@ impl ServiceStats {
             batched_requests: self.batched_requests.load(Ordering::Relaxed),
             queue_depth,
             errors,
-            latency_p50_ms: percentile(&lat, 0.50) as f32 / 1e6,
-            latency_p95_ms: percentile(&lat, 0.95) as f32 / 1e6,
+            latency_p50_ms: nearest_rank(&lat, 0.50).unwrap_or(0) as f32 / 1e6,
+            latency_p95_ms: nearest_rank(&lat, 0.95).unwrap_or(0) as f32 / 1e6,
         }
     }
-}
-
-/// The `q` quantile of sorted values (nearest rank; 0 for no values).
-pub fn percentile(sorted: &[u64], q: f64) -> u64 {
-    if sorted.is_empty() {
-        return 0;
-    }
-    let rank = (q * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
 /// The fixed facts a PolicyStatus reports beside the counters.
@@ -205,15 +197,6 @@ pub fn policy_status(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn percentiles_use_nearest_rank() {
-        let v: Vec<u64> = (1..=100).collect();
-        assert_eq!(percentile(&v, 0.5), 50);
-        assert_eq!(percentile(&v, 0.95), 95);
-        assert_eq!(percentile(&[7], 0.95), 7);
-        assert_eq!(percentile(&[], 0.5), 0);
-    }
 
     #[test]
     fn counters_reach_the_status_message() {

@@ -20,6 +20,15 @@ pub fn start(cfg: ServeConfig) -> ServiceHandle {
     Service::start(cfg).expect("service starts")
 }
 
+/// Starts the service of `cfg` (listening on `port`) and a client connected to it, once the
+/// service is visible.
+pub fn start_with_client(cfg: ServeConfig, port: u16) -> (ServiceHandle, zenoh::Session) {
+    let service = start(cfg);
+    let session = client(&[port]);
+    wait_for_services(&session, 1);
+    (service, session)
+}
+
 /// A client peer connected to the given loopback ports.
 pub fn client(ports: &[u16]) -> zenoh::Session {
     let cfg = ZenohSettings::loopback(None, ports).to_config().unwrap();

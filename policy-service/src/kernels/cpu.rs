@@ -1,4 +1,4 @@
-//! Fused f32 kernels for the CPU, where RDT spends its time.
+//! Fused f32 kernels for the CPU, where RDT spends its time (forward values only, no gradients).
 //!
 //! candle's generic ops allocate a tensor per step and cross a thread barrier for every
 //! element-wise op, which on a small machine costs more than the 67-token arithmetic itself. These
@@ -9,9 +9,7 @@
 use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
 
-use super::config::NormKind;
-use super::linear::Gemm;
-use super::norm::EPS;
+use super::matmul::{sgemm_nt, Gemm, WeightRef, PAR_MIN_MACS};
 use super::packed::{self, PackedInput, PackedWeights};
 
 /// Runs `f` on the contiguous f32 data of CPU tensors; `None` if any is not an f32 CPU tensor
@@ -137,7 +135,7 @@ multiversion! {
 
 multiversion! {
     /// Normalises `x` (one head or one token) into `out` with weight `w`.
-    fn norm_chunk(x: &[f32], w: &[f32], out: &mut [f32], true_rms: bool) {
+    fn norm_chunk(x: &[f32], w: &[f32], out: &mut [f32], true_rms: bool, eps: f32) {
         let n = x.len() as f32;
         let denom = if true_rms {
             let mut acc = [0f32; LANES];
@@ -174,7 +172,7 @@ multiversion! {
             }
             s / (n - 1.0).max(1.0)
         };
-        let scale = 1.0 / (denom + EPS as f32).sqrt();
+        let scale = 1.0 / (denom + eps).sqrt();
         for ((o, &v), &wv) in out.iter_mut().zip(x).zip(w) {
             *o = v * scale * wv;
         }
@@ -189,6 +187,28 @@ multiversion! {
     }
 }
 
+/// Which RMS norm the kernels compute: `x * rsqrt(denominator(x) + eps) * w`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct NormForm {
+    pub denominator: NormDenominator,
+    pub eps: f32,
+}
+
+/// What a norm divides by (under the square root).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum NormDenominator {
+    /// The mean-centred variance divided by N-1 (timm <= 1.0.12); x itself is not centred.
+    UnbiasedVariance,
+    /// The mean of x^2.
+    MeanSquare,
+}
+
+impl NormForm {
+    fn true_rms(&self) -> bool {
+        self.denominator == NormDenominator::MeanSquare
+    }
+}
+
 /// Activation fused after a linear layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Act {
@@ -196,76 +216,8 @@ pub enum Act {
     Gelu,
 }
 
-/// Work below this many multiply-adds runs on one thread: the hand-off costs more.
-const PAR_MIN_MACS: usize = 1 << 21;
 /// Element-wise passes below this many values run on one thread.
 const PAR_MIN_ELEMS: usize = 1 << 17;
-
-fn gemm_parallelism(macs: usize) -> ::gemm::Parallelism {
-    let threads = rayon::current_num_threads();
-    if macs >= PAR_MIN_MACS && threads > 1 {
-        ::gemm::Parallelism::Rayon(threads)
-    } else {
-        ::gemm::Parallelism::None
-    }
-}
-
-/// c (m x n) = [c +] a (m x k) * w^T, with w stored (n x k) row-major like torch.
-#[allow(clippy::too_many_arguments)]
-fn sgemm_nt(
-    backend: Gemm,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    w: &[f32],
-    c: &mut [f32],
-    accumulate: bool,
-) {
-    assert!(
-        a.len() >= m * k && w.len() >= n * k && c.len() >= m * n,
-        "sgemm_nt: slices shorter than their shapes"
-    );
-    if m == 0 || n == 0 {
-        return;
-    }
-    if backend == Gemm::OpenBlas && blas::sgemm_nt(m, n, k, a, w, c, accumulate) {
-        return;
-    }
-    // SAFETY: the assert above bounds every index the strides below can reach:
-    // a[i*k + p], w[j*k + p], c[i*n + j] for i < m, j < n, p < k.
-    unsafe {
-        ::gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            1,
-            k as isize,
-            w.as_ptr(),
-            k as isize,
-            1,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm_parallelism(m * n * k),
-        );
-    }
-}
-
-/// A linear layer's weight as the kernels see it.
-pub(crate) enum WeightRef<'a> {
-    /// (n x k) row-major.
-    Plain(&'a [f32]),
-    /// Packed for [`packed::gemm`].
-    Packed(&'a PackedWeights),
-}
 
 /// `act(x W^T + b) + residual` for x (rows x k), W (n x k).
 #[allow(clippy::too_many_arguments)]
@@ -384,12 +336,12 @@ pub(crate) fn norm_segments(
     x: &[f32],
     width: usize,
     segments: &[Segment],
-    kind: NormKind,
+    norm: NormForm,
     add: Option<(&[f32], usize)>,
 ) -> Vec<f32> {
     let rows = x.len() / width.max(1);
     let mut out = vec![0f32; rows * width];
-    let true_rms = kind == NormKind::TrueRms;
+    let (true_rms, eps) = (norm.true_rms(), norm.eps);
     let do_rows = |first_row: usize, out_rows: &mut [f32], scratch: &mut Vec<f32>| {
         for (i, o) in out_rows.chunks_exact_mut(width).enumerate() {
             let r = first_row + i;
@@ -408,6 +360,7 @@ pub(crate) fn norm_segments(
                         s.weight,
                         &mut o[c..c + s.chunk],
                         true_rms,
+                        eps,
                     );
                 }
             }
@@ -516,7 +469,7 @@ impl PackedKv {
         heads: usize,
         hd: usize,
         k_norm: &[f32],
-        kind: NormKind,
+        norm: NormForm,
     ) -> PackedKv {
         let row = 2 * heads * hd;
         assert!(
@@ -524,7 +477,7 @@ impl PackedKv {
             "PackedKv: kv shorter than its shape"
         );
         let rows = |bi: usize, t: usize| &kv[(bi * l + t) * row..(bi * l + t + 1) * row];
-        Self::pack_normed_rows(rows, add, batch, l, heads, hd, k_norm, kind)
+        Self::pack_normed_rows(rows, add, batch, l, heads, hd, k_norm, norm)
     }
 
     /// [`PackedKv::pack_normed`] with token t of batch item b at `rows(b, t)` (each 2*heads*hd
@@ -538,7 +491,7 @@ impl PackedKv {
         heads: usize,
         hd: usize,
         k_norm: &[f32],
-        kind: NormKind,
+        norm: NormForm,
     ) -> PackedKv {
         let width = heads * hd;
         let row = 2 * width;
@@ -547,7 +500,7 @@ impl PackedKv {
             "PackedKv: add shorter than (l, 2H)"
         );
         assert!(k_norm.len() >= hd, "PackedKv: k_norm shorter than head_dim");
-        let true_rms = kind == NormKind::TrueRms;
+        let (true_rms, eps) = (norm.true_rms(), norm.eps);
         // Columns [c, c + hd) of token t (plus `add`) into `out`.
         let head = |bi: usize, t: usize, c: usize, out: &mut [f32]| {
             out.copy_from_slice(&rows(bi, t)[c..c + hd]);
@@ -560,7 +513,7 @@ impl PackedKv {
             let mut raw = vec![0f32; hd];
             let k = PackedInput::from_rows(l, hd, |t, out| {
                 head(bi, t, h * hd, &mut raw);
-                norm_chunk(&raw, &k_norm[..hd], out, true_rms);
+                norm_chunk(&raw, &k_norm[..hd], out, true_rms, eps);
             });
             let vt = PackedWeights::from_columns(hd, l, |t, col| {
                 head(bi, t, width + h * hd, &mut raw[..]);
@@ -722,89 +675,6 @@ pub(crate) fn attention(
         bias,
         scale,
     )
-}
-
-#[cfg(feature = "openblas")]
-mod blas {
-    mod ffi {
-        pub const ROW_MAJOR: i32 = 101;
-        pub const NO_TRANS: i32 = 111;
-        pub const TRANS: i32 = 112;
-        #[link(name = "openblas")]
-        extern "C" {
-            #[allow(clippy::too_many_arguments)]
-            pub fn cblas_sgemm(
-                order: i32,
-                trans_a: i32,
-                trans_b: i32,
-                m: i32,
-                n: i32,
-                k: i32,
-                alpha: f32,
-                a: *const f32,
-                lda: i32,
-                b: *const f32,
-                ldb: i32,
-                beta: f32,
-                c: *mut f32,
-                ldc: i32,
-            );
-        }
-    }
-
-    /// OpenBLAS `cblas_sgemm`; false if a dimension does not fit its 32-bit integers.
-    pub fn sgemm_nt(
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        w: &[f32],
-        c: &mut [f32],
-        accumulate: bool,
-    ) -> bool {
-        let (Ok(mi), Ok(ni), Ok(ki)) =
-            (i32::try_from(m), i32::try_from(n), i32::try_from(k.max(1)))
-        else {
-            return false;
-        };
-        // SAFETY: the caller checked a.len() >= m*k, w.len() >= n*k, c.len() >= m*n, matching
-        // the row-major shapes and leading dimensions passed; OpenBLAS writes only c.
-        unsafe {
-            ffi::cblas_sgemm(
-                ffi::ROW_MAJOR,
-                ffi::NO_TRANS,
-                ffi::TRANS,
-                mi,
-                ni,
-                k as i32,
-                1.0,
-                a.as_ptr(),
-                ki,
-                w.as_ptr(),
-                ki,
-                if accumulate { 1.0 } else { 0.0 },
-                c.as_mut_ptr(),
-                ni,
-            );
-        }
-        true
-    }
-}
-
-#[cfg(not(feature = "openblas"))]
-mod blas {
-    /// Not built: the caller uses the `gemm` crate.
-    pub fn sgemm_nt(
-        _: usize,
-        _: usize,
-        _: usize,
-        _: &[f32],
-        _: &[f32],
-        _: &mut [f32],
-        _: bool,
-    ) -> bool {
-        false
-    }
 }
 
 #[cfg(test)]

@@ -2,12 +2,12 @@
 //! preprocessing, a SigLIP vision tower and a T5 encoder run by HF `transformers`. Sizes,
 //! configs and tensor names are read from the file; tolerances are those of its README.
 
-use super::error::{EncoderError, TensorContext};
-use super::image::{ImagePreprocessor, RgbImage};
-use super::siglip::{parse_vision_config, SiglipVision};
-use super::t5::{T5Config, T5Encoder};
-use super::weights::WeightFiles;
-use crate::verify::Check;
+use super::check::Check;
+use crate::encoders::error::{EncoderError, TensorContext};
+use crate::encoders::image::{ImagePreprocessor, RgbImage};
+use crate::encoders::siglip::{parse_vision_config, SiglipVision};
+use crate::encoders::t5::{T5Config, T5Encoder};
+use crate::encoders::weights::WeightFiles;
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
