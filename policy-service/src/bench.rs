@@ -1,5 +1,7 @@
-//! `policy-service bench`: speed and memory of RDT on this machine, next to the official
-//! PyTorch figures measured on the same kind of machine (2 threads, f32, MKL).
+//! `policy-service bench`: speed and memory of RDT on this machine, beside the official PyTorch
+//! code's times: the reference figures of issue 3, measured on another machine, and, with
+//! `--baseline FILE`, a measurement of the official call taken on this machine, which is the only
+//! one a ratio is printed against.
 //!
 //! Rows per model and GEMM backend: one `forward` (condition K/V included, as the official
 //! forward computes them), one full `predict` (adaptors + sampling), and `predict_steady`, a
@@ -7,6 +9,7 @@
 //! weights, batch 1, the real token counts (4374 image tokens of 1152, 32 language tokens of 4096).
 
 use std::io::Write;
+use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -17,6 +20,7 @@ use crate::rdt::{
     Conditions, Frame, FrameId, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
     RunnerOptions,
 };
+use schemas::config_file::{read_text, ConfigFileError};
 
 /// What to measure.
 #[derive(Debug, Clone)]
@@ -37,6 +41,8 @@ pub struct BenchOptions {
     pub seed: u64,
     /// Runs per measurement; rows report the fastest.
     pub repeat: usize,
+    /// Official-code measurements taken on this machine, for the ratio column.
+    pub baselines: Vec<Baseline>,
 }
 
 impl Default for BenchOptions {
@@ -50,7 +56,91 @@ impl Default for BenchOptions {
             linear_rows: true,
             seed: 0,
             repeat: 1,
+            baselines: Vec::new(),
         }
+    }
+}
+
+/// The format of a `--baseline` file, for `--help`.
+pub const BASELINE_FORMAT: &str = r#"A JSON object, or an array of them, each one official-code measurement taken on this machine:
+  {"machine": "2 vCPU, AVX-512F, 2.0 GHz, torch 2.x, 2 threads", "model": "rdt-170m",
+   "call": "predict", "seconds": [10.5, 11.8, 13.3]}
+model: as given to --models. call: "forward" (RDT.forward, condition K/V included) or "predict"
+(RDTRunner.predict_action with the same steps; also compared with predict_steady). seconds: one
+time per run; the fastest is compared, as the rows report the fastest of --repeat."#;
+
+/// The official code's time for one call, measured on this machine (a `--baseline` file).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Baseline {
+    /// The machine it was measured on, in words.
+    pub machine: String,
+    pub model: String,
+    /// `forward` or `predict`.
+    pub call: String,
+    /// One time per run.
+    pub seconds: Vec<f64>,
+}
+
+impl Baseline {
+    /// Reads a `--baseline` file: one measurement or an array of them ([`BASELINE_FORMAT`]).
+    pub fn load(path: &Path) -> Result<Vec<Baseline>, ConfigFileError> {
+        let origin = path.display().to_string();
+        Self::parse(&read_text(path)?, &origin)
+    }
+
+    /// Parses the JSON of a `--baseline` file; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Vec<Baseline>, ConfigFileError> {
+        #[derive(serde::Deserialize)]
+        #[serde(untagged)]
+        enum OneOrMany {
+            One(Baseline),
+            Many(Vec<Baseline>),
+        }
+        let all = match serde_json::from_str(text) {
+            Ok(OneOrMany::One(b)) => vec![b],
+            Ok(OneOrMany::Many(v)) => v,
+            Err(e) => {
+                return Err(ConfigFileError::Parse {
+                    origin: origin.to_string(),
+                    message: format!("{e} (expected: {BASELINE_FORMAT})"),
+                })
+            }
+        };
+        for (i, b) in all.iter().enumerate() {
+            if !OFFICIAL_CALLS.contains(&b.call.as_str()) {
+                return Err(ConfigFileError::field(
+                    origin,
+                    format!("[{i}].call"),
+                    format!("{:?} is not \"forward\" or \"predict\"", b.call),
+                ));
+            }
+            if b.seconds.is_empty() || !b.seconds.iter().all(|s| s.is_finite() && *s > 0.0) {
+                return Err(ConfigFileError::field(
+                    origin,
+                    format!("[{i}].seconds"),
+                    "needs at least one positive time",
+                ));
+            }
+        }
+        Ok(all)
+    }
+
+    /// The fastest run.
+    pub fn best(&self) -> f64 {
+        self.seconds.iter().copied().fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// The official calls a bench op is compared with.
+const OFFICIAL_CALLS: [&str; 2] = ["forward", "predict"];
+
+/// The official call that does what bench op `op` does.
+fn official_call(op: &str) -> Option<&'static str> {
+    match op {
+        "forward" => Some("forward"),
+        "predict" | "predict_steady" => Some("predict"),
+        _ => None,
     }
 }
 
@@ -64,23 +154,32 @@ pub struct BenchRow {
     pub seconds: f64,
     /// Peak resident memory of the process (VmHWM) since this model's rows began, MiB.
     pub peak_rss_mib: f64,
-    /// The official code's time range for the same op, where known.
-    pub official_seconds: Option<(f64, f64)>,
-    /// Official time (range midpoint) / ours.
-    pub speedup_vs_official: Option<f64>,
+    /// The official code's time range for the same call as given in issue 3, measured on
+    /// another machine ([`REFERENCE_SOURCE`]): a reference, not comparable with `seconds`.
+    pub reference_seconds: Option<(f64, f64)>,
+    /// The fastest official-code time for the same call from `--baseline`, on this machine.
+    pub baseline_seconds: Option<f64>,
+    /// `baseline_seconds / seconds`.
+    pub speedup_vs_baseline: Option<f64>,
     /// For bf16 rows: max |bf16 - f32| of the predicted actions.
     pub max_abs_vs_f32: Option<f64>,
     /// For bf16 rows: max |f32 actions|, the scale of that error.
     pub f32_abs_max: Option<f64>,
 }
 
-/// Official PyTorch timings on this kind of machine (issue 3): (model, op) -> seconds range.
-fn official(model: &str, op: &str) -> Option<(f64, f64)> {
-    match (model, op) {
+/// Where the reference figures come from.
+pub const REFERENCE_SOURCE: &str = "the official PyTorch code as timed in issue 3 on another \
+machine (2 threads, f32, MKL); on a machine with only AVX-512F at 2.0 GHz the same predict took \
+10.5-13.3 s (issue 10), so these are no basis for a ratio: measure the official call here and \
+pass --baseline FILE";
+
+/// The official code's times from issue 3 (another machine): (model, call) -> seconds range.
+fn reference(model: &str, call: &str) -> Option<(f64, f64)> {
+    match (model, call) {
         ("rdt-170m", "forward") => Some((1.2, 1.3)),
-        ("rdt-170m", "predict" | "predict_steady") => Some((6.0, 6.8)),
+        ("rdt-170m", "predict") => Some((6.0, 6.8)),
         ("rdt-1b", "forward") => Some((6.2, 6.9)),
-        ("rdt-1b", "predict" | "predict_steady") => Some((32.0, 32.0)),
+        ("rdt-1b", "predict") => Some((32.0, 32.0)),
         _ => None,
     }
 }
@@ -116,29 +215,59 @@ struct Emitter<'a> {
     out: &'a mut dyn Write,
     json: bool,
     rows: Vec<BenchRow>,
+    baselines: &'a [Baseline],
 }
 
 impl Emitter<'_> {
     fn header(&mut self) -> std::io::Result<()> {
         if !self.json {
+            writeln!(self.out, "ref_s_other_machine: {REFERENCE_SOURCE}.")?;
+            for b in self.baselines {
+                writeln!(
+                    self.out,
+                    "baseline_s: official {} {} on this machine ({}), fastest of {}.",
+                    b.model,
+                    b.call,
+                    b.machine,
+                    b.seconds.len()
+                )?;
+            }
             writeln!(
                 self.out,
-                "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>13} {:>8} {:>18}",
+                "{:<10} {:<30} {:<9} {:<5} {:>9} {:>13} {:>19} {:>10} {:>11} {:>18}",
                 "model",
                 "op",
                 "gemm",
                 "dtype",
                 "seconds",
                 "peak_rss_mib",
-                "official_s",
-                "speedup",
+                "ref_s_other_machine",
+                "baseline_s",
+                "vs_baseline",
                 "bf16_err_vs_f32"
             )?;
         }
         Ok(())
     }
 
+    /// `row` with the reference and baseline times of its call.
+    fn compare(&self, mut row: BenchRow) -> BenchRow {
+        let Some(call) = official_call(&row.op) else {
+            return row;
+        };
+        row.reference_seconds = reference(&row.model, call);
+        row.baseline_seconds = self
+            .baselines
+            .iter()
+            .filter(|b| b.model == row.model && b.call == call)
+            .map(Baseline::best)
+            .reduce(f64::min);
+        row.speedup_vs_baseline = row.baseline_seconds.map(|b| b / row.seconds);
+        row
+    }
+
     fn emit(&mut self, row: BenchRow) -> std::io::Result<()> {
+        let row = self.compare(row);
         if self.json {
             writeln!(
                 self.out,
@@ -146,7 +275,7 @@ impl Emitter<'_> {
                 serde_json::to_string(&row).map_err(std::io::Error::other)?
             )?;
         } else {
-            let off = row.official_seconds.map_or("-".into(), |(a, b)| {
+            let reference = row.reference_seconds.map_or("-".into(), |(a, b)| {
                 if a == b {
                     format!("{a:.1}")
                 } else {
@@ -155,15 +284,17 @@ impl Emitter<'_> {
             });
             writeln!(
                 self.out,
-                "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>13} {:>8} {:>18}",
+                "{:<10} {:<30} {:<9} {:<5} {:>9.3} {:>13.0} {:>19} {:>10} {:>11} {:>18}",
                 row.model,
                 row.op,
                 row.gemm,
                 row.dtype,
                 row.seconds,
                 row.peak_rss_mib,
-                off,
-                row.speedup_vs_official
+                reference,
+                row.baseline_seconds
+                    .map_or("-".into(), |s| format!("{s:.2}")),
+                row.speedup_vs_baseline
                     .map_or("-".into(), |s| format!("{s:.2}x")),
                 match (row.max_abs_vs_f32, row.f32_abs_max) {
                     (Some(e), Some(m)) => format!("{e:.2e} of {m:.2}"),
@@ -270,6 +401,7 @@ pub fn run(
         out,
         json,
         rows: Vec::new(),
+        baselines: &opts.baselines,
     };
     em.header()?;
     if opts.linear_rows {
@@ -338,7 +470,6 @@ fn row(
     err: Option<f64>,
 ) -> BenchRow {
     let gemm = gemm.into();
-    let official_seconds = official(model, op);
     BenchRow {
         model: model.into(),
         op: op.into(),
@@ -346,8 +477,9 @@ fn row(
         dtype: dtype_name(dtype).into(),
         seconds,
         peak_rss_mib: peak_rss_mib(),
-        official_seconds,
-        speedup_vs_official: official_seconds.map(|(a, b)| (a + b) / 2.0 / seconds),
+        reference_seconds: None,
+        baseline_seconds: None,
+        speedup_vs_baseline: None,
         max_abs_vs_f32: err,
         f32_abs_max: None,
     }
@@ -456,4 +588,45 @@ fn linear_rows(opts: &BenchOptions, em: &mut Emitter) -> Result<(), BenchError> 
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const ONE: &str =
+        r#"{"machine": "m", "model": "rdt-170m", "call": "predict", "seconds": [12.0, 9.0]}"#;
+
+    #[test]
+    fn baselines_are_one_or_many_and_bad_fields_are_named() {
+        let one = Baseline::parse(ONE, "b.json").unwrap();
+        assert_eq!(one.len(), 1);
+        assert_eq!(one[0].best(), 9.0);
+        let many = format!("[{ONE}, {}]", ONE.replace("predict", "forward"));
+        assert_eq!(Baseline::parse(&many, "b.json").unwrap().len(), 2);
+        let err = |text: &str| Baseline::parse(text, "b.json").unwrap_err().to_string();
+        assert!(err(&ONE.replace("\"predict\"", "\"train\"")).contains("[0].call"));
+        assert!(err(&ONE.replace("[12.0, 9.0]", "[]")).contains("[0].seconds"));
+        assert!(err("{}").starts_with("b.json: "));
+    }
+
+    #[test]
+    fn the_ratio_is_taken_against_the_baseline_only() {
+        let baselines = Baseline::parse(ONE, "b.json").unwrap();
+        let mut out = Vec::new();
+        let em = Emitter {
+            out: &mut out,
+            json: true,
+            rows: Vec::new(),
+            baselines: &baselines,
+        };
+        let op = |op: &str| em.compare(row("rdt-170m", op, Gemm::Candle, DType::F32, 3.0, None));
+        let steady = op("predict_steady");
+        assert_eq!(steady.reference_seconds, Some((6.0, 6.8)));
+        assert_eq!(steady.baseline_seconds, Some(9.0));
+        assert_eq!(steady.speedup_vs_baseline, Some(3.0));
+        let forward = op("forward");
+        assert_eq!(forward.reference_seconds, Some((1.2, 1.3)));
+        assert_eq!(forward.speedup_vs_baseline, None);
+    }
 }

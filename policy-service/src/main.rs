@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
-use policy_service::bench::{self, BenchOptions};
+use policy_service::bench::{self, Baseline, BenchOptions};
 use policy_service::kernels::GemmPlan;
 use policy_service::rdt::{RdtRunner, RunnerConfig};
 use policy_service::serve::bench_serve::{self, BenchServeOptions};
@@ -62,6 +62,10 @@ enum Command {
         /// Runs per measurement; each row reports the fastest (robust to a busy machine).
         #[arg(long, default_value_t = 1)]
         repeat: usize,
+        /// An official-code measurement taken on this machine to print our time against
+        /// (repeatable; --help gives the file format).
+        #[arg(long, value_name = "FILE", long_help = baseline_help())]
+        baseline: Vec<PathBuf>,
     },
     /// Serve action chunks on rdt/policy/<service>/infer until interrupted.
     Serve {
@@ -149,6 +153,7 @@ fn main() -> anyhow::Result<ExitCode> {
             steps,
             no_linear,
             repeat,
+            baseline,
         } => {
             let plans = if gemm.is_empty() {
                 vec![GemmPlan::default()]
@@ -163,6 +168,10 @@ fn main() -> anyhow::Result<ExitCode> {
                 }
                 v
             };
+            let mut baselines = Vec::new();
+            for path in &baseline {
+                baselines.extend(Baseline::load(path)?);
+            }
             let opts = BenchOptions {
                 models,
                 plans,
@@ -170,6 +179,7 @@ fn main() -> anyhow::Result<ExitCode> {
                 steps,
                 linear_rows: !no_linear,
                 repeat,
+                baselines,
                 ..BenchOptions::default()
             };
             bench::run(&opts, json, &mut std::io::stdout().lock())?;
@@ -227,6 +237,16 @@ fn main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `bench --baseline`'s long help: what it does and the file format.
+fn baseline_help() -> String {
+    format!(
+        "A measurement of the official code taken on this machine; the table then prints our time \
+         against it (without one it prints no ratio: the reference column is from another \
+         machine). Repeatable.\n\n{}",
+        bench::BASELINE_FORMAT
+    )
 }
 
 /// Logs to stderr; `RUST_LOG` overrides the default `info`.

@@ -1,7 +1,8 @@
 //! A service started from a `policy.toml` that points at weight files on disk, loaded through
 //! the same strict loaders a user's checkpoints go through (RDT safetensors in a model
 //! directory, a SigLIP safetensors file, precomputed instruction embeddings), reports itself as
-//! trained, and refuses instructions it has no embedding for.
+//! trained, and refuses instructions it has no embedding for. The file names its weights
+//! relative to itself, so it is loaded from another working directory than its own.
 
 mod serve_common;
 
@@ -60,26 +61,25 @@ fn a_service_from_checkpoint_files_is_trained_and_refuses_unknown_instructions()
 service_id = "ckpt-0"
 [model]
 config = "small"
-weights = "{dir}/rdt"
+weights = "rdt"
 model_id = "small-ckpt"
 [vision]
 config = "small"
-weights = "{dir}/siglip.safetensors"
+weights = "siglip.safetensors"
 [language]
 kind = "precomputed"
-embeddings = "{dir}/lang.safetensors"
+embeddings = "lang.safetensors"
 [zenoh]
 listen = ["tcp/127.0.0.1:{PORT}"]
 [batching]
 preprocess_workers = 1
-"#,
-        dir = dir.display()
+"#
     );
-    let cfg = ServeConfig::from_toml(&toml, "policy.toml").unwrap();
-    let service = Service::start(cfg).unwrap();
+    let policy = dir.join("policy.toml");
+    std::fs::write(&policy, &toml).unwrap();
+    assert_ne!(std::env::current_dir().unwrap(), dir);
+    let (service, session) = start_with_client(ServeConfig::load(&policy).unwrap(), PORT);
     assert!(service.info().trained);
-    let session = client(&[PORT]);
-    wait_for_services(&session, 1);
 
     let mut robot = SimulatedRobot::new("r1", "agilex_aloha", 128, 96).unwrap();
     for text in ["stack the cups", "open the drawer"] {
@@ -108,7 +108,9 @@ preprocess_workers = 1
             "config = \"rdt-170m\"\nweights",
         )
         .replace(&format!("{PORT}"), &format!("{}", PORT + 1));
-    let err = Service::start(ServeConfig::from_toml(&bad, "policy.toml").unwrap())
+    let bad_policy = dir.join("bad.toml");
+    std::fs::write(&bad_policy, bad).unwrap();
+    let err = Service::start(ServeConfig::load(&bad_policy).unwrap())
         .err()
         .expect("mismatch refused");
     assert!(err.to_string().contains("RDT"), "{err}");

@@ -46,8 +46,9 @@
 //!
 //! # Parity
 //!
-//! [`crate::verify::encoders::verify`] checks all of it against `golden/encoders.safetensors` (HF
-//! `transformers` outputs); `policy-service verify` dispatches kind `encoders` to it.
+//! `policy-service verify` checks all of it against `golden/encoders.safetensors` (HF
+//! `transformers` outputs; golden kind `encoders`, checked in the `verify` module, which depends
+//! on this one and not the other way round).
 
 pub mod bench;
 pub mod cache;
