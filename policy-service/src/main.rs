@@ -258,4 +258,3 @@ fn init_logging() {
         .with_writer(std::io::stderr)
         .init();
 }
-

@@ -38,8 +38,7 @@ pub fn sgemm_nt(
     c: &mut [f32],
     accumulate: bool,
 ) -> bool {
-    let (Ok(mi), Ok(ni), Ok(ki)) =
-        (i32::try_from(m), i32::try_from(n), i32::try_from(k.max(1)))
+    let (Ok(mi), Ok(ni), Ok(ki)) = (i32::try_from(m), i32::try_from(n), i32::try_from(k.max(1)))
     else {
         return false;
     };

@@ -123,7 +123,6 @@ impl GemmPlan {
     }
 }
 
-
 /// The requested matrix-multiply backend was not compiled in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("GEMM backend `{0}` is not built into this binary (enable the cargo feature `{0}`)")]
@@ -197,4 +196,3 @@ pub(crate) enum WeightRef<'a> {
     /// Packed for [`super::packed::gemm`].
     Packed(&'a PackedWeights),
 }
-

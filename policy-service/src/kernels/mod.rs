@@ -22,5 +22,5 @@ mod matmul;
 pub(crate) mod packed;
 
 pub use cpu::Act;
-pub use matmul::{BackendNotBuilt, Gemm, GemmPlan};
 pub(crate) use matmul::WeightRef;
+pub use matmul::{BackendNotBuilt, Gemm, GemmPlan};

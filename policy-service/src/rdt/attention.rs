@@ -135,7 +135,8 @@ impl SelfAttention {
                             weight: s[2],
                         },
                     ];
-                    let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kernel_form(), None);
+                    let normed =
+                        cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kernel_form(), None);
                     let at = |col| Heads {
                         data: &normed,
                         row_stride: 3 * c,
@@ -321,7 +322,16 @@ impl CrossAttention {
             .then(|| {
                 cpu::with_f32(&ts, |s| {
                     let add = add_c.as_ref().map(|_| s[2]);
-                    PackedKv::pack_normed(s[0], add, b, l, heads, hd, s[1], self.k_norm.kernel_form())
+                    PackedKv::pack_normed(
+                        s[0],
+                        add,
+                        b,
+                        l,
+                        heads,
+                        hd,
+                        s[1],
+                        self.k_norm.kernel_form(),
+                    )
                 })
             })
             .flatten();
@@ -427,7 +437,16 @@ impl CrossAttention {
                     let data = s[off + item_base[bi] + pi];
                     &data[r * c2..(r + 1) * c2]
                 };
-                PackedKv::pack_normed_rows(rows, add, b, l, heads, hd, s[0], self.k_norm.kernel_form())
+                PackedKv::pack_normed_rows(
+                    rows,
+                    add,
+                    b,
+                    l,
+                    heads,
+                    hd,
+                    s[0],
+                    self.k_norm.kernel_form(),
+                )
             });
             if let Some(p) = packed {
                 return Ok(CondKv {

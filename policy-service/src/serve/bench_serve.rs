@@ -481,10 +481,7 @@ fn run_robots(
             .collect();
         handles
             .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or(Err(BenchServeError::RobotPanicked))
-            })
+            .map(|h| h.join().unwrap_or(Err(BenchServeError::RobotPanicked)))
             .collect()
     });
     let wall_end = Instant::now();

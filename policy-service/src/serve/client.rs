@@ -10,8 +10,8 @@
 //! The benchmark and the tests use this; an agent can too.
 
 use schemas::codec::{self, DecodeError};
-use schemas::transport::ZenohError;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, InferenceRequest};
+use schemas::transport::ZenohError;
 use std::time::{Duration, Instant};
 use zenoh::query::ConsolidationMode;
 use zenoh::{Session, Wait};

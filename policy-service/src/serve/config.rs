@@ -526,7 +526,10 @@ mod tests {
         let cfg = ServeConfig::load(&file).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
         let in_dir = |p: &str| dir.join(p);
-        assert_eq!(cfg.model.config, in_dir("rdt/config.json").display().to_string());
+        assert_eq!(
+            cfg.model.config,
+            in_dir("rdt/config.json").display().to_string()
+        );
         assert_eq!(cfg.model.weights, Some(in_dir("rdt")));
         assert_eq!(cfg.vision.config.as_deref(), Some("so400m-patch14-384"));
         assert_eq!(cfg.vision.weights, Some(PathBuf::from("/abs/siglip")));

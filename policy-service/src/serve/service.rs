@@ -19,9 +19,9 @@ use super::request::{
 use super::status::{policy_status, CacheCounts, ServiceInfo, ServiceStats, StatsSnapshot};
 use schemas::codec;
 use schemas::config_file::ConfigFileError;
-use schemas::transport::ZenohError;
 use schemas::messages::HeaderSource;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
+use schemas::transport::ZenohError;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc, Arc};
@@ -52,7 +52,12 @@ pub enum ServeError {
 
 /// A service id that makes no valid key.
 fn service_id_error(e: schemas::keys::KeyError) -> ServeError {
-    ConfigError::from(ConfigFileError::field("config", "service_id", e.to_string())).into()
+    ConfigError::from(ConfigFileError::field(
+        "config",
+        "service_id",
+        e.to_string(),
+    ))
+    .into()
 }
 
 /// A query waiting for a preprocess worker.

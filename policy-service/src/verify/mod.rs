@@ -144,12 +144,10 @@ pub fn verify_file(path: &std::path::Path) -> Result<Vec<Check>, VerifyError> {
         "rdt_forward" => verify_forward(&g),
         "rdt_runner_predict_action" => verify_runner(&g),
         "dpm_solver_multistep" => verify_scheduler(&g),
-        "encoders" => {
-            encoders::verify(path).map_err(|source| VerifyError::Encoders {
-                path: g.path.clone(),
-                source: Box::new(source),
-            })
-        }
+        "encoders" => encoders::verify(path).map_err(|source| VerifyError::Encoders {
+            path: g.path.clone(),
+            source: Box::new(source),
+        }),
         other => Err(VerifyError::UnknownKind {
             path: g.path.clone(),
             kind: other.to_string(),
