@@ -5,11 +5,13 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand};
-use policy_service::bench::{self, BenchOptions};
-use policy_service::rdt::{GemmPlan, RdtRunner, RunnerConfig};
+use policy_service::bench::{self, Baseline, BenchOptions};
+use policy_service::kernels::GemmPlan;
+use policy_service::rdt::{RdtRunner, RunnerConfig};
 use policy_service::serve::bench_serve::{self, BenchServeOptions};
 use policy_service::serve::{ServeConfig, Service};
 use policy_service::verify;
+use schemas::shutdown::Shutdown;
 
 #[derive(Parser)]
 #[command(name = "policy-service", about = "RDT policy service", version)]
@@ -60,6 +62,10 @@ enum Command {
         /// Runs per measurement; each row reports the fastest (robust to a busy machine).
         #[arg(long, default_value_t = 1)]
         repeat: usize,
+        /// An official-code measurement taken on this machine to print our time against
+        /// (repeatable; --help gives the file format).
+        #[arg(long, value_name = "FILE", long_help = baseline_help())]
+        baseline: Vec<PathBuf>,
     },
     /// Serve action chunks on rdt/policy/<service>/infer until interrupted.
     Serve {
@@ -147,6 +153,7 @@ fn main() -> anyhow::Result<ExitCode> {
             steps,
             no_linear,
             repeat,
+            baseline,
         } => {
             let plans = if gemm.is_empty() {
                 vec![GemmPlan::default()]
@@ -161,6 +168,10 @@ fn main() -> anyhow::Result<ExitCode> {
                 }
                 v
             };
+            let mut baselines = Vec::new();
+            for path in &baseline {
+                baselines.extend(Baseline::load(path)?);
+            }
             let opts = BenchOptions {
                 models,
                 plans,
@@ -168,6 +179,7 @@ fn main() -> anyhow::Result<ExitCode> {
                 steps,
                 linear_rows: !no_linear,
                 repeat,
+                baselines,
                 ..BenchOptions::default()
             };
             bench::run(&opts, json, &mut std::io::stdout().lock())?;
@@ -198,7 +210,9 @@ fn main() -> anyhow::Result<ExitCode> {
                 cfg.zenoh.config_file = zenoh_config;
             }
             let handle = Service::start(cfg).context("starting the service")?;
-            wait_for_shutdown_signal()?;
+            Shutdown::install()
+                .context("installing the SIGINT/SIGTERM handlers")?
+                .wait();
             tracing::info!(service = handle.service_id(), "stopping");
             handle.stop();
             Ok(ExitCode::SUCCESS)
@@ -225,6 +239,16 @@ fn main() -> anyhow::Result<ExitCode> {
     }
 }
 
+/// `bench --baseline`'s long help: what it does and the file format.
+fn baseline_help() -> String {
+    format!(
+        "A measurement of the official code taken on this machine; the table then prints our time \
+         against it (without one it prints no ratio: the reference column is from another \
+         machine). Repeatable.\n\n{}",
+        bench::BASELINE_FORMAT
+    )
+}
+
 /// Logs to stderr; `RUST_LOG` overrides the default `info`.
 fn init_logging() {
     let filter =
@@ -233,20 +257,4 @@ fn init_logging() {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
-}
-
-/// Blocks until SIGINT (Ctrl-C) or SIGTERM.
-fn wait_for_shutdown_signal() -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        tokio::select! {
-            r = tokio::signal::ctrl_c() => r,
-            _ = term.recv() => Ok(()),
-        }
-    })?;
-    Ok(())
 }

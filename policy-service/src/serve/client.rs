@@ -11,6 +11,7 @@
 
 use schemas::codec::{self, DecodeError};
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, InferenceRequest};
+use schemas::transport::ZenohError;
 use std::time::{Duration, Instant};
 use zenoh::query::ConsolidationMode;
 use zenoh::{Session, Wait};
@@ -30,8 +31,8 @@ pub enum ClientError {
     /// The reply was not a valid ActionChunk.
     #[error("bad reply: {0}")]
     Decode(#[from] DecodeError),
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
 }
 
 fn refusal(r: &ErrorReply) -> String {
@@ -88,7 +89,7 @@ pub fn infer_bytes(
         .consolidation(ConsolidationMode::None)
         .timeout(timeout)
         .wait()
-        .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+        .map_err(ZenohError::doing(format!("querying {key}")))?;
     let reply = replies.recv().map_err(|_| ClientError::NoReply {
         key: key.to_string(),
         timeout,
