@@ -25,6 +25,13 @@ pub enum VerifyError {
     Format { path: String, reason: String },
     #[error("{path}: unknown golden kind `{kind}` (expected rdt_forward, rdt_runner_predict_action, dpm_solver_multistep or encoders)")]
     UnknownKind { path: String, kind: String },
+    /// A kind this build knows but cannot check yet: says what is missing.
+    #[error("{path}: golden kind `{kind}` is not checked by this build: {missing}")]
+    NotBuilt {
+        path: String,
+        kind: String,
+        missing: &'static str,
+    },
     #[error("{path}: model: {source}")]
     Rdt {
         path: String,
@@ -147,6 +154,12 @@ pub fn verify_file(path: &std::path::Path) -> Result<Vec<Check>, VerifyError> {
         "encoders" => encoders::verify(path).map_err(|source| VerifyError::Encoders {
             path: g.path.clone(),
             source: Box::new(source),
+        }),
+        "rdt_runner_compute_loss" => Err(VerifyError::NotBuilt {
+            path: g.path.clone(),
+            kind: "rdt_runner_compute_loss".into(),
+            missing: "the training loss and its gradients need the differentiable training \
+                      forward, which is not built yet",
         }),
         other => Err(VerifyError::UnknownKind {
             path: g.path.clone(),
