@@ -5,3 +5,4 @@ pub mod encoders;
 pub mod rdt;
 pub mod serve;
 pub mod verify;
+pub mod weights;

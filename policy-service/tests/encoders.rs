@@ -203,12 +203,12 @@ fn bad_image_buffers_are_typed_errors() {
 
 // ---- SigLIP --------------------------------------------------------------------------------
 
-fn tiny_siglip_config() -> candle_transformers::models::siglip::VisionConfig {
+fn tiny_siglip_config() -> siglip::VisionConfig {
     siglip::parse_vision_config(&golden_meta("siglip_config")).unwrap()
 }
 
 fn load_siglip(
-    cfg: &candle_transformers::models::siglip::VisionConfig,
+    cfg: &siglip::VisionConfig,
 ) -> Result<SiglipVision, EncoderError> {
     let w = WeightFiles::open(&[golden_path()]).unwrap();
     SiglipVision::load(cfg, w, "siglip.weights.", &Device::Cpu, DType::F32)

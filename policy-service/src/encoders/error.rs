@@ -1,5 +1,6 @@
 //! The one error type of the encoders: every failure names what was wrong and where.
 
+use crate::weights::describe_mismatch;
 use std::path::PathBuf;
 
 /// Everything that can go wrong while decoding, preprocessing or encoding an observation or an
@@ -41,10 +42,12 @@ pub enum EncoderError {
         reason: String,
     },
     /// A weight file does not match the model it is loaded into.
-    #[error("weights of {model} do not match: {}", describe_mismatch(.missing, .unexpected, .mismatched))]
+    #[error("weights {origin} of {model} do not match:{}", describe_mismatch(.missing, .unexpected, .mismatched))]
     Weights {
         /// The model being loaded (`siglip vision tower`, `t5 encoder`).
         model: &'static str,
+        /// The weight files.
+        origin: String,
         /// Tensors the model needs that the file lacks.
         missing: Vec<String>,
         /// Tensors in the model's namespace that the model does not have.
@@ -52,6 +55,9 @@ pub enum EncoderError {
         /// `(name, expected shape, found shape)` of tensors with the wrong shape.
         mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
     },
+    /// A tensor of a weight file that cannot be read.
+    #[error(transparent)]
+    WeightFile(crate::weights::WeightsError),
     /// A file that cannot be read or has the wrong layout.
     #[error("{}: {reason}", .path.display())]
     File {
@@ -88,28 +94,6 @@ pub enum EncoderError {
         #[source]
         source: candle_core::Error,
     },
-}
-
-fn describe_mismatch(
-    missing: &[String],
-    unexpected: &[String],
-    mismatched: &[(String, Vec<usize>, Vec<usize>)],
-) -> String {
-    let mut parts = Vec::new();
-    if !missing.is_empty() {
-        parts.push(format!("missing [{}]", missing.join(", ")));
-    }
-    if !unexpected.is_empty() {
-        parts.push(format!("unexpected [{}]", unexpected.join(", ")));
-    }
-    if !mismatched.is_empty() {
-        let m: Vec<String> = mismatched
-            .iter()
-            .map(|(n, want, got)| format!("{n}: want {want:?}, found {got:?}"))
-            .collect();
-        parts.push(format!("wrong shape [{}]", m.join(", ")));
-    }
-    parts.join("; ")
 }
 
 /// Attaches a location to candle errors, so `?` on tensor code yields [`EncoderError::Tensor`].

@@ -1,18 +1,101 @@
 //! The SigLIP vision tower RDT conditions on: `SiglipVisionModel.last_hidden_state`, i.e. the
 //! patch tokens after `post_layernorm`, without the pooling head.
 //!
-//! The network is candle's `siglip::VisionModel` (`use_head = false`), which follows HF's
-//! modules one to one (conv patch embedding, learned positions, pre-LN blocks with tanh GELU,
-//! post-layernorm); the golden file checks it against HF `transformers` 4.41. What this module
-//! adds is the config handling, strict weight loading and input validation.
+//! The modules follow HF's `modeling_siglip.py` one to one and keep its names (stride-`patch`
+//! conv patch embedding, learned positions, pre-LN encoder layers with tanh GELU,
+//! `post_layernorm`), so HF checkpoints load strictly; the golden file checks the output against
+//! HF `transformers` 4.41. Written here rather than taken from candle-transformers, which would be
+//! compiled whole (over a hundred models) for this one tower.
 
 use super::error::{EncoderError, TensorContext};
 use super::image::{ImagePreprocessor, PixelValues};
-use super::weights::{check_strict, random_tensors, WeightFiles};
+use super::weights::{expected, load_strict, random, WeightFiles};
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::VarBuilder;
-use candle_transformers::models::siglip::{VisionConfig, VisionModel};
+use candle_nn::{Activation, Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
 use std::path::Path;
+
+/// The fields of an HF `SiglipVisionConfig`, with HF's defaults for missing ones.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
+pub struct VisionConfig {
+    /// Token width (1152 for so400m).
+    #[serde(default = "default_hidden_size")]
+    pub hidden_size: usize,
+    /// Hidden width of the MLP.
+    #[serde(default = "default_intermediate_size")]
+    pub intermediate_size: usize,
+    /// Number of encoder layers.
+    #[serde(default = "default_num_layers")]
+    pub num_hidden_layers: usize,
+    /// Attention heads per layer.
+    #[serde(default = "default_num_heads")]
+    pub num_attention_heads: usize,
+    /// Input channels (3).
+    #[serde(default = "default_num_channels")]
+    pub num_channels: usize,
+    /// Input side length in pixels.
+    #[serde(default = "default_image_size")]
+    pub image_size: usize,
+    /// Side length of a patch (the patch convolution's kernel and stride).
+    #[serde(default = "default_patch_size")]
+    pub patch_size: usize,
+    /// The MLP's activation (`gelu_pytorch_tanh`).
+    #[serde(default = "default_hidden_act")]
+    pub hidden_act: Activation,
+    /// LayerNorm epsilon.
+    #[serde(default = "default_layer_norm_eps")]
+    pub layer_norm_eps: f64,
+}
+
+fn default_hidden_size() -> usize {
+    768
+}
+fn default_intermediate_size() -> usize {
+    3072
+}
+fn default_num_layers() -> usize {
+    12
+}
+fn default_num_heads() -> usize {
+    12
+}
+fn default_num_channels() -> usize {
+    3
+}
+fn default_image_size() -> usize {
+    224
+}
+fn default_patch_size() -> usize {
+    16
+}
+fn default_hidden_act() -> Activation {
+    Activation::GeluPytorchTanh
+}
+fn default_layer_norm_eps() -> f64 {
+    1e-6
+}
+
+impl VisionConfig {
+    /// The so400m-patch14 tower at 224 px, as `google/paligemma-3b-pt-224` configures it: the
+    /// base of the presets that change only the input size.
+    pub fn paligemma_3b_224() -> Self {
+        Self {
+            hidden_size: 1152,
+            intermediate_size: 4304,
+            num_hidden_layers: 27,
+            num_attention_heads: 16,
+            num_channels: 3,
+            image_size: 224,
+            patch_size: 14,
+            hidden_act: Activation::GeluPytorchTanh,
+            layer_norm_eps: 1e-6,
+        }
+    }
+
+    /// Tokens per image: patches per side squared (a remainder of the side is cut off).
+    pub fn num_patches(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
 
 /// Parses a SigLIP vision config from HF JSON: either a `SiglipVisionConfig` or a full
 /// `SiglipConfig` (as in `google/siglip-so400m-patch14-384/config.json`), whose
@@ -25,21 +108,18 @@ pub fn parse_vision_config(json: &str) -> Result<VisionConfig, EncoderError> {
     let value: serde_json::Value =
         serde_json::from_str(json).map_err(|e| cfg_err(format!("not JSON: {e}")))?;
     let vision = value.get("vision_config").cloned().unwrap_or(value);
-    let mut cfg: VisionConfig = serde_json::from_value(vision.clone())
+    let cfg: VisionConfig = serde_json::from_value(vision)
         .map_err(|e| cfg_err(format!("not a SigLIP vision config: {e}")))?;
-    // candle's serde default for `patch_size` is HF's 16 only by coincidence; be explicit.
-    if vision.get("patch_size").is_none() {
-        cfg.patch_size = 16;
-    }
     validate(&cfg)?;
     Ok(cfg)
 }
 
 /// The vision config of `google/siglip-so400m-patch14-384`, the tower RDT uses.
 pub fn so400m_patch14_384() -> VisionConfig {
-    let mut cfg = VisionConfig::paligemma_3b_224();
-    cfg.image_size = 384;
-    cfg
+    VisionConfig {
+        image_size: 384,
+        ..VisionConfig::paligemma_3b_224()
+    }
 }
 
 fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
@@ -74,45 +154,7 @@ fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
 
 /// Every tensor of the vision tower, with its shape, named as in the HF checkpoint.
 pub fn expected_weights(cfg: &VisionConfig) -> Vec<(String, Vec<usize>)> {
-    let (h, m, p, c) = (
-        cfg.hidden_size,
-        cfg.intermediate_size,
-        cfg.patch_size,
-        cfg.num_channels,
-    );
-    let n = cfg.num_patches();
-    let mut w = vec![
-        (
-            "vision_model.embeddings.patch_embedding.weight".to_string(),
-            vec![h, c, p, p],
-        ),
-        (
-            "vision_model.embeddings.patch_embedding.bias".to_string(),
-            vec![h],
-        ),
-        (
-            "vision_model.embeddings.position_embedding.weight".to_string(),
-            vec![n, h],
-        ),
-    ];
-    for i in 0..cfg.num_hidden_layers {
-        let l = format!("vision_model.encoder.layers.{i}");
-        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            w.push((format!("{l}.self_attn.{proj}.weight"), vec![h, h]));
-            w.push((format!("{l}.self_attn.{proj}.bias"), vec![h]));
-        }
-        for norm in ["layer_norm1", "layer_norm2"] {
-            w.push((format!("{l}.{norm}.weight"), vec![h]));
-            w.push((format!("{l}.{norm}.bias"), vec![h]));
-        }
-        w.push((format!("{l}.mlp.fc1.weight"), vec![m, h]));
-        w.push((format!("{l}.mlp.fc1.bias"), vec![m]));
-        w.push((format!("{l}.mlp.fc2.weight"), vec![h, m]));
-        w.push((format!("{l}.mlp.fc2.bias"), vec![h]));
-    }
-    w.push(("vision_model.post_layernorm.weight".to_string(), vec![h]));
-    w.push(("vision_model.post_layernorm.bias".to_string(), vec![h]));
-    w
+    expected(|vb| VisionTransformer::new(cfg, vb.pp("vision_model")).ctx("siglip"))
 }
 
 /// Names the strict check answers for: the vision tower, minus the pooling head RDT does not use.
@@ -121,9 +163,143 @@ fn in_scope(name: &str) -> bool {
     name.starts_with("vision_model.") && !name.starts_with("vision_model.head.")
 }
 
+fn linear(vb: VarBuilder, d_in: usize, d_out: usize) -> candle_core::Result<Linear> {
+    Ok(Linear::new(
+        vb.get((d_out, d_in), "weight")?,
+        Some(vb.get(d_out, "bias")?),
+    ))
+}
+
+fn layer_norm(vb: VarBuilder, d: usize, eps: f64) -> candle_core::Result<LayerNorm> {
+    Ok(LayerNorm::new(vb.get(d, "weight")?, vb.get(d, "bias")?, eps))
+}
+
+/// `SiglipAttention`: multi-head self-attention, scores scaled by `1/sqrt(head_dim)`.
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    num_heads: usize,
+    scale: f64,
+}
+
+impl Attention {
+    fn new(cfg: &VisionConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let h = cfg.hidden_size;
+        Ok(Self {
+            q_proj: linear(vb.pp("q_proj"), h, h)?,
+            k_proj: linear(vb.pp("k_proj"), h, h)?,
+            v_proj: linear(vb.pp("v_proj"), h, h)?,
+            out_proj: linear(vb.pp("out_proj"), h, h)?,
+            num_heads: cfg.num_attention_heads,
+            scale: ((h / cfg.num_attention_heads) as f64).powf(-0.5),
+        })
+    }
+
+    /// `(B, L, H) -> (B, L, H)`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, l, h) = x.dims3()?;
+        let heads = |proj: &Linear| -> candle_core::Result<Tensor> {
+            proj.forward(x)?
+                .reshape((b, l, self.num_heads, h / self.num_heads))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let (q, k, v) = (heads(&self.q_proj)?, heads(&self.k_proj)?, heads(&self.v_proj)?);
+        let scores = (q.matmul(&k.t()?)? * self.scale)?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let att = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h))?;
+        self.out_proj.forward(&att)
+    }
+}
+
+/// `SiglipEncoderLayer`: pre-LN attention and MLP, each with a residual.
+struct EncoderLayer {
+    self_attn: Attention,
+    layer_norm1: LayerNorm,
+    layer_norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    act: Activation,
+}
+
+impl EncoderLayer {
+    fn new(cfg: &VisionConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (h, m, eps) = (cfg.hidden_size, cfg.intermediate_size, cfg.layer_norm_eps);
+        Ok(Self {
+            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            layer_norm1: layer_norm(vb.pp("layer_norm1"), h, eps)?,
+            layer_norm2: layer_norm(vb.pp("layer_norm2"), h, eps)?,
+            fc1: linear(vb.pp("mlp.fc1"), h, m)?,
+            fc2: linear(vb.pp("mlp.fc2"), m, h)?,
+            act: cfg.hidden_act,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = (x + self.self_attn.forward(&self.layer_norm1.forward(x)?)?)?;
+        let y = self.layer_norm2.forward(&x)?;
+        let y = self.fc2.forward(&self.act.forward(&self.fc1.forward(&y)?)?)?;
+        y + x
+    }
+}
+
+/// `SiglipVisionTransformer` without its head: embeddings, encoder, `post_layernorm`.
+struct VisionTransformer {
+    patch_embedding: Conv2d,
+    /// `(patches, hidden)`, one learned vector per patch position.
+    position_embedding: Tensor,
+    layers: Vec<EncoderLayer>,
+    post_layernorm: LayerNorm,
+}
+
+impl VisionTransformer {
+    fn new(cfg: &VisionConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (h, c, p) = (cfg.hidden_size, cfg.num_channels, cfg.patch_size);
+        let emb = vb.pp("embeddings");
+        let conv = emb.pp("patch_embedding");
+        let patch_embedding = Conv2d::new(
+            conv.get((h, c, p, p), "weight")?,
+            Some(conv.get(h, "bias")?),
+            Conv2dConfig {
+                stride: p,
+                ..Default::default()
+            },
+        );
+        let position_embedding = emb
+            .pp("position_embedding")
+            .get((cfg.num_patches(), h), "weight")?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| EncoderLayer::new(cfg, vb.pp(format!("encoder.layers.{i}"))))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            patch_embedding,
+            position_embedding,
+            layers,
+            post_layernorm: layer_norm(vb.pp("post_layernorm"), h, cfg.layer_norm_eps)?,
+        })
+    }
+
+    /// `(N, C, S, S) -> (N, patches, hidden)`.
+    fn forward(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
+        // (N, hidden, S/p, S/p) -> (N, patches, hidden), patches in row-major order.
+        let patches = self
+            .patch_embedding
+            .forward(pixel_values)?
+            .flatten_from(2)?
+            .transpose(1, 2)?;
+        let mut x = patches.broadcast_add(&self.position_embedding)?;
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
+        }
+        self.post_layernorm.forward(&x)
+    }
+}
+
 /// The loaded vision tower.
 pub struct SiglipVision {
-    model: VisionModel,
+    model: VisionTransformer,
     config: VisionConfig,
     device: Device,
     dtype: DType,
@@ -140,17 +316,13 @@ impl SiglipVision {
         dtype: DType,
     ) -> Result<Self, EncoderError> {
         validate(config)?;
-        check_strict(
+        check_device(device, dtype)?;
+        load_strict(
             "siglip vision tower",
-            &weights.shapes(prefix),
-            &expected_weights(config),
-            in_scope,
-        )?;
-        Self::build(
-            config,
-            weights.var_builder(prefix, dtype, device),
-            device,
+            weights.dict(prefix, in_scope),
             dtype,
+            device,
+            |vb| Self::build(config, vb, device, dtype),
         )
     }
 
@@ -174,13 +346,10 @@ impl SiglipVision {
         dtype: DType,
     ) -> Result<Self, EncoderError> {
         validate(config)?;
-        let tensors = random_tensors(&expected_weights(config), seed, device)?;
-        Self::build(
-            config,
-            VarBuilder::from_tensors(tensors, dtype, device),
-            device,
-            dtype,
-        )
+        check_device(device, dtype)?;
+        random(seed, dtype, device, |vb| {
+            Self::build(config, vb, device, dtype)
+        })
     }
 
     fn build(
@@ -189,15 +358,7 @@ impl SiglipVision {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        // candle's CPU conv2d (the patch embedding) has no bf16/f16 kernel; fail here, not on
-        // the first request.
-        if device.is_cpu() && dtype != DType::F32 {
-            return Err(EncoderError::Config {
-                what: "siglip",
-                reason: format!("{dtype:?} needs a GPU device; on the CPU the tower runs in f32"),
-            });
-        }
-        let model = VisionModel::new(config, false, vb.pp("vision_model"))
+        let model = VisionTransformer::new(config, vb.pp("vision_model"))
             .ctx("loading siglip vision tower")?;
         Ok(Self {
             model,
@@ -274,4 +435,16 @@ impl SiglipVision {
             .ctx("stacking images")?;
         self.forward(&batch)
     }
+}
+
+/// candle's CPU conv2d (the patch embedding) has no bf16/f16 kernel; fail at load time, not on
+/// the first request.
+fn check_device(device: &Device, dtype: DType) -> Result<(), EncoderError> {
+    if device.is_cpu() && dtype != DType::F32 {
+        return Err(EncoderError::Config {
+            what: "siglip",
+            reason: format!("{dtype:?} needs a GPU device; on the CPU the tower runs in f32"),
+        });
+    }
+    Ok(())
 }

@@ -7,7 +7,7 @@
 //! `encoder.final_layer_norm`), so `google/t5-v1_1-xxl` safetensors load strictly.
 
 use super::error::{EncoderError, TensorContext};
-use super::weights::{check_strict, random_tensors, WeightFiles};
+use super::weights::{expected, load_strict, random, WeightFiles};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Activation, Embedding, Linear, VarBuilder};
 use std::path::Path;
@@ -128,42 +128,15 @@ impl T5Config {
     }
 }
 
-/// Every encoder tensor with its shape. The token embedding is `shared.weight`; checkpoints that
-/// store it as `encoder.embed_tokens.weight` are accepted too.
+/// Every encoder tensor with its shape, in HF names, as the encoder asks for them.
 pub fn expected_weights(cfg: &T5Config) -> Vec<(String, Vec<usize>)> {
-    let (d, inner, ff) = (cfg.d_model, cfg.inner_dim(), cfg.d_ff);
-    let gated = cfg.feed_forward().map(|f| f.0).unwrap_or(true);
-    let mut w = vec![("shared.weight".to_string(), vec![cfg.vocab_size, d])];
-    for i in 0..cfg.num_layers {
-        let b = format!("encoder.block.{i}.layer");
-        for p in ["q", "k", "v"] {
-            w.push((format!("{b}.0.SelfAttention.{p}.weight"), vec![inner, d]));
-        }
-        w.push((format!("{b}.0.SelfAttention.o.weight"), vec![d, inner]));
-        if i == 0 {
-            w.push((
-                format!("{b}.0.SelfAttention.relative_attention_bias.weight"),
-                vec![cfg.relative_attention_num_buckets, cfg.num_heads],
-            ));
-        }
-        w.push((format!("{b}.0.layer_norm.weight"), vec![d]));
-        if gated {
-            w.push((format!("{b}.1.DenseReluDense.wi_0.weight"), vec![ff, d]));
-            w.push((format!("{b}.1.DenseReluDense.wi_1.weight"), vec![ff, d]));
-        } else {
-            w.push((format!("{b}.1.DenseReluDense.wi.weight"), vec![ff, d]));
-        }
-        w.push((format!("{b}.1.DenseReluDense.wo.weight"), vec![d, ff]));
-        w.push((format!("{b}.1.layer_norm.weight"), vec![d]));
-    }
-    w.push(("encoder.final_layer_norm.weight".to_string(), vec![d]));
-    w
+    expected(|vb| T5Encoder::build(cfg, vb, "shared", &Device::Cpu, DType::F32))
 }
 
-/// The strict check covers the encoder; a full encoder-decoder checkpoint's `decoder.*` and
-/// `lm_head.*` are outside it, and `encoder.embed_tokens.weight` is the tied embedding.
+/// The strict check covers the encoder and its token embedding; a full encoder-decoder
+/// checkpoint's `decoder.*` and `lm_head.*` are outside it.
 fn in_scope(name: &str) -> bool {
-    name.starts_with("encoder.") && name != "encoder.embed_tokens.weight"
+    name == "shared.weight" || name.starts_with("encoder.")
 }
 
 /// HF's `T5LayerNorm`: RMS without mean-centring or bias, computed in f32.
@@ -228,29 +201,18 @@ impl T5Encoder {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let mut available = weights.shapes(prefix);
-        // T5EncoderModel ties `encoder.embed_tokens` to `shared`; checkpoints carry one or both.
-        let embed_name = if available.contains_key("shared.weight") {
-            "shared"
+        const TIED: &str = "encoder.embed_tokens.weight";
+        let dict = weights.dict(prefix, in_scope);
+        // T5EncoderModel ties `encoder.embed_tokens` to `shared`; checkpoints carry one or both,
+        // and the copy not used is not unexpected.
+        let (dict, embed_name) = if dict.contains("shared.weight") || !dict.contains(TIED) {
+            (dict.retain(|n| n != TIED), "shared")
         } else {
-            "encoder.embed_tokens"
+            (dict, "encoder.embed_tokens")
         };
-        if let Some(shape) = available.get("encoder.embed_tokens.weight").cloned() {
-            available.entry("shared.weight".into()).or_insert(shape);
-        }
-        check_strict(
-            "t5 encoder",
-            &available,
-            &expected_weights(config),
-            in_scope,
-        )?;
-        Self::build(
-            config,
-            weights.var_builder(prefix, dtype, device),
-            embed_name,
-            device,
-            dtype,
-        )
+        load_strict("t5 encoder", dict, dtype, device, |vb| {
+            Self::build(config, vb, embed_name, device, dtype)
+        })
     }
 
     /// Loads `config.json` (HF format) and the safetensors weight files.
@@ -277,14 +239,9 @@ impl T5Encoder {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        let tensors = random_tensors(&expected_weights(config), seed, device)?;
-        Self::build(
-            config,
-            VarBuilder::from_tensors(tensors, dtype, device),
-            "shared",
-            device,
-            dtype,
-        )
+        random(seed, dtype, device, |vb| {
+            Self::build(config, vb, "shared", device, dtype)
+        })
     }
 
     fn build(

@@ -1,16 +1,16 @@
-//! Strict loading of encoder weights from safetensors: every tensor the model needs must be in
-//! the file with the right shape, and no stray tensor may sit in the model's namespace.
+//! The encoders' weight files and their strict loading, through the crate's one loader
+//! ([`crate::weights`]): every tensor the model asks for must be in the file with the right shape,
+//! and no stray tensor may sit in the model's namespace.
 
 use super::error::EncoderError;
-use candle_core::safetensors::MmapedSafetensors;
-use candle_core::{DType, Device, Tensor};
+use crate::weights::{StateDict, VarStore, WeightsError};
+use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
-use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 /// One or more safetensors files (e.g. sharded `model-0000x-of-0000n.safetensors`), memory-mapped.
 pub struct WeightFiles {
-    files: MmapedSafetensors,
+    dict: StateDict,
     paths: Vec<PathBuf>,
 }
 
@@ -33,14 +33,11 @@ impl WeightFiles {
                 });
             }
         }
-        // SAFETY: the mapping is read-only; like every mmap-based loader we rely on the file not
-        // being truncated while the model is loaded (tensors are copied out by `VarBuilder`).
-        let files =
-            unsafe { MmapedSafetensors::multi(&paths) }.map_err(|e| EncoderError::File {
-                path: first,
-                reason: format!("not a safetensors file: {e}"),
-            })?;
-        Ok(Self { files, paths })
+        let dict = StateDict::open_safetensors(&paths).map_err(|e| EncoderError::File {
+            path: first,
+            reason: format!("not a safetensors file: {e}"),
+        })?;
+        Ok(Self { dict, paths })
     }
 
     /// The files, for error messages.
@@ -48,108 +45,63 @@ impl WeightFiles {
         &self.paths
     }
 
-    /// Names and shapes of the tensors under `prefix`, with the prefix removed.
-    pub(crate) fn shapes(&self, prefix: &str) -> BTreeMap<String, Vec<usize>> {
-        self.files
-            .tensors()
-            .into_iter()
-            .filter_map(|(name, view)| {
-                name.strip_prefix(prefix)
-                    .map(|n| (n.to_string(), view.shape().to_vec()))
-            })
-            .collect()
-    }
-
-    /// A `VarBuilder` over the tensors under `prefix` (e.g. `"siglip.weights"` or `""`).
-    pub(crate) fn var_builder(
-        self,
-        prefix: &str,
-        dtype: DType,
-        device: &Device,
-    ) -> VarBuilder<'static> {
-        let vb = VarBuilder::from_backend(Box::new(self.files), dtype, device.clone());
-        let prefix = prefix.trim_end_matches('.');
-        if prefix.is_empty() {
-            vb
-        } else {
-            vb.pp(prefix)
-        }
+    /// The tensors under `prefix` (e.g. `"siglip.weights."` or `""`), prefix removed, for which
+    /// `in_scope` holds (the rest belongs to other models in the same file or to unused heads).
+    pub(crate) fn dict(self, prefix: &str, in_scope: impl Fn(&str) -> bool) -> StateDict {
+        self.dict.with_prefix(prefix).retain(in_scope)
     }
 }
 
-/// Checks `available` (names relative to the model root) against the model's `expected` tensors.
-/// Names for which `in_scope` is false (other models in the same file, unused heads) are ignored.
-pub(crate) fn check_strict(
+/// Builds a model from `dict` through a [`VarBuilder`], strictly: one error lists every missing,
+/// unexpected and mis-shaped tensor of `model`.
+pub(crate) fn load_strict<T>(
     model: &'static str,
-    available: &BTreeMap<String, Vec<usize>>,
-    expected: &[(String, Vec<usize>)],
-    in_scope: impl Fn(&str) -> bool,
-) -> Result<(), EncoderError> {
-    let want: HashMap<&str, &Vec<usize>> = expected.iter().map(|(n, s)| (n.as_str(), s)).collect();
-    let mut missing = Vec::new();
-    let mut mismatched = Vec::new();
-    for (name, shape) in expected {
-        match available.get(name) {
-            None => missing.push(name.clone()),
-            Some(found) if found != shape => {
-                mismatched.push((name.clone(), shape.clone(), found.clone()))
-            }
-            Some(_) => {}
-        }
-    }
-    let unexpected: Vec<String> = available
-        .keys()
-        .filter(|n| in_scope(n) && !want.contains_key(n.as_str()))
-        .cloned()
-        .collect();
-    if missing.is_empty() && unexpected.is_empty() && mismatched.is_empty() {
-        Ok(())
-    } else {
-        Err(EncoderError::Weights {
-            model,
-            missing,
-            unexpected,
-            mismatched,
-        })
-    }
+    dict: StateDict,
+    dtype: DType,
+    device: &Device,
+    build: impl FnOnce(VarBuilder) -> Result<T, EncoderError>,
+) -> Result<T, EncoderError> {
+    let vs = VarStore::from_dict(dict, dtype, device);
+    let built = build(vs.var_builder());
+    // A mismatch explains a failed build better than the build's own error.
+    vs.finish().map_err(|e| mismatch(model, e))?;
+    built
 }
 
-/// Random weights with the given names and shapes, for tests and benchmarks of real-sized towers
-/// without their checkpoints: matrices `N(0,1)/sqrt(fan_in)`, vectors named `*.weight` (norm
-/// gains) `1 + 0.02 N(0,1)`, other vectors `0.02 N(0,1)`.
-pub(crate) fn random_tensors(
-    expected: &[(String, Vec<usize>)],
+/// Builds a model with seeded random weights (per tensor name, as for RDT).
+pub(crate) fn random<T>(
     seed: u64,
+    dtype: DType,
     device: &Device,
-) -> Result<HashMap<String, Tensor>, EncoderError> {
-    use rand::SeedableRng;
-    use rand_distr::{Distribution, StandardNormal};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut out = HashMap::with_capacity(expected.len());
-    for (name, shape) in expected {
-        let n: usize = shape.iter().product();
-        let (scale, offset) = if shape.len() >= 2 {
-            let fan_in: usize = shape[1..].iter().product();
-            (1.0 / (fan_in.max(1) as f32).sqrt(), 0.0)
-        } else if name.ends_with(".weight") {
-            (0.02, 1.0)
-        } else {
-            (0.02, 0.0)
-        };
-        let data: Vec<f32> = (0..n)
-            .map(|_| {
-                offset
-                    + scale
-                        * <StandardNormal as Distribution<f32>>::sample(&StandardNormal, &mut rng)
-            })
-            .collect();
-        let t = Tensor::from_vec(data, shape.as_slice(), device).map_err(|source| {
-            EncoderError::Tensor {
-                context: "random weights",
-                source,
-            }
-        })?;
-        out.insert(name.clone(), t);
+    build: impl FnOnce(VarBuilder) -> Result<T, EncoderError>,
+) -> Result<T, EncoderError> {
+    let vs = VarStore::random(seed, dtype, device);
+    build(vs.var_builder())
+}
+
+/// Every tensor `build` asks for, with its shape, in the order asked: what a checkpoint must hold.
+/// A build that fails lists what it asked for up to the failure.
+pub(crate) fn expected<T>(
+    build: impl FnOnce(VarBuilder) -> Result<T, EncoderError>,
+) -> Vec<(String, Vec<usize>)> {
+    let vs = VarStore::shapes_only(DType::F32, &Device::Cpu);
+    let _ = build(vs.var_builder());
+    vs.finish()
+        .unwrap_or_default()
+        .into_iter()
+        .map(|(name, t)| (name, t.dims().to_vec()))
+        .collect()
+}
+
+fn mismatch(model: &'static str, e: WeightsError) -> EncoderError {
+    match e {
+        WeightsError::Mismatch(m) => EncoderError::Weights {
+            model,
+            origin: m.origin,
+            missing: m.missing,
+            unexpected: m.unexpected,
+            mismatched: m.mis_shaped,
+        },
+        other => EncoderError::WeightFile(other),
     }
-    Ok(out)
 }

@@ -1,9 +1,13 @@
 //! Model and runner configuration: the official presets, custom sizes, and the JSON formats they
 //! come in (the Hugging Face `config.json` and the golden files' `rdt_config` / `runner_config`).
+//!
+//! The formats are read with serde derive; errors name the key by its path in the JSON
+//! (`rdt.depth`, `noise_scheduler.beta_schedule`).
 
 use std::path::Path;
 
-use serde_json::{Map, Value};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 
 /// A configuration that cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -36,26 +40,49 @@ pub enum ConfigError {
 ///
 /// RDT was trained with timm 1.0.3, whose `RmsNorm` computes `x * rsqrt(var(x, unbiased) + eps) * w`
 /// (rdt.md section 0). `TrueRms` is `x * rsqrt(mean(x^2) + eps) * w`, as timm >= 1.0.13 computes it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// In JSON (`rms_norm`): `"timm_var"` or `"rms"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 pub enum NormKind {
     #[default]
+    #[serde(rename = "timm_var")]
     TimmVar,
+    #[serde(rename = "rms")]
     TrueRms,
 }
 
 /// The size of one entry of a position-embedding config: a length, or a grid for images.
 /// Negative values mean "this many tokens, no positional variation along this axis".
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(untagged, expecting = "a token count or a list of token counts")]
 pub enum PosSize {
     Len(i64),
     Grid(Vec<i64>),
 }
 
-/// One `(modality, size)` entry, e.g. `("image", [2, 3, -729])` or `("lang", -1024)`.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// One `(modality, size)` entry, e.g. `("image", [2, 3, -729])` or `("lang", -1024)`; in JSON a
+/// `[name, size]` pair.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(try_from = "(String, PosSize)", into = "(String, PosSize)")]
 pub struct PosEntry {
     pub modality: String,
     pub size: PosSize,
+}
+
+impl From<PosEntry> for (String, PosSize) {
+    fn from(e: PosEntry) -> Self {
+        (e.modality, e.size)
+    }
+}
+
+impl TryFrom<(String, PosSize)> for PosEntry {
+    type Error = String;
+
+    fn try_from((modality, size): (String, PosSize)) -> Result<Self, String> {
+        if matches!(&size, PosSize::Grid(g) if g.is_empty()) || size == PosSize::Len(0) {
+            return Err(format!("entry `{modality}` covers no tokens"));
+        }
+        Ok(PosEntry { modality, size })
+    }
 }
 
 impl PosEntry {
@@ -68,8 +95,9 @@ impl PosEntry {
     }
 }
 
-/// The diffusion transformer (`RDT` in `models/rdt/model.py`).
-#[derive(Debug, Clone, PartialEq)]
+/// The diffusion transformer (`RDT` in `models/rdt/model.py`). Deserialises from its constructor
+/// arguments (the golden forward file's `rdt_config`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct RdtConfig {
     pub hidden_size: usize,
     pub depth: usize,
@@ -80,13 +108,18 @@ pub struct RdtConfig {
     pub horizon: usize,
     pub max_lang_cond_len: usize,
     pub img_cond_len: usize,
+    #[serde(default)]
     pub lang_pos_embed_config: Option<Vec<PosEntry>>,
+    #[serde(default)]
     pub img_pos_embed_config: Option<Vec<PosEntry>>,
+    #[serde(default, rename = "rms_norm")]
     pub norm: NormKind,
 }
 
-/// How a condition adaptor is built (`build_condition_adapter` in `rdt_runner.py`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// How a condition adaptor is built (`build_condition_adapter` in `rdt_runner.py`); in JSON its
+/// official name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(try_from = "String")]
 pub enum AdaptorKind {
     /// A single `nn.Linear`.
     Linear,
@@ -116,6 +149,14 @@ impl AdaptorKind {
             AdaptorKind::Linear => "linear".into(),
             AdaptorKind::MlpGelu(n) => format!("mlp{n}x_gelu"),
         }
+    }
+}
+
+impl TryFrom<String> for AdaptorKind {
+    type Error = String;
+
+    fn try_from(s: String) -> Result<Self, String> {
+        AdaptorKind::parse(&s).ok_or_else(|| format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)"))
     }
 }
 
@@ -299,58 +340,46 @@ impl RunnerConfig {
     /// Parses the Hugging Face `config.json` format, or the golden files' `runner_config` (which
     /// nests the adaptor, `rdt` and `noise_scheduler` keys under `config`).
     pub fn from_json_str(text: &str, origin: &str) -> Result<RunnerConfig, ConfigError> {
-        let v: Value = serde_json::from_str(text).map_err(|source| ConfigError::Json {
-            origin: origin.into(),
-            source,
-        })?;
-        let top = as_object(&v, origin, "<root>")?;
-        let p = Parser { origin };
+        let v = parse_json(text, origin)?;
+        let top: RunnerJson = deserialize(&v, origin, "")?;
         // `config` holds the base.yaml `model` section in the runner's constructor arguments.
-        let inner = match top.get("config") {
-            Some(c) => as_object(c, origin, "config")?,
-            None => top,
+        let section: ModelSection = match v.get("config") {
+            Some(c) => deserialize(c, origin, "config")?,
+            None => deserialize(&v, origin, "")?,
         };
-        let rdt = as_object(p.req(inner, "rdt")?, origin, "rdt")?;
-        let sched = match inner.get("noise_scheduler") {
-            Some(s) => {
-                let s = as_object(s, origin, "noise_scheduler")?;
-                p.scheduler(s)?
-            }
-            None => SchedulerConfig::default(),
-        };
-        let output_dim = p.usize(top, "action_dim")?;
-        let state_token_dim = p.usize(top, "state_token_dim")?;
-        if output_dim != state_token_dim {
+        let scheduler = section.noise_scheduler.check(origin)?;
+        if top.action_dim != top.state_token_dim {
             return Err(ConfigError::Invalid {
                 origin: origin.into(),
                 key: "action_dim".into(),
                 problem: format!(
-                    "is {output_dim} but state_token_dim is {state_token_dim}; the noisy actions go through the state adaptor, so they must be equal"
+                    "is {} but state_token_dim is {}; the noisy actions go through the state adaptor, so they must be equal",
+                    top.action_dim, top.state_token_dim
                 ),
             });
         }
         let model = RdtConfig {
-            hidden_size: p.usize(rdt, "hidden_size")?,
-            depth: p.usize(rdt, "depth")?,
-            num_heads: p.usize(rdt, "num_heads")?,
-            output_dim,
-            horizon: p.usize(top, "pred_horizon")?,
-            max_lang_cond_len: p.usize(top, "max_lang_cond_len")?,
-            img_cond_len: p.usize(top, "img_cond_len")?,
-            lang_pos_embed_config: p.pos_config(top, "lang_pos_embed_config")?,
-            img_pos_embed_config: p.pos_config(top, "img_pos_embed_config")?,
-            norm: p.norm(top)?,
+            hidden_size: section.rdt.hidden_size,
+            depth: section.rdt.depth,
+            num_heads: section.rdt.num_heads,
+            output_dim: top.action_dim,
+            horizon: top.pred_horizon,
+            max_lang_cond_len: top.max_lang_cond_len,
+            img_cond_len: top.img_cond_len,
+            lang_pos_embed_config: top.lang_pos_embed_config,
+            img_pos_embed_config: top.img_pos_embed_config,
+            norm: top.rms_norm,
         };
         model.validate(origin)?;
         Ok(RunnerConfig {
             model,
-            lang_token_dim: p.usize(top, "lang_token_dim")?,
-            img_token_dim: p.usize(top, "img_token_dim")?,
-            state_token_dim,
-            lang_adaptor: p.adaptor(inner, "lang_adaptor")?,
-            img_adaptor: p.adaptor(inner, "img_adaptor")?,
-            state_adaptor: p.adaptor(inner, "state_adaptor")?,
-            scheduler: sched,
+            lang_token_dim: top.lang_token_dim,
+            img_token_dim: top.img_token_dim,
+            state_token_dim: top.state_token_dim,
+            lang_adaptor: section.lang_adaptor,
+            img_adaptor: section.img_adaptor,
+            state_adaptor: section.state_adaptor,
+            scheduler,
         })
     }
 
@@ -388,10 +417,10 @@ impl RunnerConfig {
             .as_object_mut()
             .expect("json! of an object literal is an object");
         if let Some(c) = &m.img_pos_embed_config {
-            obj.insert("img_pos_embed_config".into(), pos_to_json(c));
+            obj.insert("img_pos_embed_config".into(), serde_json::json!(c));
         }
         if let Some(c) = &m.lang_pos_embed_config {
-            obj.insert("lang_pos_embed_config".into(), pos_to_json(c));
+            obj.insert("lang_pos_embed_config".into(), serde_json::json!(c));
         }
         if m.norm == NormKind::TrueRms {
             obj.insert("rms_norm".into(), Value::String("rms".into()));
@@ -403,182 +432,146 @@ impl RunnerConfig {
 impl RdtConfig {
     /// Parses the golden forward file's `rdt_config` (the `RDT` constructor arguments).
     pub fn from_golden_json(text: &str, origin: &str) -> Result<RdtConfig, ConfigError> {
-        let v: Value = serde_json::from_str(text).map_err(|source| ConfigError::Json {
-            origin: origin.into(),
-            source,
-        })?;
-        let top = as_object(&v, origin, "<root>")?;
-        let p = Parser { origin };
-        let cfg = RdtConfig {
-            hidden_size: p.usize(top, "hidden_size")?,
-            depth: p.usize(top, "depth")?,
-            num_heads: p.usize(top, "num_heads")?,
-            output_dim: p.usize(top, "output_dim")?,
-            horizon: p.usize(top, "horizon")?,
-            max_lang_cond_len: p.usize(top, "max_lang_cond_len")?,
-            img_cond_len: p.usize(top, "img_cond_len")?,
-            lang_pos_embed_config: p.pos_config(top, "lang_pos_embed_config")?,
-            img_pos_embed_config: p.pos_config(top, "img_pos_embed_config")?,
-            norm: p.norm(top)?,
-        };
+        let cfg: RdtConfig = deserialize(&parse_json(text, origin)?, origin, "")?;
         cfg.validate(origin)?;
         Ok(cfg)
     }
 }
 
-fn pos_to_json(entries: &[PosEntry]) -> Value {
-    Value::Array(
-        entries
-            .iter()
-            .map(|e| {
-                let size = match &e.size {
-                    PosSize::Len(n) => Value::from(*n),
-                    PosSize::Grid(g) => Value::from(g.clone()),
-                };
-                Value::Array(vec![Value::String(e.modality.clone()), size])
-            })
-            .collect(),
-    )
+/// The top-level keys of an HF `config.json` (and of the golden `runner_config`).
+#[derive(Deserialize)]
+struct RunnerJson {
+    action_dim: usize,
+    pred_horizon: usize,
+    state_token_dim: usize,
+    lang_token_dim: usize,
+    img_token_dim: usize,
+    max_lang_cond_len: usize,
+    img_cond_len: usize,
+    #[serde(default)]
+    lang_pos_embed_config: Option<Vec<PosEntry>>,
+    #[serde(default)]
+    img_pos_embed_config: Option<Vec<PosEntry>>,
+    #[serde(default)]
+    rms_norm: NormKind,
 }
 
-fn as_object<'a>(
-    v: &'a Value,
-    origin: &str,
-    key: &str,
-) -> Result<&'a Map<String, Value>, ConfigError> {
-    v.as_object().ok_or_else(|| ConfigError::Invalid {
+/// base.yaml's `model` section: at the top of an HF `config.json`, under `config` in the golden
+/// `runner_config`.
+#[derive(Deserialize)]
+struct ModelSection {
+    rdt: RdtSizes,
+    lang_adaptor: AdaptorKind,
+    img_adaptor: AdaptorKind,
+    state_adaptor: AdaptorKind,
+    #[serde(default)]
+    noise_scheduler: SchedulerJson,
+}
+
+/// The `rdt` keys of the model section.
+#[derive(Deserialize)]
+struct RdtSizes {
+    hidden_size: usize,
+    depth: usize,
+    num_heads: usize,
+}
+
+/// `noise_scheduler`: diffusers' settings, of which only the ones implemented are accepted.
+#[derive(Deserialize)]
+#[serde(default)]
+struct SchedulerJson {
+    num_train_timesteps: usize,
+    num_inference_timesteps: usize,
+    beta_schedule: Option<Value>,
+    prediction_type: Option<Value>,
+}
+
+impl Default for SchedulerJson {
+    fn default() -> Self {
+        let d = SchedulerConfig::default();
+        SchedulerJson {
+            num_train_timesteps: d.num_train_timesteps,
+            num_inference_timesteps: d.num_inference_timesteps,
+            beta_schedule: None,
+            prediction_type: None,
+        }
+    }
+}
+
+impl SchedulerJson {
+    fn check(self, origin: &str) -> Result<SchedulerConfig, ConfigError> {
+        let invalid = |key: &str, problem: String| ConfigError::Invalid {
+            origin: origin.into(),
+            key: key.into(),
+            problem,
+        };
+        if let Some(v) = self.beta_schedule.filter(|v| v.as_str() != Some("squaredcos_cap_v2")) {
+            return Err(invalid(
+                "noise_scheduler.beta_schedule",
+                format!("only squaredcos_cap_v2 is implemented, got {v}"),
+            ));
+        }
+        if let Some(v) = self.prediction_type.filter(|v| v.as_str() != Some("sample")) {
+            return Err(invalid(
+                "noise_scheduler.prediction_type",
+                format!("only `sample` is implemented, got {v}"),
+            ));
+        }
+        if self.num_inference_timesteps == 0
+            || self.num_inference_timesteps > self.num_train_timesteps
+        {
+            return Err(invalid(
+                "noise_scheduler.num_inference_timesteps",
+                format!("must be in 1..={}", self.num_train_timesteps),
+            ));
+        }
+        Ok(SchedulerConfig {
+            num_train_timesteps: self.num_train_timesteps,
+            num_inference_timesteps: self.num_inference_timesteps,
+        })
+    }
+}
+
+fn parse_json(text: &str, origin: &str) -> Result<Value, ConfigError> {
+    serde_json::from_str(text).map_err(|source| ConfigError::Json {
         origin: origin.into(),
-        key: key.into(),
-        problem: "is not a JSON object".into(),
+        source,
     })
 }
 
-struct Parser<'a> {
-    origin: &'a str,
-}
-
-impl Parser<'_> {
-    fn invalid(&self, key: &str, problem: impl Into<String>) -> ConfigError {
-        ConfigError::Invalid {
-            origin: self.origin.into(),
-            key: key.into(),
-            problem: problem.into(),
-        }
-    }
-
-    fn req<'v>(&self, obj: &'v Map<String, Value>, key: &str) -> Result<&'v Value, ConfigError> {
-        obj.get(key).ok_or_else(|| ConfigError::Missing {
-            origin: self.origin.into(),
-            key: key.into(),
-        })
-    }
-
-    fn usize(&self, obj: &Map<String, Value>, key: &str) -> Result<usize, ConfigError> {
-        let v = self.req(obj, key)?;
-        v.as_u64()
-            .map(|n| n as usize)
-            .ok_or_else(|| self.invalid(key, format!("must be a non-negative integer, got {v}")))
-    }
-
-    fn adaptor(&self, obj: &Map<String, Value>, key: &str) -> Result<AdaptorKind, ConfigError> {
-        let v = self.req(obj, key)?;
-        let s = v
-            .as_str()
-            .ok_or_else(|| self.invalid(key, "must be a string"))?;
-        AdaptorKind::parse(s).ok_or_else(|| {
-            self.invalid(
-                key,
-                format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)"),
-            )
-        })
-    }
-
-    fn norm(&self, obj: &Map<String, Value>) -> Result<NormKind, ConfigError> {
-        match obj.get("rms_norm") {
-            None => Ok(NormKind::TimmVar),
-            Some(Value::String(s)) if s == "timm_var" => Ok(NormKind::TimmVar),
-            Some(Value::String(s)) if s == "rms" => Ok(NormKind::TrueRms),
-            Some(v) => Err(self.invalid(
-                "rms_norm",
-                format!("must be \"timm_var\" or \"rms\", got {v}"),
-            )),
-        }
-    }
-
-    fn scheduler(&self, s: &Map<String, Value>) -> Result<SchedulerConfig, ConfigError> {
-        if let Some(v) = s.get("beta_schedule") {
-            if v.as_str() != Some("squaredcos_cap_v2") {
-                return Err(self.invalid(
-                    "noise_scheduler.beta_schedule",
-                    format!("only squaredcos_cap_v2 is implemented, got {v}"),
-                ));
-            }
-        }
-        if let Some(v) = s.get("prediction_type") {
-            if v.as_str() != Some("sample") {
-                return Err(self.invalid(
-                    "noise_scheduler.prediction_type",
-                    format!("only `sample` is implemented, got {v}"),
-                ));
-            }
-        }
-        let cfg = SchedulerConfig {
-            num_train_timesteps: match s.get("num_train_timesteps") {
-                Some(_) => self.usize(s, "num_train_timesteps")?,
-                None => 1000,
-            },
-            num_inference_timesteps: match s.get("num_inference_timesteps") {
-                Some(_) => self.usize(s, "num_inference_timesteps")?,
-                None => 5,
-            },
+/// Deserialises `v` (found at key path `at`, empty for the root), naming the key of any error by
+/// its full path.
+fn deserialize<'de, T: Deserialize<'de>>(
+    v: &'de Value,
+    origin: &str,
+    at: &str,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(v).map_err(|e| {
+        let join = |a: &str, b: &str| match (a.is_empty(), b.is_empty()) {
+            (true, _) => b.to_string(),
+            (_, true) => a.to_string(),
+            _ => format!("{a}.{b}"),
         };
-        if cfg.num_inference_timesteps == 0 || cfg.num_inference_timesteps > cfg.num_train_timesteps
+        let path = e.path().to_string();
+        let path = join(at, if path == "." { "" } else { &path });
+        let problem = e.into_inner().to_string();
+        // serde words a missing field as "missing field `name`" (`de::Error::missing_field`),
+        // with the path at the object that lacks it.
+        match problem
+            .strip_prefix("missing field `")
+            .and_then(|f| f.strip_suffix('`'))
         {
-            return Err(self.invalid(
-                "noise_scheduler.num_inference_timesteps",
-                format!("must be in 1..={}", cfg.num_train_timesteps),
-            ));
+            Some(field) => ConfigError::Missing {
+                origin: origin.into(),
+                key: join(&path, field),
+            },
+            None => ConfigError::Invalid {
+                origin: origin.into(),
+                key: if path.is_empty() { "<root>".into() } else { path },
+                problem,
+            },
         }
-        Ok(cfg)
-    }
-
-    fn pos_config(
-        &self,
-        obj: &Map<String, Value>,
-        key: &str,
-    ) -> Result<Option<Vec<PosEntry>>, ConfigError> {
-        let v = match obj.get(key) {
-            None | Some(Value::Null) => return Ok(None),
-            Some(v) => v,
-        };
-        let bad = || {
-            self.invalid(
-                key,
-                format!("must be a list of [name, size] pairs, got {v}"),
-            )
-        };
-        let list = v.as_array().ok_or_else(bad)?;
-        let mut out = Vec::with_capacity(list.len());
-        for e in list {
-            let pair = e.as_array().filter(|p| p.len() == 2).ok_or_else(bad)?;
-            let modality = pair[0].as_str().ok_or_else(bad)?.to_string();
-            let size = match &pair[1] {
-                Value::Number(n) => PosSize::Len(n.as_i64().ok_or_else(bad)?),
-                Value::Array(g) => PosSize::Grid(
-                    g.iter()
-                        .map(|x| x.as_i64().ok_or_else(bad))
-                        .collect::<Result<Vec<_>, _>>()?,
-                ),
-                _ => return Err(bad()),
-            };
-            if matches!(&size, PosSize::Grid(g) if g.is_empty()) || matches!(&size, PosSize::Len(0))
-            {
-                return Err(bad());
-            }
-            out.push(PosEntry { modality, size });
-        }
-        Ok(Some(out))
-    }
+    })
 }
 
 #[cfg(test)]
@@ -621,7 +614,7 @@ mod tests {
     fn bad_configs_are_typed_errors() {
         let e = RunnerConfig::from_json_str(&HF_1B.replace("\"depth\":28,", ""), "x").unwrap_err();
         assert!(
-            matches!(e, ConfigError::Missing { ref key, .. } if key == "depth"),
+            matches!(e, ConfigError::Missing { ref key, .. } if key == "rdt.depth"),
             "{e}"
         );
         let e = RunnerConfig::from_json_str(&HF_1B.replace("mlp3x_gelu", "mlp3x_relu"), "x")

@@ -3,7 +3,8 @@
 //! strictly and match to f32 precision.
 //!
 //! - [`config`]: sizes and the JSON formats they come in.
-//! - [`weights`]: safetensors / torch-pickle state dicts, strict loading, random init.
+//! - [`weights`] (the crate's [`crate::weights`], shared with the encoders): safetensors /
+//!   torch-pickle state dicts, strict loading, random init.
 //! - [`model::Rdt`]: the transformer; [`runner::RdtRunner`]: adaptors + sampler (`predict`).
 //! - [`scheduler`]: `squaredcos_cap_v2`, DDPM `add_noise`, DPM-Solver++ 2M.
 
@@ -22,7 +23,8 @@ mod packed;
 pub mod runner;
 pub mod scheduler;
 pub mod trace;
-pub mod weights;
+/// The model modules take their tensors through `super::weights::VarPath`.
+pub use crate::weights;
 
 pub use config::{AdaptorKind, NormKind, RdtConfig, RunnerConfig, SchedulerConfig};
 pub use error::{InputError, RdtError};

@@ -19,7 +19,7 @@ use crate::rdt::{
     RunnerOptions,
 };
 use candle_core::{DType, Device, Tensor};
-use candle_transformers::models::siglip::VisionConfig;
+use crate::encoders::siglip::VisionConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

@@ -8,7 +8,7 @@
 
 use crate::encoders::{EncoderError, T5Config, T5Tokenizer};
 use crate::rdt::config::{PosEntry, PosSize, RunnerConfig};
-use candle_transformers::models::siglip::VisionConfig;
+use crate::encoders::siglip::VisionConfig;
 
 /// The name that selects this model in `model.config`, `vision.config` and `--random-weights`.
 pub const NAME: &str = "small";

@@ -1,18 +1,25 @@
-//! Weight files and the one strict path that turns them into model tensors.
+//! Weight files and the one strict path that turns them into model tensors, for RDT and for its
+//! encoders alike.
 //!
-//! Official RDT checkpoints are torch zip pickles (`pytorch_model.bin`, bf16); fine-tunes and our
-//! own tools write safetensors. Both open as a [`StateDict`]. Modules take their tensors through a
-//! [`VarPath`]; the [`VarStore`] behind it records every name asked for, so after a model is built
-//! one call ([`VarStore::finish`]) reports *all* missing, unexpected and mis-shaped tensors at once.
-//! The same construction code, pointed at a random backing, creates seeded random weights in the
-//! official layout (`init-weights`).
+//! Official RDT checkpoints are torch zip pickles (`pytorch_model.bin`, bf16); fine-tunes, HF
+//! encoder checkpoints (possibly sharded) and our own tools write safetensors. All open as a
+//! [`StateDict`]. Modules take their tensors from a [`VarStore`], either through a [`VarPath`]
+//! (RDT's modules, which pass an [`Init`] for random weights) or through a candle
+//! [`VarBuilder`] ([`VarStore::var_builder`], for modules written against candle-nn, like the
+//! encoders). The store records every name and shape asked for, so after a model is built one
+//! call ([`VarStore::finish`]) reports *all* missing, unexpected and mis-shaped tensors at once;
+//! no model keeps a hand-written list of its tensors. The same construction code, pointed at a
+//! random backing, creates seeded random weights in the official layout (`init-weights`), and
+//! pointed at a shapes-only backing, lists the tensors a checkpoint must hold.
 
-use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
 use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -37,7 +44,7 @@ pub enum WeightsError {
     #[error("{path}: the pickle holds no tensors (expected a state dict)")]
     NoTensors { path: String },
     /// The file's tensors do not match what the model expects. Lists every problem.
-    #[error("weights {} do not fit the model:{}", .0.origin, .0.report)]
+    #[error("weights {} do not fit the model:{}", .0.origin, describe_mismatch(&.0.missing, &.0.unexpected, &.0.mis_shaped))]
     Mismatch(Box<Mismatch>),
     #[error("tensor `{name}`: {source}")]
     Tensor {
@@ -61,8 +68,34 @@ pub struct Mismatch {
     pub unexpected: Vec<String>,
     /// (name, expected shape, shape in the file)
     pub mis_shaped: Vec<(String, Vec<usize>, Vec<usize>)>,
-    /// All of the above, one tensor per line.
-    pub report: String,
+}
+
+/// Every problem of a [`Mismatch`], one tensor per line under a heading per kind (the one wording
+/// of a weight mismatch, also used by the encoders' error).
+pub fn describe_mismatch(
+    missing: &[String],
+    unexpected: &[String],
+    mis_shaped: &[(String, Vec<usize>, Vec<usize>)],
+) -> String {
+    let mut report = String::new();
+    let mut section = |title: &str, items: Vec<String>| {
+        if !items.is_empty() {
+            let _ = write!(report, "\n  {title} ({}):", items.len());
+            for i in items {
+                let _ = write!(report, "\n    {i}");
+            }
+        }
+    };
+    section("missing", missing.to_vec());
+    section("unexpected", unexpected.to_vec());
+    section(
+        "mis-shaped (expected vs file)",
+        mis_shaped
+            .iter()
+            .map(|(n, e, f)| format!("{n}: {e:?} vs {f:?}"))
+            .collect(),
+    );
+    report
 }
 
 type Result<T> = std::result::Result<T, WeightsError>;
@@ -101,12 +134,13 @@ impl StateDict {
                     source,
                 })?;
         }
-        let read_err = |source| WeightsError::Read {
-            path: origin.clone(),
-            source,
-        };
-        let (source, index) = if &magic == b"PK\x03\x04" {
-            let pth = candle_core::pickle::PthTensors::new(path, None).map_err(read_err)?;
+        if &magic == b"PK\x03\x04" {
+            let pth = candle_core::pickle::PthTensors::new(path, None).map_err(|source| {
+                WeightsError::Read {
+                    path: origin.clone(),
+                    source,
+                }
+            })?;
             let index: BTreeMap<_, _> = pth
                 .tensor_infos()
                 .iter()
@@ -115,35 +149,51 @@ impl StateDict {
             if index.is_empty() {
                 return Err(WeightsError::NoTensors { path: origin });
             }
-            (Source::Pth(pth), index)
-        } else {
-            // The header length is a little-endian u64 followed by JSON; anything else is not ours.
-            let header_len =
-                u64::from_le_bytes([magic[0], magic[1], magic[2], magic[3], 0, 0, 0, 0]);
-            if header_len == 0 {
-                return Err(WeightsError::UnknownFormat { path: origin });
-            }
-            // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on it not
-            // being truncated or rewritten while the model is being loaded.
-            let st = unsafe { candle_core::safetensors::MmapedSafetensors::new(path) }.map_err(
-                |_| WeightsError::UnknownFormat {
-                    path: origin.clone(),
-                },
-            )?;
-            let mut index = BTreeMap::new();
-            for (name, view) in st.tensors() {
-                let dtype =
-                    DType::try_from(view.dtype()).map_err(|source| WeightsError::Tensor {
-                        name: name.clone(),
-                        source,
-                    })?;
-                index.insert(name, (view.shape().to_vec(), dtype));
-            }
-            (Source::Safetensors(st), index)
-        };
+            return Ok(StateDict {
+                origin,
+                source: Source::Pth(pth),
+                prefix: String::new(),
+                index,
+            });
+        }
+        // The header length is a little-endian u64 followed by JSON; anything else is not ours.
+        let header_len = u64::from_le_bytes([magic[0], magic[1], magic[2], magic[3], 0, 0, 0, 0]);
+        if header_len == 0 {
+            return Err(WeightsError::UnknownFormat { path: origin });
+        }
+        match Self::open_safetensors(&[path]) {
+            Err(WeightsError::Read { .. }) => Err(WeightsError::UnknownFormat { path: origin }),
+            opened => opened,
+        }
+    }
+
+    /// Opens one or more safetensors files as one dict (e.g. sharded
+    /// `model-0000x-of-0000n.safetensors`), memory-mapped.
+    pub fn open_safetensors<P: AsRef<Path>>(paths: &[P]) -> Result<StateDict> {
+        let origin = paths
+            .iter()
+            .map(|p| p.as_ref().display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        // SAFETY: the files are mapped read-only; like every mmap-based loader we rely on them
+        // not being truncated or rewritten while the model is being loaded.
+        let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(paths) }.map_err(
+            |source| WeightsError::Read {
+                path: origin.clone(),
+                source,
+            },
+        )?;
+        let mut index = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let dtype = DType::try_from(view.dtype()).map_err(|source| WeightsError::Tensor {
+                name: name.clone(),
+                source,
+            })?;
+            index.insert(name, (view.shape().to_vec(), dtype));
+        }
         Ok(StateDict {
             origin,
-            source,
+            source: Source::Safetensors(st),
             prefix: String::new(),
             index,
         })
@@ -172,6 +222,19 @@ impl StateDict {
             .collect();
         self.prefix = format!("{}{prefix}", self.prefix);
         self
+    }
+
+    /// Hides the names for which `keep` is false: the parts of a checkpoint that belong to other
+    /// models (a full SigLIP's text tower) or to heads the model does not have, so that strict
+    /// loading neither uses them nor calls them unexpected.
+    pub fn retain(mut self, keep: impl Fn(&str) -> bool) -> StateDict {
+        self.index.retain(|name, _| keep(name));
+        self
+    }
+
+    /// Whether a tensor of this (visible) name is present.
+    pub fn contains(&self, name: &str) -> bool {
+        self.index.contains_key(name)
     }
 
     /// Where the tensors come from (for messages).
@@ -222,6 +285,19 @@ pub enum Init {
     Value(Tensor),
 }
 
+impl Init {
+    /// The init of a tensor asked for through a [`VarBuilder`], whose hints are candle's and know
+    /// no fan-in: matrices, conv kernels and embedding tables get `FanIn` of all but their first
+    /// dimension, vectors named `*.weight` (norm gains) `NormWeight`, other vectors `Bias`.
+    pub fn from_shape(name: &str, shape: &[usize]) -> Init {
+        match shape {
+            [_, rest @ ..] if !rest.is_empty() => Init::FanIn(rest.iter().product::<usize>().max(1)),
+            _ if name.ends_with(".weight") => Init::NormWeight,
+            _ => Init::Bias,
+        }
+    }
+}
+
 struct DictBacking {
     dict: StateDict,
     used: BTreeSet<String>,
@@ -239,28 +315,40 @@ struct RandomBacking {
 enum Backing {
     Dict(DictBacking),
     Random(RandomBacking),
+    /// Placeholders only, each kept with its name: what the model asks for.
+    Shapes(Vec<(String, Tensor)>),
 }
 
 /// Where module constructors get their tensors from, with bookkeeping for strictness.
+///
+/// Behind a mutex rather than a `RefCell` because candle's [`VarBuilder`] backends must be `Sync`.
 pub struct VarStore {
-    backing: RefCell<Backing>,
+    backing: Mutex<Backing>,
     dtype: DType,
     device: Device,
 }
 
 impl VarStore {
+    fn new(backing: Backing, dtype: DType, device: &Device) -> VarStore {
+        VarStore {
+            backing: Mutex::new(backing),
+            dtype,
+            device: device.clone(),
+        }
+    }
+
     /// Tensors come from `dict`, converted to `dtype` on `device`.
     pub fn from_dict(dict: StateDict, dtype: DType, device: &Device) -> VarStore {
-        VarStore {
-            backing: RefCell::new(Backing::Dict(DictBacking {
+        Self::new(
+            Backing::Dict(DictBacking {
                 dict,
                 used: BTreeSet::new(),
                 missing: Vec::new(),
                 mis_shaped: Vec::new(),
-            })),
+            }),
             dtype,
-            device: device.clone(),
-        }
+            device,
+        )
     }
 
     /// Tensors are drawn from a generator seeded per tensor name, so the values of a tensor do not
@@ -275,15 +363,22 @@ impl VarStore {
     }
 
     fn random_inner(seed: u64, dtype: DType, device: &Device, record: bool) -> VarStore {
-        VarStore {
-            backing: RefCell::new(Backing::Random(RandomBacking {
+        Self::new(
+            Backing::Random(RandomBacking {
                 seed,
                 record,
                 produced: Vec::new(),
-            })),
+            }),
             dtype,
-            device: device.clone(),
-        }
+            device,
+        )
+    }
+
+    /// Hands out placeholders (no memory per tensor) and records them: building a model against
+    /// it, then [`VarStore::finish`], lists every tensor a checkpoint of that model must hold.
+    /// The placeholders must not be computed with.
+    pub fn shapes_only(dtype: DType, device: &Device) -> VarStore {
+        Self::new(Backing::Shapes(Vec::new()), dtype, device)
     }
 
     /// The root path (no prefix).
@@ -292,6 +387,13 @@ impl VarStore {
             store: self,
             prefix: String::new(),
         }
+    }
+
+    /// A candle [`VarBuilder`] over this store, for modules written against candle-nn. Its
+    /// requests are checked and recorded like those through [`VarStore::root`]; random tensors
+    /// get [`Init::from_shape`].
+    pub fn var_builder(&self) -> VarBuilder<'_> {
+        VarBuilder::from_backend(Box::new(Backend(self)), self.dtype, self.device.clone())
     }
 
     /// The dtype modules are built in.
@@ -304,39 +406,44 @@ impl VarStore {
         &self.device
     }
 
+    fn backing(&self) -> MutexGuard<'_, Backing> {
+        // A panic while building leaves nothing half-written that matters here.
+        self.backing.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A tensor of `shape` that takes no memory. Never computed with: `finish` fails whenever
+    /// one was handed out for file weights.
+    fn placeholder(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        Tensor::zeros((), self.dtype, &self.device)
+            .and_then(|z| z.broadcast_as(shape))
+            .map_err(|source| WeightsError::Tensor {
+                name: name.to_string(),
+                source,
+            })
+    }
+
     fn get(&self, name: String, shape: &[usize], init: Init) -> Result<Tensor> {
-        let mut backing = self.backing.borrow_mut();
+        let mut backing = self.backing();
         match &mut *backing {
-            Backing::Dict(d) => {
-                let placeholder = || {
-                    // Never computed with: `finish` fails whenever a placeholder was handed out.
-                    Tensor::zeros((), self.dtype, &self.device)
-                        .and_then(|z| z.broadcast_as(shape))
-                        .map_err(|source| WeightsError::Tensor {
-                            name: name.clone(),
-                            source,
-                        })
-                };
-                match d.dict.index.get(&name) {
-                    None => {
-                        d.missing.push(name.clone());
-                        placeholder()
-                    }
-                    Some((found, _)) if found.as_slice() != shape => {
-                        d.mis_shaped
-                            .push((name.clone(), shape.to_vec(), found.clone()));
-                        d.used.insert(name.clone());
-                        placeholder()
-                    }
-                    Some(_) => {
-                        d.used.insert(name.clone());
-                        let t = d.dict.tensor(&name)?;
-                        t.to_dtype(self.dtype)
-                            .and_then(|t| t.to_device(&self.device))
-                            .map_err(|source| WeightsError::Tensor { name, source })
-                    }
+            Backing::Dict(d) => match d.dict.index.get(&name) {
+                None => {
+                    d.missing.push(name.clone());
+                    self.placeholder(&name, shape)
                 }
-            }
+                Some((found, _)) if found.as_slice() != shape => {
+                    d.mis_shaped
+                        .push((name.clone(), shape.to_vec(), found.clone()));
+                    d.used.insert(name.clone());
+                    self.placeholder(&name, shape)
+                }
+                Some(_) => {
+                    d.used.insert(name.clone());
+                    let t = d.dict.tensor(&name)?;
+                    t.to_dtype(self.dtype)
+                        .and_then(|t| t.to_device(&self.device))
+                        .map_err(|source| WeightsError::Tensor { name, source })
+                }
+            },
             Backing::Random(r) => {
                 let t = random_tensor(r.seed, &name, shape, &init)
                     .and_then(|t| t.to_dtype(self.dtype))
@@ -350,15 +457,25 @@ impl VarStore {
                 }
                 Ok(t)
             }
+            Backing::Shapes(asked) => {
+                let t = self.placeholder(&name, shape)?;
+                asked.push((name, t.clone()));
+                Ok(t)
+            }
         }
     }
 
     /// Ends construction. For file weights: fails with one error listing every missing,
     /// unexpected and mis-shaped tensor. For recorded random weights: returns them in the order
-    /// built (empty otherwise).
+    /// built; for [`VarStore::shapes_only`], the placeholders (empty otherwise).
     pub fn finish(self) -> Result<Vec<(String, Tensor)>> {
-        match self.backing.into_inner() {
+        let backing = self
+            .backing
+            .into_inner()
+            .unwrap_or_else(|p| p.into_inner());
+        match backing {
             Backing::Random(r) => Ok(r.produced),
+            Backing::Shapes(asked) => Ok(asked),
             Backing::Dict(d) => {
                 let unexpected: Vec<String> = d
                     .dict
@@ -370,32 +487,46 @@ impl VarStore {
                 if d.missing.is_empty() && unexpected.is_empty() && d.mis_shaped.is_empty() {
                     return Ok(Vec::new());
                 }
-                let mut report = String::new();
-                let mut section = |title: &str, items: Vec<String>| {
-                    if !items.is_empty() {
-                        let _ = write!(report, "\n  {title} ({}):", items.len());
-                        for i in items {
-                            let _ = write!(report, "\n    {i}");
-                        }
-                    }
-                };
-                section("missing", d.missing.clone());
-                section("unexpected", unexpected.clone());
-                section(
-                    "mis-shaped (expected vs file)",
-                    d.mis_shaped
-                        .iter()
-                        .map(|(n, e, f)| format!("{n}: {e:?} vs {f:?}"))
-                        .collect(),
-                );
                 Err(WeightsError::Mismatch(Box::new(Mismatch {
                     origin: d.dict.origin.clone(),
                     missing: d.missing,
                     unexpected,
                     mis_shaped: d.mis_shaped,
-                    report,
                 })))
             }
+        }
+    }
+}
+
+/// The seam to candle-nn: a [`VarBuilder`] backend that asks the store.
+struct Backend<'a>(&'a VarStore);
+
+impl SimpleBackend for Backend<'_> {
+    fn get(
+        &self,
+        shape: Shape,
+        name: &str,
+        _hints: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let init = Init::from_shape(name, shape.dims());
+        self.0
+            .get(name.to_string(), shape.dims(), init)
+            .map_err(candle_core::Error::wrap)?
+            .to_dtype(dtype)?
+            .to_device(dev)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        // Strictness needs the shape a module expects; our modules always give it.
+        candle_core::bail!("tensor `{name}` asked for without a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        match &*self.0.backing() {
+            Backing::Dict(d) => d.dict.contains(name),
+            Backing::Random(_) | Backing::Shapes(_) => false,
         }
     }
 }
@@ -553,10 +684,10 @@ mod tests {
                 assert_eq!(m.missing, vec!["a.c".to_string()]);
                 assert_eq!(m.unexpected, vec!["extra".to_string()]);
                 assert_eq!(m.mis_shaped, vec![("a.b".to_string(), vec![3], vec![4])]);
+                let report = WeightsError::Mismatch(m).to_string();
                 assert!(
-                    m.report.contains("a.c")
-                        && m.report.contains("extra")
-                        && m.report.contains("a.b")
+                    report.contains("a.c") && report.contains("extra") && report.contains("a.b"),
+                    "{report}"
                 );
             }
             other => panic!("expected a mismatch, got {:?}", other.map(|v| v.len())),
