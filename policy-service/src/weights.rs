@@ -695,6 +695,48 @@ mod tests {
     }
 
     #[test]
+    fn var_builder_requests_are_checked_like_var_paths() {
+        let vs = VarStore::from_dict(
+            dict(&[("m.w", &[2, 3]), ("m.b", &[4]), ("text.w", &[1])]).retain(|n| n.starts_with("m.")),
+            DType::F32,
+            &Device::Cpu,
+        );
+        let vb = vs.var_builder().pp("m");
+        assert_eq!(vb.get((2, 3), "w").unwrap().dims(), &[2, 3]);
+        assert_eq!(vb.get(3, "b").unwrap().dims(), &[3], "a placeholder of the asked shape");
+        vb.get(5, "c").unwrap();
+        drop(vb);
+        match vs.finish() {
+            Err(WeightsError::Mismatch(m)) => {
+                assert_eq!(m.missing, vec!["m.c".to_string()]);
+                assert!(m.unexpected.is_empty(), "text.w is out of scope");
+                assert_eq!(m.mis_shaped, vec![("m.b".to_string(), vec![3], vec![4])]);
+            }
+            other => panic!("expected a mismatch, got {:?}", other.map(|v| v.len())),
+        }
+    }
+
+    #[test]
+    fn shapes_only_lists_what_was_asked_for() {
+        let vs = VarStore::shapes_only(DType::F32, &Device::Cpu);
+        vs.root().pp("a").get("w", &[1 << 20, 1 << 10], Init::FanIn(1)).unwrap();
+        vs.var_builder().get(7, "b").unwrap();
+        let asked: Vec<_> = vs
+            .finish()
+            .unwrap()
+            .into_iter()
+            .map(|(n, t)| (n, t.dims().to_vec()))
+            .collect();
+        assert_eq!(
+            asked,
+            vec![
+                ("a.w".to_string(), vec![1 << 20, 1 << 10]),
+                ("b".to_string(), vec![7])
+            ]
+        );
+    }
+
+    #[test]
     fn exact_fit_passes_and_prefix_strips() {
         let vs = VarStore::from_dict(
             dict(&[("weights.x", &[2]), ("inputs.y", &[3])]).with_prefix("weights."),

@@ -9,7 +9,7 @@
 
 use super::error::{EncoderError, TensorContext};
 use super::image::{ImagePreprocessor, PixelValues};
-use super::weights::{expected, load_strict, random, WeightFiles};
+use super::weights::{expected_tensors, load_random, load_strict, WeightFiles};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Activation, Conv2d, Conv2dConfig, LayerNorm, Linear, VarBuilder};
 use std::path::Path;
@@ -154,7 +154,7 @@ fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
 
 /// Every tensor of the vision tower, with its shape, named as in the HF checkpoint.
 pub fn expected_weights(cfg: &VisionConfig) -> Vec<(String, Vec<usize>)> {
-    expected(|vb| VisionTransformer::new(cfg, vb.pp("vision_model")).ctx("siglip"))
+    expected_tensors(|vb| SiglipVision::build(cfg, vb, &Device::Cpu, DType::F32))
 }
 
 /// Names the strict check answers for: the vision tower, minus the pooling head RDT does not use.
@@ -347,7 +347,7 @@ impl SiglipVision {
     ) -> Result<Self, EncoderError> {
         validate(config)?;
         check_device(device, dtype)?;
-        random(seed, dtype, device, |vb| {
+        load_random(seed, dtype, device, |vb| {
             Self::build(config, vb, device, dtype)
         })
     }

@@ -7,7 +7,7 @@
 //! `encoder.final_layer_norm`), so `google/t5-v1_1-xxl` safetensors load strictly.
 
 use super::error::{EncoderError, TensorContext};
-use super::weights::{expected, load_strict, random, WeightFiles};
+use super::weights::{expected_tensors, load_random, load_strict, WeightFiles};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Activation, Embedding, Linear, VarBuilder};
 use std::path::Path;
@@ -130,7 +130,7 @@ impl T5Config {
 
 /// Every encoder tensor with its shape, in HF names, as the encoder asks for them.
 pub fn expected_weights(cfg: &T5Config) -> Vec<(String, Vec<usize>)> {
-    expected(|vb| T5Encoder::build(cfg, vb, "shared", &Device::Cpu, DType::F32))
+    expected_tensors(|vb| T5Encoder::build(cfg, vb, "shared", &Device::Cpu, DType::F32))
 }
 
 /// The strict check covers the encoder and its token embedding; a full encoder-decoder
@@ -239,7 +239,7 @@ impl T5Encoder {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, EncoderError> {
-        random(seed, dtype, device, |vb| {
+        load_random(seed, dtype, device, |vb| {
             Self::build(config, vb, "shared", device, dtype)
         })
     }

@@ -69,7 +69,7 @@ pub(crate) fn load_strict<T>(
 }
 
 /// Builds a model with seeded random weights (per tensor name, as for RDT).
-pub(crate) fn random<T>(
+pub(crate) fn load_random<T>(
     seed: u64,
     dtype: DType,
     device: &Device,
@@ -81,7 +81,7 @@ pub(crate) fn random<T>(
 
 /// Every tensor `build` asks for, with its shape, in the order asked: what a checkpoint must hold.
 /// A build that fails lists what it asked for up to the failure.
-pub(crate) fn expected<T>(
+pub(crate) fn expected_tensors<T>(
     build: impl FnOnce(VarBuilder) -> Result<T, EncoderError>,
 ) -> Vec<(String, Vec<usize>)> {
     let vs = VarStore::shapes_only(DType::F32, &Device::Cpu);
