@@ -291,7 +291,9 @@ impl Init {
     /// dimension, vectors named `*.weight` (norm gains) `NormWeight`, other vectors `Bias`.
     pub fn from_shape(name: &str, shape: &[usize]) -> Init {
         match shape {
-            [_, rest @ ..] if !rest.is_empty() => Init::FanIn(rest.iter().product::<usize>().max(1)),
+            [_, rest @ ..] if !rest.is_empty() => {
+                Init::FanIn(rest.iter().product::<usize>().max(1))
+            }
             _ if name.ends_with(".weight") => Init::NormWeight,
             _ => Init::Bias,
         }
@@ -469,10 +471,7 @@ impl VarStore {
     /// unexpected and mis-shaped tensor. For recorded random weights: returns them in the order
     /// built; for [`VarStore::shapes_only`], the placeholders (empty otherwise).
     pub fn finish(self) -> Result<Vec<(String, Tensor)>> {
-        let backing = self
-            .backing
-            .into_inner()
-            .unwrap_or_else(|p| p.into_inner());
+        let backing = self.backing.into_inner().unwrap_or_else(|p| p.into_inner());
         match backing {
             Backing::Random(r) => Ok(r.produced),
             Backing::Shapes(asked) => Ok(asked),
@@ -518,7 +517,12 @@ impl SimpleBackend for Backend<'_> {
             .to_device(dev)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         // Strictness needs the shape a module expects; our modules always give it.
         candle_core::bail!("tensor `{name}` asked for without a shape")
     }
@@ -697,13 +701,18 @@ mod tests {
     #[test]
     fn var_builder_requests_are_checked_like_var_paths() {
         let vs = VarStore::from_dict(
-            dict(&[("m.w", &[2, 3]), ("m.b", &[4]), ("text.w", &[1])]).retain(|n| n.starts_with("m.")),
+            dict(&[("m.w", &[2, 3]), ("m.b", &[4]), ("text.w", &[1])])
+                .retain(|n| n.starts_with("m.")),
             DType::F32,
             &Device::Cpu,
         );
         let vb = vs.var_builder().pp("m");
         assert_eq!(vb.get((2, 3), "w").unwrap().dims(), &[2, 3]);
-        assert_eq!(vb.get(3, "b").unwrap().dims(), &[3], "a placeholder of the asked shape");
+        assert_eq!(
+            vb.get(3, "b").unwrap().dims(),
+            &[3],
+            "a placeholder of the asked shape"
+        );
         vb.get(5, "c").unwrap();
         drop(vb);
         match vs.finish() {
@@ -719,7 +728,10 @@ mod tests {
     #[test]
     fn shapes_only_lists_what_was_asked_for() {
         let vs = VarStore::shapes_only(DType::F32, &Device::Cpu);
-        vs.root().pp("a").get("w", &[1 << 20, 1 << 10], Init::FanIn(1)).unwrap();
+        vs.root()
+            .pp("a")
+            .get("w", &[1 << 20, 1 << 10], Init::FanIn(1))
+            .unwrap();
         vs.var_builder().get(7, "b").unwrap();
         let asked: Vec<_> = vs
             .finish()

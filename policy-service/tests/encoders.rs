@@ -207,9 +207,7 @@ fn tiny_siglip_config() -> siglip::VisionConfig {
     siglip::parse_vision_config(&golden_meta("siglip_config")).unwrap()
 }
 
-fn load_siglip(
-    cfg: &siglip::VisionConfig,
-) -> Result<SiglipVision, EncoderError> {
+fn load_siglip(cfg: &siglip::VisionConfig) -> Result<SiglipVision, EncoderError> {
     let w = WeightFiles::open(&[golden_path()]).unwrap();
     SiglipVision::load(cfg, w, "siglip.weights.", &Device::Cpu, DType::F32)
 }

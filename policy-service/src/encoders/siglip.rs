@@ -171,7 +171,11 @@ fn linear(vb: VarBuilder, d_in: usize, d_out: usize) -> candle_core::Result<Line
 }
 
 fn layer_norm(vb: VarBuilder, d: usize, eps: f64) -> candle_core::Result<LayerNorm> {
-    Ok(LayerNorm::new(vb.get(d, "weight")?, vb.get(d, "bias")?, eps))
+    Ok(LayerNorm::new(
+        vb.get(d, "weight")?,
+        vb.get(d, "bias")?,
+        eps,
+    ))
 }
 
 /// `SiglipAttention`: multi-head self-attention, scores scaled by `1/sqrt(head_dim)`.
@@ -206,7 +210,11 @@ impl Attention {
                 .transpose(1, 2)?
                 .contiguous()
         };
-        let (q, k, v) = (heads(&self.q_proj)?, heads(&self.k_proj)?, heads(&self.v_proj)?);
+        let (q, k, v) = (
+            heads(&self.q_proj)?,
+            heads(&self.k_proj)?,
+            heads(&self.v_proj)?,
+        );
         let scores = (q.matmul(&k.t()?)? * self.scale)?;
         let probs = candle_nn::ops::softmax_last_dim(&scores)?;
         let att = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h))?;
@@ -240,7 +248,9 @@ impl EncoderLayer {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = (x + self.self_attn.forward(&self.layer_norm1.forward(x)?)?)?;
         let y = self.layer_norm2.forward(&x)?;
-        let y = self.fc2.forward(&self.act.forward(&self.fc1.forward(&y)?)?)?;
+        let y = self
+            .fc2
+            .forward(&self.act.forward(&self.fc1.forward(&y)?)?)?;
         y + x
     }
 }

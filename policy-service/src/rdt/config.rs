@@ -156,7 +156,8 @@ impl TryFrom<String> for AdaptorKind {
     type Error = String;
 
     fn try_from(s: String) -> Result<Self, String> {
-        AdaptorKind::parse(&s).ok_or_else(|| format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)"))
+        AdaptorKind::parse(&s)
+            .ok_or_else(|| format!("unknown adaptor `{s}` (linear or mlp<N>x_gelu)"))
     }
 }
 
@@ -505,13 +506,19 @@ impl SchedulerJson {
             key: key.into(),
             problem,
         };
-        if let Some(v) = self.beta_schedule.filter(|v| v.as_str() != Some("squaredcos_cap_v2")) {
+        if let Some(v) = self
+            .beta_schedule
+            .filter(|v| v.as_str() != Some("squaredcos_cap_v2"))
+        {
             return Err(invalid(
                 "noise_scheduler.beta_schedule",
                 format!("only squaredcos_cap_v2 is implemented, got {v}"),
             ));
         }
-        if let Some(v) = self.prediction_type.filter(|v| v.as_str() != Some("sample")) {
+        if let Some(v) = self
+            .prediction_type
+            .filter(|v| v.as_str() != Some("sample"))
+        {
             return Err(invalid(
                 "noise_scheduler.prediction_type",
                 format!("only `sample` is implemented, got {v}"),
@@ -567,7 +574,11 @@ fn deserialize<'de, T: Deserialize<'de>>(
             },
             None => ConfigError::Invalid {
                 origin: origin.into(),
-                key: if path.is_empty() { "<root>".into() } else { path },
+                key: if path.is_empty() {
+                    "<root>".into()
+                } else {
+                    path
+                },
                 problem,
             },
         }

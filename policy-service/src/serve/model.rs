@@ -9,6 +9,7 @@ use super::config::{parse_device, DeviceName, LanguageKind, ServeConfig};
 use super::request::{FramePixels, PreparedRequest};
 use super::small;
 use super::status::CacheCounts;
+use crate::encoders::siglip::VisionConfig;
 use crate::encoders::{
     self, CachedInstructionEncoder, EncoderError, Frame as ImageFrame, FrameSource, ImageEncoder,
     ImagePreprocessor, InstructionEncoder, PrecomputedEmbeddings, SiglipVision, T5Encoder,
@@ -19,7 +20,6 @@ use crate::rdt::{
     RunnerOptions,
 };
 use candle_core::{DType, Device, Tensor};
-use crate::encoders::siglip::VisionConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

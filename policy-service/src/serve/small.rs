@@ -6,9 +6,9 @@
 //! untrained noise and every status says so; what it shows is the system: the wire protocol,
 //! the caches, batching and latency, on a laptop CPU, with the same code paths that serve RDT-1B.
 
+use crate::encoders::siglip::VisionConfig;
 use crate::encoders::{EncoderError, T5Config, T5Tokenizer};
 use crate::rdt::config::{PosEntry, PosSize, RunnerConfig};
-use crate::encoders::siglip::VisionConfig;
 
 /// The name that selects this model in `model.config`, `vision.config` and `--random-weights`.
 pub const NAME: &str = "small";
