@@ -42,12 +42,10 @@ pub enum EncoderError {
         reason: String,
     },
     /// A weight file does not match the model it is loaded into.
-    #[error("weights {origin} of {model} do not match:{}", describe_mismatch(.missing, .unexpected, .mismatched))]
+    #[error("weights of {model} do not match:{}", describe_mismatch(.missing, .unexpected, .mismatched))]
     Weights {
         /// The model being loaded (`siglip vision tower`, `t5 encoder`).
         model: &'static str,
-        /// The weight files.
-        origin: String,
         /// Tensors the model needs that the file lacks.
         missing: Vec<String>,
         /// Tensors in the model's namespace that the model does not have.
@@ -57,7 +55,7 @@ pub enum EncoderError {
     },
     /// A tensor of a weight file that cannot be read.
     #[error(transparent)]
-    WeightFile(crate::weights::WeightsError),
+    WeightFile(Box<crate::weights::WeightsError>),
     /// A file that cannot be read or has the wrong layout.
     #[error("{}: {reason}", .path.display())]
     File {

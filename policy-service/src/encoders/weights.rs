@@ -97,11 +97,10 @@ fn mismatch(model: &'static str, e: WeightsError) -> EncoderError {
     match e {
         WeightsError::Mismatch(m) => EncoderError::Weights {
             model,
-            origin: m.origin,
             missing: m.missing,
             unexpected: m.unexpected,
             mismatched: m.mis_shaped,
         },
-        other => EncoderError::WeightFile(other),
+        other => EncoderError::WeightFile(Box::new(other)),
     }
 }
