@@ -6,3 +6,4 @@ pub mod kernels;
 pub mod rdt;
 pub mod serve;
 pub mod verify;
+pub mod weights;
