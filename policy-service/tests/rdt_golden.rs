@@ -6,12 +6,12 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use policy_service::rdt::weights::WeightsError;
 use policy_service::rdt::{
     Conditions, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig, RunnerOptions,
     StateDict,
 };
 use policy_service::verify::{self, GoldenFile};
+use policy_service::weights::WeightsError;
 
 fn repo_golden() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden")

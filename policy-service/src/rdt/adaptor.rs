@@ -6,8 +6,8 @@ use candle_core::Tensor;
 use super::config::AdaptorKind;
 use super::error::Result;
 use super::linear::Linear;
-use super::weights::VarPath;
 use crate::kernels::{Act, Gemm};
+use crate::weights::VarPath;
 
 /// `nn.Linear`, or `nn.Sequential(Linear, GELU(tanh), Linear, ...)` with Linear at indices 0, 2, 4...
 #[derive(Debug, Clone)]

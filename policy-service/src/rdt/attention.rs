@@ -12,9 +12,9 @@ use super::config::RdtConfig;
 use super::error::{InputError, Result};
 use super::linear::Linear;
 use super::norm::RmsNorm;
-use super::weights::VarPath;
 use crate::kernels::cpu::{self, Heads, PackedKv, Segment};
 use crate::kernels::{Act, Gemm};
+use crate::weights::VarPath;
 
 /// softmax(q k^T * scale + bias) v over (B, heads, N, hd) tensors, with candle ops. Half-precision
 /// inputs are computed in f32 and cast back, as torch's SDPA accumulates in float.

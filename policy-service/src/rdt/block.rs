@@ -8,8 +8,8 @@ use super::config::RdtConfig;
 use super::error::Result;
 use super::linear::Linear;
 use super::norm::RmsNorm;
-use super::weights::VarPath;
 use crate::kernels::{Act, Gemm};
+use crate::weights::VarPath;
 
 /// timm `Mlp`: fc1 -> GELU(tanh) -> fc2. RDT uses hidden = in (ratio 1, not 4).
 #[derive(Debug, Clone)]

@@ -9,8 +9,8 @@ use candle_core::{DType, Device, Tensor};
 use super::config::{PosEntry, PosSize, RdtConfig};
 use super::error::Result;
 use super::linear::Linear;
-use super::weights::VarPath;
 use crate::kernels::Gemm;
+use crate::weights::VarPath;
 
 /// Width of the sinusoid fed to the embedder MLP.
 pub const FREQ_EMBED_DIM: usize = 256;

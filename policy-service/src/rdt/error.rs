@@ -4,7 +4,7 @@
 //! answered with a precise message instead of a panic.
 
 use super::config::ConfigError;
-use super::weights::WeightsError;
+use crate::weights::WeightsError;
 
 /// Something about the caller's inputs that the model cannot run with.
 #[derive(Debug, thiserror::Error)]

@@ -8,10 +8,10 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 
 use super::error::{InputError, RdtError, Result};
-use super::weights::{Init, VarPath};
 use crate::kernels::cpu;
 use crate::kernels::packed::{self, PackedWeights};
 use crate::kernels::{Act, Gemm, WeightRef};
+use crate::weights::{Init, VarPath};
 
 #[derive(Debug, Clone)]
 enum Weight {

@@ -3,7 +3,7 @@
 //! strictly and match to f32 precision.
 //!
 //! - [`config`]: sizes and the JSON formats they come in.
-//! - [`weights`] (the crate's [`crate::weights`], shared with the encoders): safetensors /
+//! - Weights come through [`crate::weights`] (shared with the encoders): safetensors /
 //!   torch-pickle state dicts, strict loading, random init.
 //! - [`model::Rdt`]: the transformer; [`runner::RdtRunner`]: adaptors + sampler (`predict`).
 //! - [`scheduler`]: `squaredcos_cap_v2`, DDPM `add_noise`, DPM-Solver++ 2M.
@@ -24,13 +24,10 @@ pub mod norm;
 pub mod runner;
 pub mod scheduler;
 pub mod trace;
-/// The model modules take their tensors through `super::weights::VarPath`.
-pub use crate::weights;
-
+pub use crate::weights::{StateDict, WeightsError};
 pub use config::{AdaptorKind, NormKind, RdtConfig, RunnerConfig, SchedulerConfig};
 pub use error::{InputError, RdtError};
 pub use frame_cache::{FrameCacheStats, FrameId};
 pub use model::Rdt;
 pub use runner::{Conditions, Frame, ImageInput, InitialNoise, RdtRunner, RunnerOptions};
 pub use trace::Trace;
-pub use weights::{StateDict, WeightsError};

@@ -13,8 +13,8 @@ use super::config::RdtConfig;
 use super::embedding::{cond_pos_embed_init, x_pos_embed_init, TimestepEmbedder};
 use super::error::{check_dims, InputError, Result};
 use super::trace::{record, Trace};
-use super::weights::{Init, VarPath};
 use crate::kernels::GemmPlan;
+use crate::weights::{Init, VarPath};
 
 /// What block `i` cross-attends to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

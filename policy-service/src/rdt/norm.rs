@@ -8,8 +8,8 @@ use candle_core::{DType, Tensor, D};
 
 use super::config::NormKind;
 use super::error::Result;
-use super::weights::{Init, VarPath};
 use crate::kernels::cpu::{self, NormDenominator, NormForm};
+use crate::weights::{Init, VarPath};
 
 /// RDT's eps everywhere.
 pub const EPS: f64 = 1e-6;

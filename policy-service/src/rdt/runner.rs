@@ -21,8 +21,8 @@ use super::frame_cache::{FrameCacheStats, FrameId, FrameKvCache};
 use super::model::{CondKind, PreparedConditions, Rdt};
 use super::scheduler::{DpmSolver, NoiseSchedule};
 use super::trace::{record, Trace};
-use super::weights::{save_safetensors, StateDict, VarPath, VarStore};
 use crate::kernels::{Gemm, GemmPlan};
+use crate::weights::{save_safetensors, StateDict, VarPath, VarStore};
 
 /// Execution options that do not change the model's meaning.
 #[derive(Debug, Clone, Copy)]

@@ -171,7 +171,8 @@ pub fn verify_file(path: &std::path::Path) -> Result<Vec<Check>, VerifyError> {
 /// `RDT.forward` against `outputs.out` and the `trace.*` hooks.
 fn verify_forward(g: &GoldenFile) -> Result<Vec<Check>, VerifyError> {
     use crate::kernels::GemmPlan;
-    use crate::rdt::{weights::VarStore, Rdt, RdtConfig, Trace};
+    use crate::rdt::{Rdt, RdtConfig, Trace};
+    use crate::weights::VarStore;
     let cfg = RdtConfig::from_golden_json(g.meta("rdt_config")?, &format!("{} rdt_config", g.path))
         .map_err(|e| g.rdt_err(e))?;
     let dev = candle_core::Device::Cpu;
