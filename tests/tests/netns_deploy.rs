@@ -692,6 +692,15 @@ fn attack_suite(
     if let Some(mut p) = stack.policy.take() {
         p.stop(Duration::from_secs(3));
     }
+    // The baseline must count a reply the service sent just before it exited: the status that
+    // reports it can still be on the delayed link. Three statuses made after the stop do.
+    let mark = stack.watcher.line_count();
+    wait_until(
+        "three agent statuses after the service stopped",
+        Duration::from_secs(10),
+        Duration::from_millis(50),
+        || (stack.watcher.statuses_after(mark).len() >= 3).then_some(()),
+    )?;
     let before = stack.watcher.last().unwrap_or_default();
     let mut evil = Vec::new();
     for (cert, label) in [("rogue", "evil-rogue"), ("console", "evil-console")] {
