@@ -13,8 +13,8 @@
 //! (network, queueing, decoding, waiting for the tick). The agent's rolling
 //! `rtt_p50_ms`/`rtt_p95_ms` from its last status are shown beside.
 //!
-//! One pass folds the file into an [`accumulate::Accumulator`]; the [`Review`] ([`report`]) is
-//! built from it, printed by [`text`] or as JSON, and drawn by [`plots`].
+//! One pass folds the file into an accumulator (`accumulate.rs`); the [`Review`] (`report.rs`)
+//! is built from it, printed as text (`text.rs`) or as JSON, and drawn as PNGs (`plots.rs`).
 
 mod accumulate;
 mod plots;
