@@ -319,13 +319,21 @@ impl RunnerConfig {
         }
     }
 
+    /// The official preset of that name (`rdt-1b`, `rdt-170m`), if it is one.
+    pub fn preset(name: &str) -> Option<RunnerConfig> {
+        match name {
+            "rdt-1b" => Some(Self::rdt_1b()),
+            "rdt-170m" => Some(Self::rdt_170m()),
+            _ => None,
+        }
+    }
+
     /// `rdt-1b`, `rdt-170m`, or a path to a `config.json`.
     pub fn from_name_or_path(s: &str) -> Result<RunnerConfig, ConfigError> {
-        match s {
-            "rdt-1b" => Ok(Self::rdt_1b()),
-            "rdt-170m" => Ok(Self::rdt_170m()),
-            _ if Path::new(s).is_file() => Self::from_file(Path::new(s)),
-            _ => Err(ConfigError::UnknownModel(s.into())),
+        match Self::preset(s) {
+            Some(cfg) => Ok(cfg),
+            None if Path::new(s).is_file() => Self::from_file(Path::new(s)),
+            None => Err(ConfigError::UnknownModel(s.into())),
         }
     }
 

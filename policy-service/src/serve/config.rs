@@ -20,15 +20,6 @@ pub enum ConfigError {
     Zenoh(#[from] TransportError),
 }
 
-/// The `model.config` values that name a built-in model rather than a file.
-const MODEL_NAMES: [&str; 3] = [super::small::NAME, "rdt-1b", "rdt-170m"];
-/// The `vision.config` values that name a built-in tower rather than a file.
-const VISION_NAMES: [&str; 3] = [
-    super::small::NAME,
-    "so400m-patch14-384",
-    super::small::SO400M_SHAPE,
-];
-
 /// The whole service configuration.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -285,16 +276,18 @@ impl ServeConfig {
     /// Takes every relative path of the config from the folder of `file`. `model.config` and
     /// `vision.config` are paths only when they are not a built-in name.
     fn make_paths_relative_to(&mut self, file: &Path) {
-        let name_or_path = |s: &mut String, names: &[&str]| {
-            if !names.contains(&s.as_str()) {
+        let name_or_path = |s: &mut String, is_builtin: fn(&str) -> bool| {
+            if !is_builtin(s) {
                 *s = relative_to_file(file, Path::new(s.as_str()))
                     .display()
                     .to_string();
             }
         };
-        name_or_path(&mut self.model.config, &MODEL_NAMES);
+        name_or_path(&mut self.model.config, |s| {
+            super::model::builtin_runner_config(s).is_some()
+        });
         if let Some(c) = &mut self.vision.config {
-            name_or_path(c, &VISION_NAMES);
+            name_or_path(c, |s| super::model::builtin_vision_config(s).is_some());
         }
         let paths = [
             &mut self.model.weights,

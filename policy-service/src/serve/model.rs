@@ -378,12 +378,30 @@ fn open_device(name: &str) -> Result<Device, ModelError> {
     }
 }
 
-/// `small`, `rdt-1b`, `rdt-170m` or a `config.json` path.
-fn runner_config(name: &str) -> Result<RunnerConfig, ModelError> {
+/// The built-in model of that name (`small`, `rdt-1b`, `rdt-170m`), if it is one.
+pub(super) fn builtin_runner_config(name: &str) -> Option<RunnerConfig> {
     if name == small::NAME {
-        return Ok(small::runner_config());
+        return Some(small::runner_config());
     }
-    Ok(RunnerConfig::from_name_or_path(name).map_err(RdtError::from)?)
+    RunnerConfig::preset(name)
+}
+
+/// The built-in vision tower of that name (`small`, `so400m-patch14-384`, `so400m-shape`).
+pub(super) fn builtin_vision_config(name: &str) -> Option<VisionConfig> {
+    match name {
+        small::NAME => Some(small::vision_config()),
+        "so400m-patch14-384" => Some(encoders::siglip::so400m_patch14_384()),
+        small::SO400M_SHAPE => Some(small::so400m_shape()),
+        _ => None,
+    }
+}
+
+/// A built-in model name or a `config.json` path.
+fn runner_config(name: &str) -> Result<RunnerConfig, ModelError> {
+    match builtin_runner_config(name) {
+        Some(cfg) => Ok(cfg),
+        None => Ok(RunnerConfig::from_name_or_path(name).map_err(RdtError::from)?),
+    }
 }
 
 /// A checkpoint file, or the file inside a directory in the official layout
@@ -445,14 +463,13 @@ fn load_vision(
     } else {
         "so400m-patch14-384"
     };
-    let mut vcfg: VisionConfig = match v.config.as_deref().unwrap_or(default) {
-        "small" => small::vision_config(),
-        "so400m-patch14-384" => encoders::siglip::so400m_patch14_384(),
-        small::SO400M_SHAPE => small::so400m_shape(),
-        path => {
-            let json = std::fs::read_to_string(path).map_err(|e| ModelError::Config {
+    let name = v.config.as_deref().unwrap_or(default);
+    let mut vcfg: VisionConfig = match builtin_vision_config(name) {
+        Some(cfg) => cfg,
+        None => {
+            let json = std::fs::read_to_string(name).map_err(|e| ModelError::Config {
                 field: "vision.config",
-                message: format!("{path}: {e}"),
+                message: format!("{name}: {e}"),
             })?;
             encoders::siglip::parse_vision_config(&json).map_err(encoder_err("vision.config"))?
         }
