@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use operator_console::live::LiveUpdate;
 use operator_console::tui::app::Screen;
-use operator_console::tui::ui::{gauge, joint_rows, JointRow, UNTRAINED};
+use operator_console::tui::ui::{gauge, joint_rows, JointRow, TRAINED, UNTRAINED};
 use operator_console::tui::{AppEvent, RecordingState};
 use ratatui::style::Color;
 use schemas::embodiment::Embodiment;
@@ -81,9 +81,15 @@ fn policy_panel_is_loud_about_random_weights() {
     let (x, y) = find(&buffer, UNTRAINED).unwrap();
     assert_eq!(buffer[(x, y)].bg, Color::Magenta);
 
-    let trained = text(&render(&sample_app(true), 160, 40));
+    let buffer = render(&sample_app(true), 160, 40);
+    let trained = text(&buffer);
     assert!(!trained.contains("UNTRAINED"), "{trained}");
     assert_shows(&trained, &["Weights  trained"]);
+    // The header says TRAINED, on green, before the model id.
+    let (x, y) = find(&buffer, TRAINED).unwrap();
+    assert_eq!(buffer[(x, y)].bg, Color::Green);
+    let header = trained.lines().find(|l| l.contains(TRAINED)).unwrap();
+    assert!(header.contains("TRAINED  rdt-170m"), "{header}");
 }
 
 #[test]

@@ -32,11 +32,13 @@ impl Mount {
             Mount::Exterior => {
                 let (eye, target) = jittered(
                     Vec3::new(-0.30, 0.0, 0.70),
-                    Vec3::new(0.35, 0.0, 0.0),
+                    Vec3::new(0.31, 0.0, 0.0),
                     Vec3::Z,
                     &jitter[0],
                 );
-                CameraView::look_at(eye, target, Vec3::Z, 60.0, (width, height), 0.05)
+                // 40 degrees frames the cube region with the arm bases in the bottom corners:
+                // a cube is then about 35 px wide at 640 x 480 and 5 px at the policy's 96 px.
+                CameraView::look_at(eye, target, Vec3::Z, 40.0, (width, height), 0.05)
             }
             Mount::Wrist(side) => {
                 let tool = iso_to_mat4(&world.tool_pose(side));

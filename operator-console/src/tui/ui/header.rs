@@ -6,7 +6,7 @@ use ratatui::text::Line;
 use ratatui::widgets::Paragraph;
 use ratatui::Frame;
 
-use super::widgets::{mode_span, untrained_span};
+use super::widgets::{mode_span, trained_span, untrained_span};
 use crate::tui::app::App;
 
 pub(super) fn draw(frame: &mut Frame, area: Rect, app: &App) {
@@ -33,7 +33,7 @@ pub(super) fn draw(frame: &mut Frame, area: Rect, app: &App) {
         spans.push(format!("  policy {name} ").into());
         match &view.status {
             Some(s) if !s.trained => spans.push(untrained_span()),
-            Some(s) => spans.push(s.model_id.clone().green()),
+            Some(s) => spans.extend([trained_span(), format!(" {}", s.model_id).green()]),
             None => spans.push("(no status)".dark_gray()),
         }
     }

@@ -25,7 +25,7 @@ use widgets::estop_label;
 
 pub use joints::{gauge, joint_rows, JointRow};
 pub use recording::{fmt_bytes, fmt_duration};
-pub use widgets::UNTRAINED;
+pub use widgets::{TRAINED, UNTRAINED};
 
 /// Below this size only the e-stop reminder is drawn.
 pub const MIN_WIDTH: u16 = 60;

@@ -9,6 +9,8 @@ use schemas::messages::{AgentStatus, Mode, Severity};
 
 /// The loud marker for a policy running random weights.
 pub const UNTRAINED: &str = "UNTRAINED (random weights)";
+/// The marker for a policy serving trained weights, before its model id.
+pub const TRAINED: &str = "TRAINED";
 
 pub(super) fn estop_label() -> Span<'static> {
     Span::styled(
@@ -63,6 +65,16 @@ pub(super) fn untrained_span() -> Span<'static> {
             .fg(Color::White)
             .bg(Color::Magenta)
             .add_modifier(Modifier::BOLD | Modifier::SLOW_BLINK),
+    )
+}
+
+pub(super) fn trained_span() -> Span<'static> {
+    Span::styled(
+        format!(" {TRAINED} "),
+        Style::new()
+            .fg(Color::Black)
+            .bg(Color::Green)
+            .add_modifier(Modifier::BOLD),
     )
 }
 
