@@ -160,12 +160,99 @@ impl Recorded {
             .find(|e| !e.is_empty())
     }
 
+    /// Whether the file's `episode` record (written by `collect` and `eval`) marks it failed.
+    pub fn failed_episode(&self) -> bool {
+        self.metadata
+            .get(crate::collect::EPISODE_METADATA)
+            .and_then(|m| m.get("success"))
+            .is_some_and(|s| s == "false")
+    }
+
     /// The control rate the agent reported.
-    fn control_hz(&self) -> Option<f32> {
+    pub fn control_hz(&self) -> Option<f32> {
         self.statuses
             .iter()
             .map(|(_, s)| s.rate_hz)
             .find(|&r| r.is_finite() && r > 0.0)
+    }
+
+    /// Every `stride`-th tick the agent ran a policy (or the expert) with an instruction in
+    /// force, as the agent asked the policy about it: the request it would have sent and the
+    /// commands it executed next. Ticks that give none are counted in `report` under a reason,
+    /// and the `t` frames' lag behind their tick is summarised there.
+    pub fn ticks(
+        &self,
+        embodiment: &Embodiment,
+        control_hz: f32,
+        stride: usize,
+        report: &mut SessionReport,
+    ) -> Vec<RecordedTick> {
+        let mut lags: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+        let mut out = Vec::new();
+        let mut kept = 0usize;
+        for seg in running_segments(self, report) {
+            for k in seg.clone() {
+                let stamp = self.commands[k].0;
+                let Some(state) = Recorded::at(&self.states, stamp) else {
+                    *report
+                        .skipped
+                        .entry(SkipReason::NoState.name())
+                        .or_default() += 1;
+                    continue;
+                };
+                let status = Recorded::at(&self.statuses, stamp);
+                let instruction = status.map(|s| s.instruction.clone()).unwrap_or_default();
+                if instruction.is_empty() {
+                    *report
+                        .skipped
+                        .entry(SkipReason::NoInstruction.name())
+                        .or_default() += 1;
+                    continue;
+                }
+                if !kept.is_multiple_of(stride.max(1)) {
+                    kept += 1;
+                    *report.skipped.entry(SkipReason::Stride.name()).or_default() += 1;
+                    continue;
+                }
+                kept += 1;
+                let executed: Vec<f32> = (0..HORIZON)
+                    .flat_map(|i| {
+                        let j = (k + i).min(seg.end - 1);
+                        self.commands[j].1.position.clone()
+                    })
+                    .collect();
+                let images = frames_at(self, embodiment, stamp, &mut lags);
+                out.push(RecordedTick {
+                    index: k,
+                    request: InferenceRequest {
+                        header: Some(Header::new(&self.robot, k as u64, stamp)),
+                        request_id: k as u64 + 1,
+                        embodiment: embodiment.name.clone(),
+                        state: state.clone(),
+                        state_stamp_ns: stamp,
+                        control_hz,
+                        instruction,
+                        images,
+                        ..Default::default()
+                    },
+                    executed,
+                });
+            }
+        }
+        report.frame_lag_ms = lags
+            .into_iter()
+            .map(|(cam, v)| {
+                let q = schemas::stats::quantiles(&v, &[0.5, 1.0]).unwrap_or_default();
+                (
+                    cam,
+                    (
+                        q.first().copied().unwrap_or(0.0),
+                        q.get(1).copied().unwrap_or(0.0),
+                    ),
+                )
+            })
+            .collect();
+        out
     }
 
     /// The newest entry of `series` stamped at or before `t`.
@@ -173,6 +260,18 @@ impl Recorded {
         let n = series.partition_point(|(s, _)| *s <= t);
         n.checked_sub(1).map(|i| &series[i].1)
     }
+}
+
+/// One recorded tick: what the agent would have asked the policy, and what it then did.
+#[derive(Debug, Clone)]
+pub struct RecordedTick {
+    /// Index of the tick's command in the session.
+    pub index: usize,
+    /// The request the agent's requester would have sent at this tick.
+    pub request: InferenceRequest,
+    /// The next [`HORIZON`] commands executed, native joint order (`HORIZON x dof`), the tail
+    /// past the end of the running segment repeating the last command.
+    pub executed: Vec<f32>,
 }
 
 /// Why a recorded tick gave no sample (counted, never silent).
@@ -188,6 +287,9 @@ pub enum SkipReason {
     NoInstruction,
     /// `stride` left it out.
     Stride,
+    /// The file's `episode` record says the episode failed: a failed demonstration does not
+    /// teach the task.
+    FailedEpisode,
 }
 
 impl SkipReason {
@@ -198,6 +300,7 @@ impl SkipReason {
             SkipReason::NoState => "no_state",
             SkipReason::NoInstruction => "no_instruction",
             SkipReason::Stride => "stride",
+            SkipReason::FailedEpisode => "failed_episode",
         }
     }
 }
@@ -354,70 +457,34 @@ impl SampleBuilder {
             ticks: rec.commands.len(),
             ..SessionReport::default()
         };
-        let mut lags: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-        let segments = running_segments(&rec, &mut report);
+        if rec.failed_episode() {
+            report
+                .skipped
+                .insert(SkipReason::FailedEpisode.name(), rec.commands.len());
+            return Ok(SessionSamples {
+                report,
+                samples: Vec::new(),
+            });
+        }
         let mut pending = Vec::new();
-        let mut kept = 0usize;
-        for seg in segments {
-            for k in seg.clone() {
-                let stamp = &rec.commands[k].0;
-                let Some(state) = Recorded::at(&rec.states, *stamp) else {
-                    *report
-                        .skipped
-                        .entry(SkipReason::NoState.name())
-                        .or_default() += 1;
-                    continue;
-                };
-                let status = Recorded::at(&rec.statuses, *stamp);
-                let instruction = status.map(|s| s.instruction.clone()).unwrap_or_default();
-                if instruction.is_empty() {
-                    *report
-                        .skipped
-                        .entry(SkipReason::NoInstruction.name())
-                        .or_default() += 1;
-                    continue;
-                }
-                if !kept.is_multiple_of(self.stride.max(1)) {
-                    kept += 1;
-                    *report.skipped.entry(SkipReason::Stride.name()).or_default() += 1;
-                    continue;
-                }
-                kept += 1;
-                let native: Vec<f32> = (0..HORIZON)
-                    .flat_map(|i| {
-                        let j = (k + i).min(seg.end - 1);
-                        rec.commands[j].1.position.clone()
-                    })
-                    .collect();
-                let actions = embodiment
-                    .native_to_unified_chunk(&native)
-                    .map_err(|e| content(format!("commands at {stamp} ns: {e}")))?;
-                let images = frames_at(&rec, &embodiment, *stamp, &mut lags);
-                let req = InferenceRequest {
-                    header: Some(Header::new(&rec.robot, k as u64, *stamp)),
-                    request_id: k as u64 + 1,
-                    embodiment: name.clone(),
-                    state: state.clone(),
-                    state_stamp_ns: *stamp,
-                    control_hz,
-                    instruction,
-                    images,
-                    ..Default::default()
-                };
-                let request =
-                    self.preparer
-                        .prepare(req, 1, 0)
-                        .map_err(|source| DatasetError::Prepare {
-                            file: path.to_path_buf(),
-                            stamp_ns: *stamp,
-                            source,
-                        })?;
-                pending.push(Pending {
-                    state_mask: request.mask.clone(),
-                    request,
-                    actions,
-                });
-            }
+        for tick in rec.ticks(&embodiment, control_hz, self.stride, &mut report) {
+            let stamp = tick.request.state_stamp_ns;
+            let actions = embodiment
+                .native_to_unified_chunk(&tick.executed)
+                .map_err(|e| content(format!("commands at {stamp} ns: {e}")))?;
+            let request = self
+                .preparer
+                .prepare(tick.request, 1, 0)
+                .map_err(|source| DatasetError::Prepare {
+                    file: path.to_path_buf(),
+                    stamp_ns: stamp,
+                    source,
+                })?;
+            pending.push(Pending {
+                state_mask: request.mask.clone(),
+                request,
+                actions,
+            });
         }
         let mut samples = Vec::with_capacity(pending.len());
         for group in pending.chunks(self.batch.max(1)) {
@@ -436,19 +503,6 @@ impl SampleBuilder {
             }
         }
         report.samples = samples.len();
-        report.frame_lag_ms = lags
-            .into_iter()
-            .map(|(cam, v)| {
-                let q = schemas::stats::quantiles(&v, &[0.5, 1.0]).unwrap_or_default();
-                (
-                    cam,
-                    (
-                        q.first().copied().unwrap_or(0.0),
-                        q.get(1).copied().unwrap_or(0.0),
-                    ),
-                )
-            })
-            .collect();
         Ok(SessionSamples { report, samples })
     }
 }

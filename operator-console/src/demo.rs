@@ -41,11 +41,28 @@ pub struct DemoOptions {
     /// Sim task: `lift_{red,green,blue}_{left,right}` or `handover_right_to_left`.
     pub task: String,
     pub seed: u64,
-    /// A `policy.toml` to serve instead of the small random model (e.g. official weights).
-    pub policy_config: Option<PathBuf>,
+    /// Which policy the demo's service runs.
+    pub policy: DemoPolicy,
     /// Serve the live topics to the Foxglove app.
     pub foxglove_ws: Option<SocketAddr>,
 }
+
+/// The policy a demo serves.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DemoPolicy {
+    /// The policy trained in this repository ([`SHIPPED_POLICY`], see its `MODEL.md`).
+    Shipped,
+    /// The small model with untrained random weights.
+    RandomWeights,
+    /// Any `policy.toml` (a `train` run's, official RDT weights).
+    Config(PathBuf),
+}
+
+/// The shipped policy's serving config, in the source tree this console was built from.
+pub const SHIPPED_POLICY: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../policy-service/models/sim-lift/policy.toml"
+);
 
 /// Why the demo could not run.
 #[derive(Debug, thiserror::Error)]
@@ -54,6 +71,12 @@ pub enum DemoError {
     Ports(std::io::Error),
     #[error("policy config: {0}")]
     PolicyConfig(#[from] ServeConfigError),
+    #[error(
+        "the shipped policy {} is missing (a source checkout has it); \
+         pass --random-weights or --policy-config FILE",
+        .0.display()
+    )]
+    NoShippedPolicy(PathBuf),
     #[error("starting the policy service: {0}")]
     Policy(String),
     #[error("agent config: {0}")]
@@ -168,9 +191,18 @@ pub fn run(options: &DemoOptions) -> Result<Option<DemoSummary>, DemoError> {
         None => default_session_path(Path::new("sessions"), &robot)?,
     };
 
-    let mut serve = match &options.policy_config {
-        Some(path) => ServeConfig::load(path)?,
-        None => ServeConfig::random("demo", policy_service::serve::small::NAME),
+    let mut serve = match &options.policy {
+        DemoPolicy::Shipped => {
+            let path = Path::new(SHIPPED_POLICY);
+            if !path.exists() {
+                return Err(DemoError::NoShippedPolicy(path.to_path_buf()));
+            }
+            ServeConfig::load(path)?
+        }
+        DemoPolicy::Config(path) => ServeConfig::load(path)?,
+        DemoPolicy::RandomWeights => {
+            ServeConfig::random("demo", policy_service::serve::small::NAME)
+        }
     };
     serve.zenoh = ZenohSettings::loopback(Some(policy_port), &[]);
     eprintln!(

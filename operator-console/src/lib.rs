@@ -9,6 +9,8 @@ pub mod dataset;
 pub mod demo;
 #[cfg(feature = "demo")]
 pub mod eval;
+#[cfg(feature = "demo")]
+pub mod eval_open;
 pub mod foxglove_ws;
 pub mod live;
 pub mod plot;

@@ -61,6 +61,40 @@ enum Command {
     /// --policy-config it evaluates the small model with random weights (the baseline row).
     /// Needs the `demo` cargo feature.
     Eval(EvalArgs),
+    /// Score a policy open loop on recorded sessions: each chosen tick's observation (frames,
+    /// state, instruction) is sent to a policy service over Zenoh as the agent would send it,
+    /// and the chunk is compared with the commands the session executed next (MSE and max
+    /// error per joint, MSE per horizon step, gripper agreement); prints a table, writes
+    /// OUT/eval_open.json, horizon.png and joints.png. Needs the `demo` cargo feature.
+    EvalOpen(EvalOpenArgs),
+}
+
+#[derive(Args)]
+#[cfg_attr(not(feature = "demo"), allow(dead_code))]
+struct EvalOpenArgs {
+    /// Session files, or folders of `.mcap` sessions (one embodiment).
+    #[arg(value_name = "SESSION", num_args = 1.., required = true)]
+    sessions: Vec<PathBuf>,
+    /// Start this policy.toml here on a loopback port and score it (instead of --policy).
+    #[arg(long, value_name = "FILE", conflicts_with = "policy")]
+    policy_config: Option<PathBuf>,
+    /// Score a running service: its id, or `any` (reached through --connect).
+    #[arg(long, value_name = "SERVICE", default_value = "any")]
+    policy: String,
+    /// Score every N-th running tick.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    every: usize,
+    /// Per-request timeout, and how long to wait for a service to appear.
+    #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
+    timeout_s: f64,
+    /// Embodiment files besides the built-in ones.
+    #[arg(long, value_name = "FILE")]
+    embodiment: Vec<PathBuf>,
+    /// Output directory: eval_open.json, horizon.png, joints.png.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
 }
 
 #[derive(Args)]
@@ -189,9 +223,12 @@ struct DemoArgs {
     /// Scene seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Serve this policy.toml instead of the small random model (e.g. official RDT weights).
-    #[arg(long, value_name = "FILE")]
+    /// Serve this policy.toml instead of the shipped trained policy (e.g. official RDT weights).
+    #[arg(long, value_name = "FILE", conflicts_with = "random_weights")]
     policy_config: Option<PathBuf>,
+    /// Serve the small model with untrained random weights instead of the shipped policy.
+    #[arg(long)]
+    random_weights: bool,
     /// Write logs here (default: sessions/demo.log with the TUI, stderr when headless).
     #[arg(long, value_name = "FILE")]
     log: Option<PathBuf>,
@@ -385,6 +422,7 @@ fn main() -> anyhow::Result<()> {
         Some(Command::Demo(args)) => demo(args),
         Some(Command::Train(args)) => train(args),
         Some(Command::Eval(args)) => eval(args),
+        Some(Command::EvalOpen(args)) => eval_open(args),
         Some(Command::Collect(args)) => {
             log_to_stderr();
             collect(args)
@@ -585,11 +623,63 @@ fn train(_: TrainArgs) -> anyhow::Result<()> {
 }
 
 #[cfg(not(feature = "demo"))]
+fn eval_open(_: EvalOpenArgs) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this operator-console was built without the `demo` feature (the policy service); \
+         build it with default features"
+    )
+}
+
+#[cfg(not(feature = "demo"))]
 fn eval(_: EvalArgs) -> anyhow::Result<()> {
     anyhow::bail!(
         "this operator-console was built without the `demo` feature (the simulated robot and \
          the policy service); build it with default features"
     )
+}
+
+#[cfg(feature = "demo")]
+fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
+    use operator_console::eval_open::{self, OpenLoopOptions};
+    log_to_stderr();
+    let files = operator_console::dataset::session_files(&args.sessions)?;
+    let timeout = Duration::try_from_secs_f64(args.timeout_s)
+        .with_context(|| format!("--timeout-s {}", args.timeout_s))?;
+    let options = OpenLoopOptions {
+        key: if args.policy == "any" {
+            schemas::keys::ANY_POLICY_INFER.to_string()
+        } else {
+            schemas::keys::policy_infer(&args.policy)?
+        },
+        every: args.every.max(1),
+        timeout,
+        out: Some(args.out.clone()),
+    };
+    let progress = |done: usize, total: usize| {
+        if done % 10 == 0 || done == total {
+            eprint!("\rscored {done}/{total} chunks");
+        }
+        if done == total {
+            eprintln!();
+        }
+    };
+    let report = match &args.policy_config {
+        Some(path) => {
+            let serve = policy_service::serve::ServeConfig::load(path)?;
+            eval_open::run_local(serve, &files, &options, progress)?
+        }
+        None => {
+            let session = args.zenoh.open()?;
+            let embodiments = policy_service::serve::request::Embodiments::load(&args.embodiment)?;
+            eval_open::run(&session, &embodiments, &files, &options, progress)?
+        }
+    };
+    println!("{report}");
+    println!(
+        "wrote {}/eval_open.json, horizon.png, joints.png",
+        args.out.display()
+    );
+    Ok(())
 }
 
 #[cfg(feature = "demo")]
@@ -741,7 +831,11 @@ fn demo(args: DemoArgs) -> anyhow::Result<()> {
         out: args.out,
         task: args.task,
         seed: args.seed,
-        policy_config: args.policy_config,
+        policy: match (args.policy_config, args.random_weights) {
+            (Some(path), _) => operator_console::demo::DemoPolicy::Config(path),
+            (None, true) => operator_console::demo::DemoPolicy::RandomWeights,
+            (None, false) => operator_console::demo::DemoPolicy::Shipped,
+        },
         foxglove_ws: args.foxglove.foxglove_ws,
     };
     if let Some(summary) = operator_console::demo::run(&options)? {

@@ -13,7 +13,7 @@ use policy_service::rdt::RunnerConfig;
 use policy_service::serve::config::{LanguageKind, ServeConfig};
 use policy_service::train::{self, ModelInit, TrainData, TrainError, TrainOptions, TrainReport};
 
-use crate::dataset::{session_files, DatasetError, SampleBuilder, SessionReport};
+use crate::dataset::{session_files, DatasetError, SampleBuilder, SessionReport, SkipReason};
 use crate::plot::{self, Canvas, PlotError, Rect, Series};
 
 /// Layers of the built-in language encoder the trained policies use (the `small` default).
@@ -125,13 +125,23 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     for (i, f) in files.iter().enumerate() {
         let held_out = cmd.val_every_file > 0 && i % cmd.val_every_file == cmd.val_every_file - 1;
         let s = builder.session(f)?;
+        let note = if s
+            .report
+            .skipped
+            .contains_key(SkipReason::FailedEpisode.name())
+        {
+            " (failed episode: not a demonstration)"
+        } else if held_out {
+            " (held out)"
+        } else {
+            ""
+        };
         eprintln!(
-            "dataset {}/{}: {} -> {} samples{}",
+            "dataset {}/{}: {} -> {} samples{note}",
             i + 1,
             files.len(),
             f.display(),
             s.samples.len(),
-            if held_out { " (held out)" } else { "" }
         );
         if embodiment.is_none() && !s.samples.is_empty() {
             embodiment = Some(s.report.embodiment.clone());

@@ -117,3 +117,32 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     assert!(stack.trained());
     assert_eq!(stack.runner_config().model.hidden_size, 64);
 }
+
+#[test]
+fn a_failed_episode_gives_no_samples_and_is_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = CollectOptions {
+        driver: collect::Driver::Expert,
+        tasks: collect::parse_tasks("lift_green_left").unwrap(),
+        episodes_per_task: 1,
+        seed_base: 5,
+        out: dir.path().to_path_buf(),
+        width: 160,
+        height: 120,
+        // The expert needs about 2.5 s: one second makes the episode a timeout.
+        time_limit: Duration::from_secs(1),
+        hold: Duration::from_millis(200),
+    };
+    let records = collect::run(&options, |_| {}).unwrap();
+    assert!(!records[0].success, "{records:?}");
+    let builder = SampleBuilder::new(&encoder_config("small", 7)).unwrap();
+    let s = builder.session(&dir.path().join(&records[0].file)).unwrap();
+    assert!(s.samples.is_empty());
+    assert!(s.report.ticks > 10, "{:?}", s.report);
+    assert_eq!(
+        s.report.skipped.get("failed_episode"),
+        Some(&s.report.ticks),
+        "{:?}",
+        s.report
+    );
+}

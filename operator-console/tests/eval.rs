@@ -56,3 +56,66 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
         .to_string()
         .contains("| lift the green cube with the left arm | 1 | 0 |"));
 }
+
+#[test]
+fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
+    use operator_console::dataset::{Recorded, SessionReport};
+    use operator_console::eval_open::{self, OpenLoopOptions};
+
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let records = collect::run(
+        &CollectOptions {
+            driver: Driver::Expert,
+            tasks: collect::parse_tasks("lift_red_right").unwrap(),
+            episodes_per_task: 1,
+            seed_base: 3,
+            out: demos.clone(),
+            width: 160,
+            height: 120,
+            time_limit: Duration::from_secs(15),
+            hold: Duration::from_millis(500),
+        },
+        |_| {},
+    )
+    .unwrap();
+    let file = demos.join(&records[0].file);
+    let out = dir.path().join("open");
+    let options = OpenLoopOptions {
+        key: String::new(), // run_local asks the service it starts
+        every: 16,
+        timeout: Duration::from_secs(20),
+        out: Some(out.clone()),
+    };
+    let serve = || ServeConfig::random("open-test", policy_service::serve::small::NAME);
+    let files = [file.clone()];
+    let report = eval_open::run_local(serve(), &files, &options, |_, _| {}).unwrap();
+
+    // Every 16th running tick was asked about and scored; none failed.
+    let rec = Recorded::read(&file).unwrap();
+    let aloha = schemas::embodiment::Embodiment::builtin("agilex_aloha").unwrap();
+    let ticks = rec.ticks(&aloha, 25.0, 16, &mut SessionReport::default());
+    assert!(ticks.len() >= 4, "{}", ticks.len());
+    assert_eq!(report.chunks, ticks.len(), "{report:?}");
+    assert!(report.failed.is_empty(), "{:?}", report.failed);
+    assert!(!report.trained);
+    assert_eq!(report.joints.len(), 14);
+    assert_eq!(report.horizon_mse.len(), 64);
+    assert!(report.horizon_mse.iter().all(|v| v.is_finite() && *v > 0.0));
+    assert!(report.mse > 0.0 && report.joints.iter().all(|j| j.max_abs > 0.0));
+    let agreement = report.gripper_agreement.unwrap();
+    assert!((0.0..=1.0).contains(&agreement), "{agreement}");
+
+    // Each tick's noise seed is fixed, so a rerun scores exactly the same.
+    let again = eval_open::run_local(serve(), &files, &options, |_, _| {}).unwrap();
+    assert_eq!(again.mse, report.mse);
+
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("eval_open.json")).unwrap()).unwrap();
+    assert_eq!(json["chunks"], ticks.len());
+    for png in ["horizon.png", "joints.png"] {
+        let bytes = std::fs::read(out.join(png)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{png}");
+    }
+    assert!(report.to_string().contains("| right_gripper |"), "{report}");
+}
