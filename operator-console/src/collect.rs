@@ -26,6 +26,10 @@ use crate::record::{RecordError, RecordOptions, Recorder};
 use crate::zenoh_config::{self, ZenohConfigError};
 
 /// The agent config collection starts from (the sim config shipped with the agent).
+/// Camera resolution of demonstrations, evaluations and the demo (the CLI's defaults): the
+/// policy sees 96 px, and 320 x 240 keeps three cameras' render + JPEG inside the tick.
+pub const CAMERA_SIZE: (u32, u32) = (320, 240);
+
 const SIM_CONFIG: &str = include_str!("../../robot-agent/configs/sim_aloha.toml");
 /// Name of the metadata record each episode file ends with.
 pub const EPISODE_METADATA: &str = "episode";

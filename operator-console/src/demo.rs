@@ -118,6 +118,8 @@ pub struct DemoSummary {
     pub task_success: bool,
     /// The simulator's verdict on the episode (`running`, `success`, `wrong_arm`, `wrong_cube`).
     pub outcome: String,
+    /// Seconds from the start of the run to the verdict (none while still running).
+    pub outcome_at_s: Option<f64>,
     pub recorded_messages: u64,
     pub recorded_bytes: u64,
     pub recorder_drops: u64,
@@ -157,9 +159,13 @@ impl std::fmt::Display for DemoSummary {
             "  control loop      {:.2} Hz, jitter p99 {:.0} us",
             self.loop_hz, self.jitter_p99_us
         )?;
+        let at = self
+            .outcome_at_s
+            .map(|t| format!(" at {t:.1} s"))
+            .unwrap_or_default();
         writeln!(
             f,
-            "  task              {} (success {})",
+            "  task              {}{at} (success {})",
             self.outcome, self.task_success
         )?;
         write!(
@@ -184,6 +190,9 @@ pub fn run(options: &DemoOptions) -> Result<Option<DemoSummary>, DemoError> {
     let BackendConfig::Sim(sim) = &mut agent_config.backend;
     sim.task = options.task.clone();
     sim.seed = options.seed;
+    // The resolution the shipped policy's demonstrations were recorded at (its MODEL.md), which
+    // also keeps three cameras' render + JPEG well inside the tick on a small machine.
+    (sim.width, sim.height) = crate::collect::CAMERA_SIZE;
     agent_config.zenoh = ZenohSettings::loopback(Some(agent_port), &[policy_port]);
     let robot = agent_config.robot_id.clone();
     let out = match &options.out {
@@ -261,9 +270,14 @@ fn run_headless(
     let started = Instant::now();
     let mut warm: Option<(Instant, u64)> = None;
     let mut last_print = Instant::now();
+    let mut outcome_at_s = None;
     while started.elapsed() < options.duration {
         std::thread::sleep(Duration::from_millis(100));
         let status = agent.status();
+        if outcome_at_s.is_none() && !matches!(status.outcome.as_str(), "" | "running") {
+            outcome_at_s = Some(started.elapsed().as_secs_f64());
+            eprintln!("demo: episode {} {}", status.episode_id, status.outcome);
+        }
         if warm.is_none() && status.chunks_accepted > 0 {
             warm = Some((Instant::now(), status.starved_ticks));
         }
@@ -280,14 +294,17 @@ fn run_headless(
     let status = agent.status();
     let report = agent.loop_report();
     let recorded = recorder.stop()?;
-    Ok(summarise(
-        &status,
-        &info,
-        warm.map(|(_, starved)| starved),
-        &recorded.stats,
-        started.elapsed(),
-        report.lateness.quantile_us(0.99) as f32,
-    ))
+    Ok(DemoSummary {
+        outcome_at_s,
+        ..summarise(
+            &status,
+            &info,
+            warm.map(|(_, starved)| starved),
+            &recorded.stats,
+            started.elapsed(),
+            report.lateness.quantile_us(0.99) as f32,
+        )
+    })
 }
 
 fn progress_line(elapsed: Duration, s: &AgentStatus) -> String {
@@ -330,6 +347,7 @@ fn summarise(
         jitter_p99_us,
         task_success: status.task_success,
         outcome: status.outcome.clone(),
+        outcome_at_s: None,
         recorded_messages: recorded.messages,
         recorded_bytes: recorded.bytes,
         recorder_drops: recorded.dropped,

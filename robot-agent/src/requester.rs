@@ -199,13 +199,23 @@ pub fn spawn(
         })
 }
 
+/// A remote string cut to a length an event message can carry.
+fn truncated(s: &str) -> &str {
+    let mut end = s.len().min(200);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    &s[..end]
+}
+
 fn error_kind_name(kind: i32) -> String {
     match ErrorKind::try_from(kind) {
         Ok(k) => k
             .as_str_name()
             .trim_start_matches("ERROR_KIND_")
             .to_ascii_lowercase(),
-        Err(_) => format!("unknown_{kind}"),
+        // A fixed name: a peer must not mint a counter per integer it sends.
+        Err(_) => "unknown".into(),
     }
 }
 
@@ -317,7 +327,8 @@ impl Requester {
                         self.links.counters.incr(&format!("policy_error.{kind}"));
                         let message = format!(
                             "service {:?} refused request {id}: {kind}: {}",
-                            err.service_id, err.message
+                            truncated(&err.service_id),
+                            truncated(&err.message)
                         );
                         self.fail(id, "policy_error", message);
                     }
@@ -451,6 +462,16 @@ impl Requester {
                 format!(
                     "episode {} / instruction {} but the request's were {} / {}",
                     chunk.episode_id, chunk.instruction_id, f.episode_id, f.instruction_id
+                ),
+            ));
+        }
+        if schemas::keys::policy_infer(&chunk.service_id).is_err() {
+            // The id keys per-service statistics and is shown in status: only a real id may.
+            return Some((
+                "service_id",
+                format!(
+                    "service_id {:?} is not a valid service id",
+                    truncated(&chunk.service_id)
                 ),
             ));
         }

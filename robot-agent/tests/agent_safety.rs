@@ -13,8 +13,8 @@ use schemas::codec;
 use schemas::embodiment::Embodiment;
 use schemas::keys;
 use schemas::messages::{
-    ActionChunk, CommandSource, Control, ControlCommand, Event, EventKind, Header, HeaderSource,
-    InferenceRequest, Instruction, JointCommand, Mode,
+    ActionChunk, CommandSource, Control, ControlCommand, ErrorReply, Event, EventKind, Header,
+    HeaderSource, InferenceRequest, Instruction, JointCommand, Mode,
 };
 use schemas::transport::{free_local_port, ZenohSettings};
 use std::path::Path;
@@ -517,8 +517,9 @@ fn a_dead_control_thread_takes_the_agent_off_the_network() {
 }
 
 /// Item 5: a reply was matched on request_id alone. One whose observation stamp is an hour
-/// ahead (age 0), one at another rate or for another episode, and one far longer than a chunk
-/// are refused, counted, and never executed.
+/// ahead (age 0), one at another rate or for another episode, one with a forged service id and
+/// one far longer than a chunk are refused, counted, and never executed. Item 10: error replies
+/// with unknown kinds are counted under one fixed name.
 #[test]
 fn replies_that_do_not_echo_their_request_are_refused() {
     let robot = "zs_echo";
@@ -546,10 +547,28 @@ fn replies_that_do_not_echo_their_request_are_refused() {
                 episode_id: req.episode_id,
                 ..Default::default()
             };
-            match req.request_id % 4 {
+            match req.request_id % 6 {
                 0 => chunk.state_stamp_ns += 3_600_000_000_000,
                 1 => chunk.control_hz = 50.0,
                 2 => chunk.episode_id += 1,
+                3 => chunk.service_id = format!("{}/x", "s".repeat(5000)),
+                4 => {
+                    // An error kind no build knows, from a peer minting counter names.
+                    let err = ErrorReply {
+                        header: Some(headers.next()),
+                        request_id: req.request_id,
+                        service_id: "m".repeat(10_000),
+                        kind: 1_000_000 + req.request_id as i32,
+                        message: "n".repeat(10_000),
+                        ..Default::default()
+                    };
+                    query
+                        .reply_err(codec::encode(&err))
+                        .encoding(codec::encoding::<ErrorReply>())
+                        .wait()
+                        .unwrap();
+                    return;
+                }
                 _ => {
                     chunk.steps = 4096;
                     chunk.values = std::iter::repeat_n(req.state.clone(), 4096)
@@ -565,13 +584,28 @@ fn replies_that_do_not_echo_their_request_are_refused() {
         })
         .wait()
         .unwrap();
-    wait_for("every kind of mismatch", Duration::from_secs(20), || {
-        ["state_stamp", "control_hz", "context", "too_long"]
-            .iter()
-            .all(|w| agent.counter(&format!("reply_mismatch.{w}")) > 0)
+    wait_for("every kind of mismatch", Duration::from_secs(30), || {
+        [
+            "state_stamp",
+            "control_hz",
+            "context",
+            "service_id",
+            "too_long",
+        ]
+        .iter()
+        .all(|w| agent.counter(&format!("reply_mismatch.{w}")) > 0)
+            && agent.counter("policy_error.unknown") >= 2
     });
     assert_eq!(agent.counter("chunk_accepted"), 0, "{:?}", agent.counters());
-    assert!(agent.counter("request_failed.bad_reply") >= 4);
+    assert!(agent.counter("request_failed.bad_reply") >= 5);
+    // Item 10: remote strings and integers never become counter names.
+    for c in agent.counters() {
+        let name = &c.name;
+        assert!(
+            name.len() < 64 && !name.contains("sss") && !name.contains("100000"),
+            "{name}"
+        );
+    }
     drop(q);
     agent.stop();
 }
