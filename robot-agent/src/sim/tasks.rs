@@ -10,7 +10,6 @@ use super::SimError;
 use crate::robot::TaskOutcome;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::f64::consts::FRAC_PI_4;
 
 /// Height above its resting place a cube must reach to count as lifted.
 pub const LIFT_HEIGHT: f64 = 0.05;
@@ -19,6 +18,10 @@ pub const MIN_SEPARATION: f64 = 0.09;
 /// Where cubes start, world frame (x range, y range): in front of and between the arm bases,
 /// where both arms reach every cube with a top-down grasp.
 pub const CUBE_REGION: ((f64, f64), (f64, f64)) = ((0.22, 0.40), (-0.15, 0.15));
+/// Cube yaw range (rad, either way; about 8 degrees): inside the fingers' grasp tolerance (a
+/// span of at most 1.2 cube widths, about 11 degrees off a face), because at the policy's 96 px
+/// a cube is 5 px and its yaw cannot be seen. The expert still aligns the wrist.
+pub const CUBE_YAW: f64 = 0.14;
 
 /// A simulated task with an outcome predicate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -179,7 +182,7 @@ pub fn scene(seed: u64) -> Scene {
                 color,
                 x: rng.random_range(x0..x1),
                 y: rng.random_range(y0..y1),
-                yaw: rng.random_range(-FRAC_PI_4..FRAC_PI_4),
+                yaw: rng.random_range(-CUBE_YAW..CUBE_YAW),
             };
             let clear = placed
                 .iter()
