@@ -42,6 +42,9 @@ impl Rejection {
     }
 }
 
+/// The schema of camera frames, the bulk of a session.
+pub const CAMERA_TYPE: &str = "foxglove.CompressedImage";
+
 /// A sample ready for the disk thread.
 #[derive(Debug, Clone)]
 pub struct Entry {
@@ -136,7 +139,7 @@ pub fn classify(sample: RawSample<'_>) -> Result<Entry, Rejection> {
         type_name,
         message: e.to_string(),
     };
-    let header = if type_name == "foxglove.CompressedImage" {
+    let header = if type_name == CAMERA_TYPE {
         let image =
             <ImageStampOnly as prost::Message>::decode(&sample.payload[..]).map_err(malformed)?;
         // Agents attach the protocol header to frames (Foxglove's schema has no room for it).

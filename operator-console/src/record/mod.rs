@@ -151,6 +151,7 @@ pub(crate) struct Shared {
     queued: AtomicUsize,
     queued_bytes: AtomicUsize,
     queue_bytes_cap: usize,
+    queue_messages_cap: usize,
     writer_cpu_ns: AtomicU64,
     rejected: Mutex<BTreeMap<String, u64>>,
     error: Mutex<Option<String>>,
@@ -202,8 +203,22 @@ impl Feed {
             }
         };
         let len = entry.data.len();
+        // Camera frames may fill only part of the queue: the rest stays free for commands,
+        // controls, events and chunks, so a burst of frames never costs an e-stop its record.
+        let (byte_cap, message_cap) = if entry.type_name == ingest::CAMERA_TYPE {
+            (
+                self.shared.queue_bytes_cap / 4 * 3,
+                self.shared.queue_messages_cap / 4 * 3,
+            )
+        } else {
+            (self.shared.queue_bytes_cap, self.shared.queue_messages_cap)
+        };
+        if self.shared.queued.load(Ordering::Relaxed) >= message_cap {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            return Err(Rejection::QueueFull);
+        }
         let before = self.shared.queued_bytes.fetch_add(len, Ordering::Relaxed);
-        if before + len > self.shared.queue_bytes_cap {
+        if before + len > byte_cap {
             self.shared.queued_bytes.fetch_sub(len, Ordering::Relaxed);
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
             return Err(Rejection::QueueFull);
@@ -282,6 +297,7 @@ impl Recorder {
             queued: AtomicUsize::new(0),
             queued_bytes: AtomicUsize::new(0),
             queue_bytes_cap: options.queue_bytes,
+            queue_messages_cap: options.queue_messages.max(1),
             writer_cpu_ns: AtomicU64::new(0),
             rejected: Mutex::new(BTreeMap::new()),
             error: Mutex::new(None),
@@ -580,5 +596,63 @@ impl DiskThread {
             _ => {}
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use schemas::codec;
+    use schemas::messages::{Control, ControlCommand, Header};
+
+    /// Issue 12 item 11: with the disk thread stalled, camera frames fill their share of the
+    /// queue and are dropped after it; an e-stop still gets in.
+    #[test]
+    fn camera_frames_leave_room_for_an_estop() {
+        let (tx, _rx) = mpsc::sync_channel(8);
+        let feed = Feed {
+            shared: Arc::new(Shared {
+                file: PathBuf::from("unused.mcap"),
+                started: Instant::now(),
+                received: AtomicU64::new(0),
+                dropped: AtomicU64::new(0),
+                written: AtomicU64::new(0),
+                chunks: AtomicU64::new(0),
+                bytes: Arc::new(AtomicU64::new(0)),
+                queued: AtomicUsize::new(0),
+                queued_bytes: AtomicUsize::new(0),
+                queue_bytes_cap: 1 << 20,
+                queue_messages_cap: 8,
+                writer_cpu_ns: AtomicU64::new(0),
+                rejected: Mutex::new(BTreeMap::new()),
+                error: Mutex::new(None),
+            }),
+            tx,
+        };
+        let frame = codec::encode(&foxglove::messages::CompressedImage {
+            format: "jpeg".into(),
+            data: vec![0xff, 0xd8, 0xff, 0xd9].into(),
+            ..Default::default()
+        });
+        let accepted = (0..20)
+            .filter(|_| {
+                feed.offer(ingest::RawSample::trusted(
+                    "rdt/r1/cam/exterior",
+                    &frame,
+                    None,
+                ))
+                .is_ok()
+            })
+            .count();
+        assert_eq!(accepted, 6, "frames may take 3/4 of 8 slots");
+        assert_eq!(feed.shared.dropped.load(Ordering::Relaxed), 14);
+        let estop = codec::encode(&Control {
+            header: Some(Header::new("console", 1, 5)),
+            command: ControlCommand::Estop as i32,
+        });
+        for _ in 0..2 {
+            feed.offer(ingest::RawSample::trusted("rdt/r1/control", &estop, None))
+                .unwrap();
+        }
     }
 }
