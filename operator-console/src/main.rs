@@ -521,6 +521,12 @@ fn record(args: RecordArgs) -> anyhow::Result<()> {
     let deadline = duration.map(|d| Instant::now() + d);
     loop {
         let s = recorder.stats();
+        if let Some(e) = &s.error {
+            // The disk thread stopped (a full disk, a failed write): stop saying "recording";
+            // stop() below returns the error, so the exit code is non-zero.
+            eprintln!("recording {} FAILED: {e}", s.file.display());
+            break;
+        }
         eprintln!(
             "recording {}: {} messages, {:.1} MB, {:.0} s, {} dropped",
             s.file.display(),
