@@ -160,6 +160,20 @@ impl Recorded {
             .find(|e| !e.is_empty())
     }
 
+    /// How far each joint was commanded over the session: the sum of |change| between
+    /// consecutive commands, native joint order.
+    pub fn commanded_path(&self) -> Vec<f64> {
+        let mut path: Vec<f64> = Vec::new();
+        for pair in self.commands.windows(2) {
+            let (a, b) = (&pair[0].1.position, &pair[1].1.position);
+            path.resize(path.len().max(a.len().min(b.len())), 0.0);
+            for (p, (x, y)) in path.iter_mut().zip(a.iter().zip(b)) {
+                *p += f64::from((y - x).abs());
+            }
+        }
+        path
+    }
+
     /// Whether the file's `episode` record (written by `collect` and `eval`) marks it failed.
     pub fn failed_episode(&self) -> bool {
         self.metadata

@@ -13,7 +13,12 @@ use policy_service::serve::{ServeConfig, Service};
 use schemas::transport::{free_local_port, ZenohSettings};
 use serde::Serialize;
 
+use robot_agent::sim::scene::Side;
+use robot_agent::sim::tasks::Task;
+use schemas::embodiment::{Embodiment, JointKind};
+
 use crate::collect::{self, CollectError, CollectOptions, Driver, EpisodeOutcome, EpisodeRecord};
+use crate::dataset::{DatasetError, Recorded};
 
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +31,8 @@ pub enum EvalError {
     Policy(String),
     #[error("writing {path}: {message}")]
     Write { path: PathBuf, message: String },
+    #[error("reading an episode back: {0}")]
+    Episode(#[from] DatasetError),
 }
 
 /// One row of the table: an instruction's episodes.
@@ -41,6 +48,9 @@ pub struct EvalRow {
     pub median_time_to_success_s: Option<f64>,
     pub safety_interventions_per_min: f64,
     pub starved_ticks: u64,
+    /// Of the two arms' commanded joint motion, the share of the arm the instruction names
+    /// (mean over the episodes, %; lift tasks only): 50 is an instruction-blind policy.
+    pub named_arm_motion_pct: Option<f64>,
 }
 
 /// The whole evaluation.
@@ -72,21 +82,55 @@ pub fn run(
     let result = collect::run(&episodes, progress);
     service.stop();
     let records = result?;
+    let shares = records
+        .iter()
+        .map(|r| named_arm_share(r, &episodes.out))
+        .collect::<Result<Vec<_>, _>>()?;
     let report = EvalReport {
         model_id,
         trained,
-        rows: rows(&records),
+        rows: rows(&records, &shares),
         episodes: records,
     };
     write_json(&episodes.out.join("eval.json"), &report)?;
     Ok(report)
 }
 
+/// The named arm's share of both arms' commanded joint motion in an episode (lift tasks).
+fn named_arm_share(record: &EpisodeRecord, dir: &Path) -> Result<Option<f64>, EvalError> {
+    let Ok(task) = record.task.parse::<Task>() else {
+        return Ok(None);
+    };
+    if task == Task::HandoverRightToLeft {
+        return Ok(None);
+    }
+    let rec = Recorded::read(&dir.join(&record.file))?;
+    let Some(embodiment) = rec
+        .embodiment_name()
+        .and_then(|n| Embodiment::builtin(n).ok())
+    else {
+        return Ok(None);
+    };
+    let path = rec.commanded_path();
+    let arm = |prefix: &str| -> f64 {
+        (embodiment.joints.iter().zip(&path))
+            .filter(|(j, _)| j.kind == JointKind::Revolute && j.name.starts_with(prefix))
+            .map(|(_, p)| p)
+            .sum()
+    };
+    let (left, right) = (arm("left_"), arm("right_"));
+    let named = match task.picker() {
+        Side::Left => left,
+        Side::Right => right,
+    };
+    Ok((left + right > 0.0).then(|| named / (left + right)))
+}
+
 /// Per instruction, in first-seen order, then an `all` row.
-fn rows(records: &[EpisodeRecord]) -> Vec<EvalRow> {
-    let mut by: BTreeMap<usize, (String, Vec<&EpisodeRecord>)> = BTreeMap::new();
+fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
+    let mut by: BTreeMap<usize, (String, Vec<(&EpisodeRecord, Option<f64>)>)> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
-    for r in records {
+    for (k, r) in records.iter().enumerate() {
         let i = match order.iter().position(|o| *o == r.instruction) {
             Some(i) => i,
             None => {
@@ -97,16 +141,22 @@ fn rows(records: &[EpisodeRecord]) -> Vec<EvalRow> {
         by.entry(i)
             .or_insert_with(|| (r.instruction.clone(), Vec::new()))
             .1
-            .push(r);
+            .push((r, shares.get(k).copied().flatten()));
     }
     let mut out: Vec<EvalRow> = by.into_values().map(|(i, rs)| row(i, &rs)).collect();
     if out.len() > 1 {
-        out.push(row("all".into(), &records.iter().collect::<Vec<_>>()));
+        let all: Vec<_> = records
+            .iter()
+            .zip(shares.iter().copied().chain(std::iter::repeat(None)))
+            .collect();
+        out.push(row("all".into(), &all));
     }
     out
 }
 
-fn row(instruction: String, rs: &[&EpisodeRecord]) -> EvalRow {
+fn row(instruction: String, scored: &[(&EpisodeRecord, Option<f64>)]) -> EvalRow {
+    let rs: Vec<&EpisodeRecord> = scored.iter().map(|(r, _)| *r).collect();
+    let shares: Vec<f64> = scored.iter().filter_map(|(_, s)| *s).collect();
     let n = rs.len().max(1) as f64;
     let pct = |o: EpisodeOutcome| 100.0 * rs.iter().filter(|r| r.outcome == o).count() as f64 / n;
     let mut times: Vec<f64> = rs
@@ -130,6 +180,8 @@ fn row(instruction: String, rs: &[&EpisodeRecord]) -> EvalRow {
             0.0
         },
         starved_ticks: rs.iter().map(|r| r.starved_ticks).sum(),
+        named_arm_motion_pct: (!shares.is_empty())
+            .then(|| 100.0 * shares.iter().sum::<f64>() / shares.len() as f64),
     }
 }
 
@@ -148,16 +200,19 @@ impl std::fmt::Display for EvalReport {
         writeln!(f, "eval of {} ({weights} weights)", self.model_id)?;
         writeln!(
             f,
-            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | starved ticks |"
+            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | starved ticks | named arm % of motion |"
         )?;
-        writeln!(f, "|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|")?;
         for r in &self.rows {
             let t = r
                 .median_time_to_success_s
                 .map_or_else(|| "-".to_string(), |t| format!("{t:.1}"));
+            let arm = r
+                .named_arm_motion_pct
+                .map_or_else(|| "-".to_string(), |p| format!("{p:.0}"));
             writeln!(
                 f,
-                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {} |",
+                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {} | {arm} |",
                 r.instruction,
                 r.episodes,
                 r.success_pct,

@@ -37,6 +37,9 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     assert_eq!(report.rows.len(), 1);
     assert_eq!(report.rows[0].episodes, 1);
     assert_eq!(report.rows[0].success_pct, 0.0);
+    // The episode's commands were read back: both arms' motion is measured.
+    let share = report.rows[0].named_arm_motion_pct.unwrap();
+    assert!(share > 0.0 && share < 100.0, "{share}");
 
     // The policy's chunks are in the episode's recording; eval.json lists the episode.
     let bytes = std::fs::read(dir.path().join(&e.file)).unwrap();

@@ -1,0 +1,77 @@
+//! The shipped policy (`policy-service/models/sim-lift`, see its MODEL.md): the README's demo
+//! command serves it by default, and it does what the instruction says, closed loop through the
+//! real stack, on seeds it was never trained on.
+#![cfg(feature = "demo")]
+
+use std::process::Command;
+use std::time::Duration;
+
+use operator_console::collect::{self, CollectOptions, Driver, EpisodeOutcome, CAMERA_SIZE};
+use operator_console::demo::SHIPPED_POLICY;
+use policy_service::serve::ServeConfig;
+
+/// Model id the shipped policy.toml names.
+const SHIPPED_MODEL_ID: &str = "sim-lift";
+
+#[test]
+fn the_readme_demo_serves_the_shipped_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("demo.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_operator-console"))
+        .args(["demo", "--headless", "--duration", "8"])
+        .args(["--task", "lift_green_left", "--seed", "1000003"])
+        .arg("--out")
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(
+        stdout.contains(&format!(
+            "policy            {SHIPPED_MODEL_ID} (trained weights)"
+        )),
+        "{stdout}"
+    );
+    assert!(stdout.contains("task              "), "{stdout}");
+    assert!(file.exists());
+}
+
+#[test]
+fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let serve = ServeConfig::load(std::path::Path::new(SHIPPED_POLICY)).unwrap();
+    let episodes = CollectOptions {
+        driver: Driver::Expert, // replaced by the started service
+        tasks: collect::parse_tasks(
+            "lift_red_left,lift_red_right,lift_green_left,lift_green_right,lift_blue_left,lift_blue_right",
+        )
+        .unwrap(),
+        episodes_per_task: 1,
+        // Training used seeds 10000..10040; MODEL.md's table 1000000 on.
+        seed_base: 3_000_000,
+        out: dir.path().to_path_buf(),
+        width: CAMERA_SIZE.0,
+        height: CAMERA_SIZE.1,
+        time_limit: Duration::from_secs(10),
+        hold: Duration::from_millis(300),
+    };
+    let report = operator_console::eval::run(serve, episodes, |_| {}).unwrap();
+    assert!(report.trained);
+    assert_eq!(report.model_id, SHIPPED_MODEL_ID);
+    let successes = report
+        .episodes
+        .iter()
+        .filter(|e| e.outcome == EpisodeOutcome::Success)
+        .count();
+    // MODEL.md measures the success rate on 20 episodes per instruction; this is a handful
+    // of episodes, so the bar is set well below it (a broken mapping, ignored images or an
+    // ignored instruction all score 0 to 1 of 6).
+    assert!(
+        successes >= MIN_SUCCESSES,
+        "{successes} of 6 succeeded\n{report}"
+    );
+}
+
+/// Successes of 6 the closed-loop check requires.
+const MIN_SUCCESSES: usize = 3;
