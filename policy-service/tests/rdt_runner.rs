@@ -277,7 +277,9 @@ fn bf16_runs_close_to_f32() {
     let b = h.predict(&c).unwrap();
     assert_eq!(b.dtype(), DType::BF16);
     let d = max_abs(&a, &b.to_dtype(DType::F32).unwrap());
-    assert!(d < 0.25, "{d}");
+    // bf16 rounding gives about 0.03 here; ignoring the language mask (0.12) or the wrong
+    // RmsNorm (0.22) must not pass, so the bound is twice the rounding, not 0.25.
+    assert!(d < 0.06, "{d}");
 }
 
 fn input_err(r: Result<Tensor, RdtError>) -> InputError {
