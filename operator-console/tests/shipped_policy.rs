@@ -63,7 +63,11 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
     // scores 50%, random weights about that) but rarely lifts the cube, so the bar is the arm.
     for row in &report.rows {
         let share = row.named_arm_motion_pct.unwrap();
-        assert!(share >= MIN_NAMED_ARM_PCT, "{}: {share:.0}%\n{report}", row.instruction);
+        assert!(
+            share >= MIN_NAMED_ARM_PCT,
+            "{}: {share:.0}%\n{report}",
+            row.instruction
+        );
     }
     let successes = report
         .episodes
