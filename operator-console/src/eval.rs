@@ -126,9 +126,12 @@ fn named_arm_share(record: &EpisodeRecord, dir: &Path) -> Result<Option<f64>, Ev
     Ok((left + right > 0.0).then(|| named / (left + right)))
 }
 
+/// An episode with its named-arm motion share.
+type Scored<'a> = (&'a EpisodeRecord, Option<f64>);
+
 /// Per instruction, in first-seen order, then an `all` row.
 fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
-    let mut by: BTreeMap<usize, (String, Vec<(&EpisodeRecord, Option<f64>)>)> = BTreeMap::new();
+    let mut by: BTreeMap<usize, (String, Vec<Scored<'_>>)> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
     for (k, r) in records.iter().enumerate() {
         let i = match order.iter().position(|o| *o == r.instruction) {
@@ -154,7 +157,7 @@ fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
     out
 }
 
-fn row(instruction: String, scored: &[(&EpisodeRecord, Option<f64>)]) -> EvalRow {
+fn row(instruction: String, scored: &[Scored<'_>]) -> EvalRow {
     let rs: Vec<&EpisodeRecord> = scored.iter().map(|(r, _)| *r).collect();
     let shares: Vec<f64> = scored.iter().filter_map(|(_, s)| *s).collect();
     let n = rs.len().max(1) as f64;

@@ -662,7 +662,7 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
         out: Some(args.out.clone()),
     };
     let progress = |done: usize, total: usize| {
-        if done % 10 == 0 || done == total {
+        if done.is_multiple_of(10) || done == total {
             eprint!("\rscored {done}/{total} chunks");
         }
         if done == total {

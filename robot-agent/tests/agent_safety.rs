@@ -560,7 +560,6 @@ fn replies_that_do_not_echo_their_request_are_refused() {
                         service_id: "m".repeat(10_000),
                         kind: 1_000_000 + req.request_id as i32,
                         message: "n".repeat(10_000),
-                        ..Default::default()
                     };
                     query
                         .reply_err(codec::encode(&err))
