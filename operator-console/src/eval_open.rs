@@ -205,12 +205,11 @@ pub fn run(
         // A fixed seed per tick: the score of a checkpoint is reproducible.
         tick.request.noise_seed = tick.index as u64 + 1;
         match client::infer(session, &options.key, &tick.request, options.timeout) {
+            Ok(answer) if answer.chunk.dims as usize != e.joints.len() => {
+                *failed.entry("wrong_dims".into()).or_default() += 1;
+            }
             Ok(answer) => {
                 let c = answer.chunk;
-                if c.dims as usize != e.joints.len() {
-                    *failed.entry("wrong_dims".into()).or_default() += 1;
-                    continue;
-                }
                 scores.add(&e, &c.values, &tick.executed);
                 model_id = c.model_id;
                 trained = c.trained;
