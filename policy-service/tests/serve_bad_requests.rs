@@ -186,6 +186,12 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
         check_good(&mut robot, &mut served);
     }
 
+    // The service counts a chunk as served after its reply is sent, so the last reply can
+    // reach us a moment before its count: let the counters settle before comparing.
+    let settle = std::time::Instant::now();
+    while service.stats().served < served && settle.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
     let stats = service.stats();
     assert_eq!(stats.served, served);
     assert_eq!(stats.errors, expected, "errors are counted by kind");
