@@ -203,15 +203,13 @@ impl Feed {
             }
         };
         let len = entry.data.len();
-        // Camera frames may fill only part of the queue: the rest stays free for commands,
-        // controls, events and chunks, so a burst of frames never costs an e-stop its record.
+        // Camera frames may fill the configured queue; commands, controls, events and chunks
+        // have a quarter more on top, so a burst of frames never costs an e-stop its record.
+        let (bytes, messages) = (self.shared.queue_bytes_cap, self.shared.queue_messages_cap);
         let (byte_cap, message_cap) = if entry.type_name == ingest::CAMERA_TYPE {
-            (
-                self.shared.queue_bytes_cap / 4 * 3,
-                self.shared.queue_messages_cap / 4 * 3,
-            )
+            (bytes, messages)
         } else {
-            (self.shared.queue_bytes_cap, self.shared.queue_messages_cap)
+            (bytes + bytes / 4, messages + messages / 4)
         };
         if self.shared.queued.load(Ordering::Relaxed) >= message_cap {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
@@ -302,7 +300,9 @@ impl Recorder {
             rejected: Mutex::new(BTreeMap::new()),
             error: Mutex::new(None),
         });
-        let (tx, rx) = mpsc::sync_channel(options.queue_messages.max(1));
+        let messages = options.queue_messages.max(1);
+        // Room for the reserve on top of the frames' share (see `Feed::offer`).
+        let (tx, rx) = mpsc::sync_channel(messages + messages / 4);
         let thread_shared = shared.clone();
         let thread = std::thread::Builder::new()
             .name("mcap-writer".into())
@@ -605,11 +605,11 @@ mod tests {
     use schemas::codec;
     use schemas::messages::{Control, ControlCommand, Header};
 
-    /// Issue 12 item 11: with the disk thread stalled, camera frames fill their share of the
-    /// queue and are dropped after it; an e-stop still gets in.
+    /// Issue 12 item 11: with the disk thread stalled, camera frames fill the configured queue
+    /// and are dropped after it; an e-stop still gets in, into the reserve on top.
     #[test]
     fn camera_frames_leave_room_for_an_estop() {
-        let (tx, _rx) = mpsc::sync_channel(8);
+        let (tx, _rx) = mpsc::sync_channel(10);
         let feed = Feed {
             shared: Arc::new(Shared {
                 file: PathBuf::from("unused.mcap"),
@@ -644,8 +644,8 @@ mod tests {
                 .is_ok()
             })
             .count();
-        assert_eq!(accepted, 6, "frames may take 3/4 of 8 slots");
-        assert_eq!(feed.shared.dropped.load(Ordering::Relaxed), 14);
+        assert_eq!(accepted, 8, "frames may take the 8 configured slots");
+        assert_eq!(feed.shared.dropped.load(Ordering::Relaxed), 12);
         let estop = codec::encode(&Control {
             header: Some(Header::new("console", 1, 5)),
             command: ControlCommand::Estop as i32,
