@@ -5,7 +5,7 @@
 
 use crate::backend::{self, BackendError};
 use crate::camera::{CameraThread, FrameStore};
-use crate::clock::{Clock, SystemClock};
+use crate::clock::{AgentClocks, Clock};
 use crate::config::{AgentConfig, BackendConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, LoopLinks, LoopReport, LoopSettings};
 use crate::executor::ChunkExecutor;
@@ -51,7 +51,7 @@ impl Agent {
     pub fn start(config: AgentConfig) -> Result<AgentHandle, AgentError> {
         let v = config.validate()?;
         let robot = backend::robot_from_config(&config, &v.embodiment)?;
-        Self::start_validated(config, v, robot, Arc::new(SystemClock))
+        Self::start_validated(config, v, robot, AgentClocks::default())
     }
 
     /// Starts the agent on a given robot (a hardware driver, a prepared simulator).
@@ -59,18 +59,19 @@ impl Agent {
         config: AgentConfig,
         robot: Arc<dyn Robot>,
     ) -> Result<AgentHandle, AgentError> {
-        Self::start_with_clock(config, robot, Arc::new(SystemClock))
+        Self::start_with_clocks(config, robot, AgentClocks::default())
     }
 
-    /// As [`Agent::start_with_robot`], with the clock the executor compares due times against
-    /// (it must agree with the robot's joint-reading stamps).
-    pub fn start_with_clock(
+    /// As [`Agent::start_with_robot`], with the clocks: the timeline the executor compares due
+    /// times against (it must agree with the robot's joint-reading stamps) and the wall clock
+    /// remote stamps are judged by.
+    pub fn start_with_clocks(
         config: AgentConfig,
         robot: Arc<dyn Robot>,
-        clock: Arc<dyn Clock>,
+        clocks: AgentClocks,
     ) -> Result<AgentHandle, AgentError> {
         let v = config.validate()?;
-        Self::start_validated(config, v, robot, clock)
+        Self::start_validated(config, v, robot, clocks)
     }
 
     /// Starts everything from a config `v` was validated from.
@@ -78,7 +79,7 @@ impl Agent {
         config: AgentConfig,
         v: Validated,
         robot: Arc<dyn Robot>,
-        clock: Arc<dyn Clock>,
+        clocks: AgentClocks,
     ) -> Result<AgentHandle, AgentError> {
         if robot.embodiment().joint_names() != v.embodiment.joint_names()
             || robot.embodiment().cameras != v.embodiment.cameras
@@ -150,6 +151,7 @@ impl Agent {
             counters: counters.clone(),
             events: events.clone(),
             max_age_ns,
+            wall: clocks.wall.clone(),
         };
         let tx = inbound_tx.clone();
         handle.subscribers.push(lane.subscribe::<Control>(
@@ -228,7 +230,7 @@ impl Agent {
             v.embodiment.clone(),
             ChunkExecutor::new(v.executor.clone()),
             v.safety.clone(),
-            clock,
+            clocks,
             LoopSettings {
                 robot_id: robot_id.clone(),
                 rate_hz: v.rate_hz,
@@ -311,6 +313,8 @@ struct Lane {
     counters: Arc<Counters>,
     events: Arc<EventSink>,
     max_age_ns: u64,
+    /// Remote stamps are wall-clock stamps of other machines.
+    wall: Arc<dyn Clock>,
 }
 
 impl Lane {
@@ -330,6 +334,7 @@ impl Lane {
         let key = key?;
         let counters = self.counters.clone();
         let events = self.events.clone();
+        let wall = self.wall.clone();
         // Only this callback touches it: Zenoh calls one subscriber's callback at a time.
         let admission = Mutex::new(Admission::new(self.max_age_ns));
         let subscriber = session
@@ -356,7 +361,7 @@ impl Lane {
                     let checked = admission
                         .lock()
                         .unwrap_or_else(|p| p.into_inner())
-                        .check(&header, schemas::time::now_ns());
+                        .check(&header, wall.now_ns());
                     if let Err(r) = checked {
                         counters.incr(&format!("command_refused.{topic}.{}", r.reason()));
                         events.emit(

@@ -8,7 +8,7 @@
 //! A tick that starts late by more than a period skips the missed slots (counted as overruns)
 //! instead of bursting to catch up.
 
-use crate::clock::Clock;
+use crate::clock::{AgentClocks, WallJumps};
 use crate::executor::{ChunkExecutor, HoldReason, Tick};
 use crate::inbound::{InboundRx, Taken};
 use crate::mode::{self, Effect, Mode};
@@ -71,6 +71,10 @@ pub struct LoopSettings {
 /// Inbound messages handled per tick at most, so a flood cannot stretch a tick.
 const MAX_INBOUND_PER_TICK: usize = 16;
 
+/// A change of the wall-minus-monotonic offset beyond this between two status periods is a
+/// step, not NTP slew (at most 0.5 ms per second).
+const WALL_STEP: Duration = Duration::from_millis(100);
+
 /// What the loop knows of the joints: the latest reading and the last command.
 struct Joints {
     last_reading: Option<JointReading>,
@@ -119,7 +123,8 @@ pub struct ControlLoop {
     embodiment: Embodiment,
     executor: ChunkExecutor,
     safety: SafetyFilter,
-    clock: Arc<dyn Clock>,
+    clocks: AgentClocks,
+    wall_jumps: WallJumps,
     settings: LoopSettings,
     links: LoopLinks,
     period: Duration,
@@ -141,7 +146,7 @@ impl ControlLoop {
         embodiment: Embodiment,
         executor: ChunkExecutor,
         safety: SafetyFilter,
-        clock: Arc<dyn Clock>,
+        clocks: AgentClocks,
         settings: LoopSettings,
         links: LoopLinks,
     ) -> Self {
@@ -170,7 +175,8 @@ impl ControlLoop {
             embodiment,
             executor,
             safety,
-            clock,
+            clocks,
+            wall_jumps: WallJumps::new(WALL_STEP),
             links,
             period,
             mode: Mode::Idle,
@@ -343,7 +349,7 @@ impl ControlLoop {
         // Controls first: a pending e-stop latches before anything else happens this tick.
         self.drain_controls();
         self.read_state();
-        let now_ns = self.clock.now_ns();
+        let now_ns = self.clocks.timeline.now_ns();
         self.drain_inbound(now_ns);
         if !self.joints.holding_measured {
             self.hold_measured();
@@ -405,8 +411,29 @@ impl ControlLoop {
         self.update_context(now_ns);
         self.check_outcome();
         if self.ticks.is_multiple_of(self.settings.status_every_ticks) {
+            self.check_wall_clock(now_ns);
             self.publish_status(now_ns);
         }
+    }
+
+    /// Reports a step of the wall clock (NTP, an operator's `date -s`). The loop is unaffected,
+    /// it runs on the monotonic timeline; what changes is how remote stamps are judged.
+    fn check_wall_clock(&mut self, now_ns: u64) {
+        let Some(step_ns) = self.wall_jumps.check(now_ns, self.clocks.wall.now_ns()) else {
+            return;
+        };
+        self.links.counters.incr("clock.wall_step");
+        self.event(
+            EventKind::ClockStep,
+            Severity::Warning,
+            "wall_step",
+            format!(
+                "the wall clock stepped {:+.3} s; due times and the watchdog run on the \
+                 monotonic clock and are unaffected, remote stamps are now judged by the new \
+                 wall time",
+                step_ns as f64 / 1e9
+            ),
+        );
     }
 
     /// Applies the pending e-stop and queued controls in arrival order; a pending e-stop is
@@ -467,7 +494,7 @@ impl ControlLoop {
     }
 
     fn apply_control(&mut self, cmd: ControlCommand) {
-        let now_ns = self.clock.now_ns();
+        let now_ns = self.clocks.timeline.now_ns();
         let name = mode::command_name(cmd);
         match mode::transition(self.mode, cmd) {
             Ok((next, effect)) => {

@@ -15,7 +15,9 @@ use std::time::Duration;
 pub struct JointReading {
     pub positions: Vec<f32>,
     pub velocities: Vec<f32>,
-    /// When the joints were read, nanoseconds since the UNIX epoch.
+    /// When the joints were read, on the agent's timeline ([`crate::clock::now_ns`]: UNIX ns
+    /// advanced by the monotonic clock). A driver must not stamp with the wall clock: chunk due
+    /// times derive from this stamp.
     pub stamp_ns: u64,
 }
 
@@ -26,7 +28,7 @@ pub struct CameraFrame {
     pub jpeg: Vec<u8>,
     pub width: u32,
     pub height: u32,
-    /// When the image was exposed, nanoseconds since the UNIX epoch.
+    /// When the image was exposed, on the agent's timeline ([`crate::clock::now_ns`]).
     pub stamp_ns: u64,
 }
 

@@ -350,7 +350,7 @@ impl Robot for ScriptedRobot {
         Ok(JointReading {
             positions,
             velocities: vec![0.0; 14],
-            stamp_ns: schemas::time::now_ns(),
+            stamp_ns: robot_agent::clock::now_ns(),
         })
     }
     fn command(&self, targets: &[f32]) -> Result<(), RobotError> {
@@ -366,7 +366,7 @@ impl Robot for ScriptedRobot {
             jpeg,
             width: 32,
             height: 24,
-            stamp_ns: schemas::time::now_ns(),
+            stamp_ns: robot_agent::clock::now_ns(),
         })
     }
 }

@@ -5,6 +5,7 @@
 mod common;
 
 use common::aloha;
+use robot_agent::clock::{AgentClocks, Clock, MonotonicClock};
 use robot_agent::{Agent, AgentConfig, AgentHandle};
 use schemas::codec;
 use schemas::embodiment::Embodiment;
@@ -16,6 +17,7 @@ use schemas::messages::{
 use schemas::transport::{free_local_port, ZenohSettings};
 use std::collections::BTreeSet;
 use std::path::Path;
+use std::sync::atomic::{AtomicI64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
@@ -23,7 +25,7 @@ use zenoh::Wait;
 const AMPLITUDE: f32 = 0.1;
 const FREQ_HZ: f32 = 0.25;
 
-fn start_agent(robot_id: &str, port: u16, extra: &str) -> AgentHandle {
+fn agent_config(robot_id: &str, port: u16, extra: &str) -> AgentConfig {
     let text = format!(
         r#"robot_id = "{robot_id}"
 [backend]
@@ -40,7 +42,11 @@ service = "test"
     );
     let mut config = AgentConfig::from_toml(&text, Path::new("test.toml")).unwrap();
     config.zenoh = ZenohSettings::loopback(Some(port), &[]);
-    Agent::start(config).unwrap()
+    config
+}
+
+fn start_agent(robot_id: &str, port: u16, extra: &str) -> AgentHandle {
+    Agent::start(agent_config(robot_id, port, extra)).unwrap()
 }
 
 fn peer(port: u16) -> zenoh::Session {
@@ -578,7 +584,7 @@ impl robot_agent::robot::Robot for SlowStartRobot {
         Ok(robot_agent::robot::JointReading {
             positions: self.pose.clone(),
             velocities: vec![0.0; 14],
-            stamp_ns: schemas::time::now_ns(),
+            stamp_ns: robot_agent::clock::now_ns(),
         })
     }
     fn command(&self, targets: &[f32]) -> Result<(), robot_agent::robot::RobotError> {
@@ -601,7 +607,7 @@ impl robot_agent::robot::Robot for SlowStartRobot {
             jpeg,
             width: 32,
             height: 24,
-            stamp_ns: schemas::time::now_ns(),
+            stamp_ns: robot_agent::clock::now_ns(),
         })
     }
 }
@@ -752,5 +758,93 @@ rate_hz = 10.0
         .iter()
         .any(|e| e.kind == EventKind::TaskFailure as i32));
     drop(w);
+    agent.stop();
+}
+
+/// The host's wall clock plus an offset the test steps, as NTP or `date -s` would.
+#[derive(Default)]
+struct SteppedWall {
+    offset_ns: AtomicI64,
+}
+
+impl Clock for SteppedWall {
+    fn now_ns(&self) -> u64 {
+        let offset = self.offset_ns.load(Ordering::SeqCst);
+        schemas::time::now_ns().saturating_add_signed(offset)
+    }
+}
+
+#[test]
+fn a_wall_clock_step_neither_stalls_nor_skips_the_chunk_schedule() {
+    let robot = "zt_clock";
+    let port = free_local_port().unwrap();
+    let t0 = schemas::time::now_ns();
+    let config = agent_config(robot, port, "");
+    let sim = robot_agent::backend::robot_from_config(&config, &aloha()).unwrap();
+    let wall = Arc::new(SteppedWall::default());
+    let clocks = AgentClocks {
+        timeline: Arc::new(MonotonicClock),
+        wall: wall.clone(),
+    };
+    let agent = Agent::start_with_clocks(config, sim, clocks).unwrap();
+    let far = peer(port);
+    let (_sub, watched) = watch(&far, robot);
+    let (_q, _seen) = responder(&far, t0, |_| Behaviour::Answer);
+    wait_for("the agent's status", Duration::from_secs(10), || {
+        !watched.lock().unwrap().statuses.is_empty()
+    });
+    control(&far, robot, ControlCommand::Start);
+    wait_for("chunks executing", Duration::from_secs(10), || {
+        agent.status().chunks_accepted >= 2
+    });
+    // Each step: the next two seconds must run chunk actions tick after tick as before. With
+    // the loop on the wall clock, a step back made every due time look 30 s away (the robot
+    // held and asked for nothing) and a step forward made every queued action overdue.
+    for (i, step_s) in [-30.0f64, 3601.3].into_iter().enumerate() {
+        let mark = watched.lock().unwrap().commands.len();
+        let starved_before = agent.status().starved_ticks;
+        wall.offset_ns
+            .fetch_add((step_s * 1e9) as i64, Ordering::SeqCst);
+        std::thread::sleep(Duration::from_secs(2));
+        let w = watched.lock().unwrap();
+        let after = &w.commands[mark..];
+        let from_chunks = after
+            .iter()
+            .filter(|c| c.source == CommandSource::Chunk as i32)
+            .count();
+        // 25 Hz for 2 s is 50 ticks; allow for a slow machine, not for a stall.
+        assert!(
+            after.len() >= 35 && from_chunks * 10 >= after.len() * 9,
+            "step {step_s} s: {from_chunks} of {} commands after it came from chunks",
+            after.len()
+        );
+        // No skip: consecutive chunk commands stay on the sine (its steepest slope is
+        // 2 pi f A = 0.157 rad/s, 6.3 mrad per 40 ms tick).
+        let joint0: Vec<f32> = after
+            .iter()
+            .filter(|c| c.source == CommandSource::Chunk as i32)
+            .map(|c| c.position[0])
+            .collect();
+        let worst = joint0
+            .windows(2)
+            .map(|p| (p[1] - p[0]).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 0.02,
+            "step {step_s} s: joint 0 moved {worst} rad in one tick"
+        );
+        let steps_seen = w
+            .events
+            .iter()
+            .filter(|e| e.kind == EventKind::ClockStep as i32)
+            .count();
+        assert_eq!(steps_seen, i + 1, "one ClockStep event per step");
+        drop(w);
+        assert_eq!(agent.counter("clock.wall_step"), i as u64 + 1);
+        assert!(
+            agent.status().starved_ticks <= starved_before + 2,
+            "step {step_s} s starved the robot"
+        );
+    }
     agent.stop();
 }

@@ -48,8 +48,9 @@ pub enum SimError {
 /// Where frame and joint timestamps come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SimClock {
-    /// The host's wall clock, for a sim driven in real time by the control loop.
-    Wall,
+    /// The agent's monotonic timeline ([`crate::clock::now_ns`]), for a sim driven in real
+    /// time by the control loop.
+    Agent,
     /// `start_ns` plus simulated time: reproducible stamps for tests and recorded demos.
     Simulated { start_ns: u64 },
 }
@@ -73,7 +74,7 @@ impl Default for SimConfig {
             width: 640,
             height: 480,
             jpeg_quality: 90,
-            clock: SimClock::Wall,
+            clock: SimClock::Agent,
         }
     }
 }
@@ -233,7 +234,7 @@ impl SimRobot {
 
     fn stamp(&self, elapsed_ns: u64) -> u64 {
         match self.config.clock {
-            SimClock::Wall => schemas::time::now_ns(),
+            SimClock::Agent => crate::clock::now_ns(),
             SimClock::Simulated { start_ns } => start_ns + elapsed_ns,
         }
     }
