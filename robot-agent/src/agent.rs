@@ -10,7 +10,7 @@ use crate::config::{AgentConfig, BackendConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, LoopLinks, LoopReport, LoopSettings};
 use crate::executor::ChunkExecutor;
 use crate::inbound::{self, Admission, InboundTx, Undelivered};
-use crate::publish::{EventSink, Outbox, Publisher};
+use crate::publish::{EventSink, LoopEvents, Outbox, Publisher};
 use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
 use crate::robot::Robot;
 use crate::stats::Counters;
@@ -244,8 +244,8 @@ impl Agent {
             LoopLinks {
                 inbound: inbound_rx,
                 chunks: chunk_rx,
+                events: LoopEvents::new(outbox.clone(), &robot_id),
                 outbox,
-                events,
                 counters,
                 context,
                 request_stats,

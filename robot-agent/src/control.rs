@@ -12,7 +12,7 @@ use crate::clock::{AgentClocks, WallJumps};
 use crate::executor::{ChunkExecutor, HoldReason, Tick};
 use crate::inbound::{InboundRx, Taken};
 use crate::mode::{self, Effect, Mode};
-use crate::publish::{EventSink, Outbox, Outgoing};
+use crate::publish::{LoopEvents, Outbox, Outgoing};
 use crate::requester::{Delivered, RequestContext, RequestStats};
 use crate::robot::{JointReading, Robot, TaskOutcome};
 use crate::safety::{Intervention, SafetyFilter};
@@ -37,6 +37,50 @@ pub struct LoopReport {
     pub lateness: LatenessHistogram,
     /// Time from tick start to the end of the tick's work, µs.
     pub work_us: LatenessHistogram,
+    /// Ticks run but not in the histograms (a reader held the report for 256 ticks).
+    pub unrecorded: u64,
+}
+
+/// Tick timings not yet merged into the shared [`LoopReport`] because a reader held its lock.
+#[derive(Debug)]
+struct PendingTimings {
+    /// (lateness, work) in µs.
+    samples: [(f64, f64); 256],
+    len: usize,
+    /// Samples lost while the report stayed locked for 256 ticks.
+    dropped: u64,
+}
+
+impl Default for PendingTimings {
+    fn default() -> Self {
+        PendingTimings {
+            samples: [(0.0, 0.0); 256],
+            len: 0,
+            dropped: 0,
+        }
+    }
+}
+
+impl PendingTimings {
+    fn push(&mut self, late_us: f64, work_us: f64) {
+        match self.samples.get_mut(self.len) {
+            Some(slot) => {
+                *slot = (late_us, work_us);
+                self.len += 1;
+            }
+            None => self.dropped += 1,
+        }
+    }
+
+    fn merge_into(&mut self, report: &mut LoopReport) {
+        for &(late_us, work_us) in &self.samples[..self.len] {
+            report.ticks += 1;
+            report.lateness.record(late_us);
+            report.work_us.record(work_us);
+        }
+        report.unrecorded += std::mem::take(&mut self.dropped);
+        self.len = 0;
+    }
 }
 
 /// What the loop shares with the rest of the agent.
@@ -45,7 +89,7 @@ pub struct LoopLinks {
     pub inbound: InboundRx,
     pub chunks: Receiver<Delivered>,
     pub outbox: Outbox,
-    pub events: Arc<EventSink>,
+    pub events: LoopEvents,
     pub counters: Arc<Counters>,
     pub context: Arc<Mutex<RequestContext>>,
     pub request_stats: Arc<Mutex<RequestStats>>,
@@ -193,7 +237,13 @@ impl ControlLoop {
         }
     }
 
-    fn event(&self, kind: EventKind, severity: Severity, reason: &str, message: impl Into<String>) {
+    fn event(
+        &mut self,
+        kind: EventKind,
+        severity: Severity,
+        reason: &str,
+        message: impl FnOnce() -> String,
+    ) {
         self.links.events.emit(kind, severity, reason, "", message);
     }
 
@@ -261,18 +311,15 @@ impl ControlLoop {
                         Severity::Error,
                         reason,
                         e.joint(),
-                        format!("joint reading refused, holding the last command: {e}"),
+                        || format!("joint reading refused, holding the last command: {e}"),
                     );
                 }
             },
             Err(e) => {
                 self.links.counters.incr("robot_error.read_state");
-                self.event(
-                    EventKind::BadMessage,
-                    Severity::Error,
-                    "read_state",
-                    format!("reading the joints failed: {e}"),
-                );
+                self.event(EventKind::BadMessage, Severity::Error, "read_state", || {
+                    format!("reading the joints failed: {e}")
+                });
             }
         }
     }
@@ -310,6 +357,7 @@ impl ControlLoop {
         let mut k: u64 = 0;
         let mut last_k: Option<u64> = None;
         let mut overruns = 0;
+        let mut pending = PendingTimings::default();
         while !self.links.stop.load(Ordering::Relaxed) {
             let scheduled = start + self.period.mul_f64(k as f64);
             let now = Instant::now();
@@ -333,12 +381,11 @@ impl ControlLoop {
                 .record_tick(late_us, began.duration_since(start).as_secs_f64());
             self.tick();
             let work_us = began.elapsed().as_secs_f64() * 1e6;
-            {
-                let mut report = self.links.report.lock().unwrap_or_else(|p| p.into_inner());
-                report.ticks += 1;
+            pending.push(late_us, work_us);
+            // Never wait for a reader of the report: merge when its lock is free.
+            if let Ok(mut report) = self.links.report.try_lock() {
                 report.overruns = overruns;
-                report.lateness.record(late_us);
-                report.work_us.record(work_us);
+                pending.merge_into(&mut report);
             }
             k += 1;
         }
@@ -382,7 +429,7 @@ impl ControlLoop {
                     EventKind::SafetyClamp,
                     Severity::Error,
                     "no_reference",
-                    e.to_string(),
+                    || e.to_string(),
                 );
                 return;
             }
@@ -396,12 +443,9 @@ impl ControlLoop {
         self.report_interventions();
         if let Err(e) = self.robot.command(&self.filtered.command) {
             self.links.counters.incr("robot_error.command");
-            self.event(
-                EventKind::BadMessage,
-                Severity::Error,
-                "command",
-                format!("commanding the joints failed: {e}"),
-            );
+            self.event(EventKind::BadMessage, Severity::Error, "command", || {
+                format!("commanding the joints failed: {e}")
+            });
         }
         self.joints.last_command.clone_from(&self.filtered.command);
         if self.mode == Mode::Homing && self.at_home() {
@@ -423,17 +467,14 @@ impl ControlLoop {
             return;
         };
         self.links.counters.incr("clock.wall_step");
-        self.event(
-            EventKind::ClockStep,
-            Severity::Warning,
-            "wall_step",
+        self.event(EventKind::ClockStep, Severity::Warning, "wall_step", || {
             format!(
                 "the wall clock stepped {:+.3} s; due times and the watchdog run on the \
                  monotonic clock and are unaffected, remote stamps are now judged by the new \
                  wall time",
                 step_ns as f64 / 1e9
-            ),
-        );
+            )
+        });
     }
 
     /// Applies the pending e-stop and queued controls in arrival order; a pending e-stop is
@@ -450,10 +491,12 @@ impl ControlLoop {
                         EventKind::CommandRefused,
                         Severity::Warning,
                         "superseded",
-                        format!(
-                            "{} arrived before an e-stop: not applied",
-                            mode::command_name(cmd)
-                        ),
+                        || {
+                            format!(
+                                "{} arrived before an e-stop: not applied",
+                                mode::command_name(cmd)
+                            )
+                        },
                     );
                 }
             }
@@ -483,13 +526,13 @@ impl ControlLoop {
         if mode != self.mode {
             let message = format!("{} -> {} ({why})", self.mode.name(), mode.name());
             self.mode = mode;
-            self.links.counters.incr(&format!("mode.{}", mode.name()));
+            self.links.counters.incr(mode.counter());
             let severity = if mode == Mode::Estop {
                 Severity::Error
             } else {
                 Severity::Info
             };
-            self.event(EventKind::ModeChange, severity, mode.name(), message);
+            self.event(EventKind::ModeChange, severity, mode.name(), || message);
         }
     }
 
@@ -507,7 +550,7 @@ impl ControlLoop {
                                 EventKind::BadMessage,
                                 Severity::Error,
                                 "episode_reset",
-                                format!("new episode: {e}"),
+                                || format!("new episode: {e}"),
                             );
                         }
                         self.read_state();
@@ -531,7 +574,7 @@ impl ControlLoop {
                             Severity::Error,
                             "estop",
                             "",
-                            "e-stop latched; reset to clear",
+                            || "e-stop latched; reset to clear".into(),
                         );
                     }
                     Effect::Reset => {
@@ -545,12 +588,9 @@ impl ControlLoop {
             }
             Err(refused) => {
                 self.links.counters.incr(&format!("control_refused.{name}"));
-                self.event(
-                    EventKind::ModeChange,
-                    Severity::Warning,
-                    "refused",
-                    refused.to_string(),
-                );
+                self.event(EventKind::ModeChange, Severity::Warning, "refused", || {
+                    refused.to_string()
+                });
             }
         }
     }
@@ -568,7 +608,7 @@ impl ControlLoop {
             EventKind::Instruction,
             Severity::Info,
             "instruction",
-            format!("instruction {}: {}", i.instruction_id, i.text),
+            || format!("instruction {}: {}", i.instruction_id, i.text),
         );
         self.tell_robot(&i.text);
         self.episode.instruction = Some(i.text);
@@ -588,7 +628,7 @@ impl ControlLoop {
                     EventKind::Instruction,
                     Severity::Warning,
                     "instruction_unscored",
-                    format!("the robot keeps its current goal: {e}"),
+                    || format!("the robot keeps its current goal: {e}"),
                 );
             }
         }
@@ -600,7 +640,9 @@ impl ControlLoop {
             this.links
                 .counters
                 .incr(&format!("chunk_rejected.{reason}"));
-            this.event(EventKind::ChunkRejected, Severity::Warning, reason, message);
+            this.event(EventKind::ChunkRejected, Severity::Warning, reason, || {
+                message
+            });
         };
         if self.mode != Mode::Running {
             return reject(
@@ -667,7 +709,7 @@ impl ControlLoop {
                                     EventKind::Starvation,
                                     Severity::Warning,
                                     "starved",
-                                    "action queue empty: holding",
+                                    || "action queue empty: holding".into(),
                                 );
                             }
                         }
@@ -679,7 +721,7 @@ impl ControlLoop {
                                     EventKind::Watchdog,
                                     Severity::Error,
                                     "watchdog",
-                                    format!("no chunk for {ms} ms: holding"),
+                                    || format!("no chunk for {ms} ms: holding"),
                                 );
                             }
                         }
@@ -715,17 +757,19 @@ impl ControlLoop {
     fn report_interventions(&mut self) {
         for iv in self.filtered.interventions.drain(..) {
             let reason = iv.kind.reason();
-            self.links.counters.incr(&format!("safety.{reason}"));
+            self.links.counters.incr(iv.kind.counter());
             let joint = &self.embodiment.joints[iv.joint].name;
             self.links.events.emit(
                 EventKind::SafetyClamp,
                 Severity::Warning,
                 reason,
                 joint,
-                format!(
-                    "{joint}: {reason}: requested {}, sent {}",
-                    iv.requested, iv.applied
-                ),
+                || {
+                    format!(
+                        "{joint}: {reason}: requested {}, sent {}",
+                        iv.requested, iv.applied
+                    )
+                },
             );
         }
     }
@@ -754,8 +798,13 @@ impl ControlLoop {
         }));
     }
 
+    /// Hands the requester what it needs for the next request. It never waits: if the
+    /// requester is copying the context right now, this tick skips and the next one updates.
     fn update_context(&mut self, now_ns: u64) {
-        let mut ctx = self.links.context.lock().unwrap_or_else(|p| p.into_inner());
+        let Ok(mut ctx) = self.links.context.try_lock() else {
+            self.links.counters.incr("context_busy");
+            return;
+        };
         ctx.running = self.mode == Mode::Running && self.joints.state_ok;
         ctx.queue_remaining = Duration::from_nanos(self.executor.remaining_ns(now_ns));
         if let Some(r) = &self.joints.last_reading {
@@ -783,22 +832,24 @@ impl ControlLoop {
             TaskOutcome::Success => {
                 self.episode.task_success = true;
                 self.links.counters.incr("task_success");
+                let episode = self.episode.id;
                 self.event(
                     EventKind::TaskSuccess,
                     Severity::Info,
                     "task_success",
-                    format!("episode {}: task succeeded", self.episode.id),
+                    || format!("episode {episode}: task succeeded"),
                 );
             }
             TaskOutcome::WrongArm | TaskOutcome::WrongCube => {
                 self.links
                     .counters
                     .incr(&format!("task_failure.{}", outcome.name()));
+                let episode = self.episode.id;
                 self.event(
                     EventKind::TaskFailure,
                     Severity::Warning,
                     outcome.name(),
-                    format!("episode {}: task failed ({outcome})", self.episode.id),
+                    || format!("episode {episode}: task failed ({outcome})"),
                 );
             }
         }
@@ -823,7 +874,10 @@ impl ControlLoop {
         let status = self
             .status
             .build(snapshot, &self.links.request_stats, &self.links.counters);
-        *self.links.status.lock().unwrap_or_else(|p| p.into_inner()) = status.clone();
+        // For `AgentHandle::status`; a reader holding it now gets this one next period.
+        if let Ok(mut shared) = self.links.status.try_lock() {
+            shared.clone_from(&status);
+        }
         self.links.outbox.send(Outgoing::Status(status));
     }
 }

@@ -36,6 +36,18 @@ impl Mode {
         }
     }
 
+    /// The counter of entries into this mode.
+    pub fn counter(self) -> &'static str {
+        match self {
+            Mode::Idle => "mode.idle",
+            Mode::Running => "mode.running",
+            Mode::Paused => "mode.paused",
+            Mode::Stopped => "mode.stopped",
+            Mode::Estop => "mode.estop",
+            Mode::Homing => "mode.homing",
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Mode::Idle => "idle",

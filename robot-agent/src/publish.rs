@@ -9,7 +9,9 @@ use schemas::keys;
 use schemas::messages::{
     ActionChunk, AgentStatus, Event, EventKind, HeaderSource, JointCommand, JointState, Severity,
 };
+use std::collections::hash_map::Entry;
 use std::collections::HashMap;
+use std::hash::{Hash, Hasher};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -68,6 +70,16 @@ impl Topic {
         }
     }
 
+    fn dropped_counter(self) -> &'static str {
+        match self {
+            Topic::JointState => "publish_dropped.joint_state",
+            Topic::Command => "publish_dropped.command",
+            Topic::Status => "publish_dropped.status",
+            Topic::Events => "publish_dropped.events",
+            Topic::Chunk => "publish_dropped.chunk",
+        }
+    }
+
     fn key(self, robot: &str) -> Result<String, keys::KeyError> {
         match self {
             Topic::JointState => keys::joint_state(robot),
@@ -110,8 +122,7 @@ impl Outbox {
         match self.tx.try_send(msg) {
             Ok(()) => true,
             Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                self.counters
-                    .incr(&format!("publish_dropped.{}", topic.name()));
+                self.counters.incr(topic.dropped_counter());
                 false
             }
         }
@@ -194,14 +205,79 @@ struct Limit {
     suppressed: u64,
 }
 
-/// Publishes Events, at most one per (kind, reason, joint) per [`EVENT_INTERVAL`]; the next one
-/// published says how many were suppressed. Counting is the caller's job (every occurrence).
+/// The rate limit of [`EventSink`] and [`LoopEvents`]: at most one event per (kind, reason,
+/// joint) per interval, keyed by a hash so that checking allocates nothing.
+#[derive(Debug)]
+struct EventLimiter {
+    limits: HashMap<u64, Limit>,
+    interval: Duration,
+}
+
+impl EventLimiter {
+    fn new(interval: Duration) -> Self {
+        EventLimiter {
+            limits: HashMap::new(),
+            interval,
+        }
+    }
+
+    /// `Some(suppressed since the last one)` if an event of this key may go out now.
+    fn admit(&mut self, kind: EventKind, reason: &str, joint: &str, now: Instant) -> Option<u64> {
+        let mut h = std::hash::DefaultHasher::new();
+        (kind as i32, reason, joint).hash(&mut h);
+        match self.limits.entry(h.finish()) {
+            Entry::Occupied(mut e) => {
+                let l = e.get_mut();
+                if now.duration_since(l.last) < self.interval {
+                    l.suppressed += 1;
+                    return None;
+                }
+                l.last = now;
+                Some(std::mem::take(&mut l.suppressed))
+            }
+            Entry::Vacant(e) => {
+                e.insert(Limit {
+                    last: now,
+                    suppressed: 0,
+                });
+                Some(0)
+            }
+        }
+    }
+}
+
+/// An event as published: `message`, plus how many like it were suppressed since the last.
+fn event(
+    headers: &HeaderSource,
+    kind: EventKind,
+    severity: Severity,
+    reason: &str,
+    joint: &str,
+    mut message: String,
+    suppressed: u64,
+) -> Outgoing {
+    if suppressed > 0 {
+        message.push_str(&format!(" (+{suppressed} similar suppressed)"));
+    }
+    Outgoing::Event(Event {
+        header: Some(headers.next()),
+        kind: kind as i32,
+        severity: severity as i32,
+        message,
+        joint: joint.to_string(),
+        reason: reason.to_string(),
+    })
+}
+
+/// Publishes Events for the camera, requester and Zenoh callback threads, at most one per
+/// (kind, reason, joint) per [`EVENT_INTERVAL`]; the next one published says how many were
+/// suppressed. Counting is the caller's job (every occurrence). The control loop has its own,
+/// [`LoopEvents`], so it never waits on this one's lock.
 #[derive(Debug)]
 pub struct EventSink {
     outbox: Outbox,
     headers: HeaderSource,
-    limits: Mutex<HashMap<(i32, String, String), Limit>>,
-    interval: Duration,
+    limiter: Mutex<EventLimiter>,
 }
 
 impl EventSink {
@@ -214,8 +290,7 @@ impl EventSink {
         EventSink {
             outbox,
             headers: HeaderSource::new(robot),
-            limits: Mutex::new(HashMap::new()),
-            interval,
+            limiter: Mutex::new(EventLimiter::new(interval)),
         }
     }
 
@@ -229,44 +304,68 @@ impl EventSink {
         joint: &str,
         message: impl Into<String>,
     ) -> bool {
-        let now = Instant::now();
-        let suppressed = {
-            let mut limits = self.limits.lock().unwrap_or_else(|p| p.into_inner());
-            let key = (kind as i32, reason.to_string(), joint.to_string());
-            match limits.get_mut(&key) {
-                Some(l) if now.duration_since(l.last) < self.interval => {
-                    l.suppressed += 1;
-                    return false;
-                }
-                Some(l) => {
-                    l.last = now;
-                    std::mem::take(&mut l.suppressed)
-                }
-                None => {
-                    limits.insert(
-                        key,
-                        Limit {
-                            last: now,
-                            suppressed: 0,
-                        },
-                    );
-                    0
-                }
-            }
+        let admitted = self
+            .limiter
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .admit(kind, reason, joint, Instant::now());
+        let Some(suppressed) = admitted else {
+            return false;
         };
-        let mut message = message.into();
-        if suppressed > 0 {
-            message.push_str(&format!(" (+{suppressed} similar suppressed)"));
+        let msg = event(
+            &self.headers,
+            kind,
+            severity,
+            reason,
+            joint,
+            message.into(),
+            suppressed,
+        );
+        self.outbox.send(msg)
+    }
+}
+
+/// The control loop's events: the same rate limit as [`EventSink`], owned by the loop (no lock
+/// shared with other threads), and the message is built only for an event that goes out, so a
+/// clamp repeated every tick formats nothing.
+#[derive(Debug)]
+pub struct LoopEvents {
+    outbox: Outbox,
+    headers: HeaderSource,
+    limiter: EventLimiter,
+}
+
+impl LoopEvents {
+    pub fn new(outbox: Outbox, robot: &str) -> Self {
+        LoopEvents {
+            outbox,
+            headers: HeaderSource::new(robot),
+            limiter: EventLimiter::new(EVENT_INTERVAL),
         }
-        let event = Event {
-            header: Some(self.headers.next()),
-            kind: kind as i32,
-            severity: severity as i32,
-            message,
-            joint: joint.to_string(),
-            reason: reason.to_string(),
+    }
+
+    /// As [`EventSink::emit`], with the message made by `message` only if it is published.
+    pub fn emit(
+        &mut self,
+        kind: EventKind,
+        severity: Severity,
+        reason: &str,
+        joint: &str,
+        message: impl FnOnce() -> String,
+    ) -> bool {
+        let Some(suppressed) = self.limiter.admit(kind, reason, joint, Instant::now()) else {
+            return false;
         };
-        self.outbox.send(Outgoing::Event(event))
+        let msg = event(
+            &self.headers,
+            kind,
+            severity,
+            reason,
+            joint,
+            message(),
+            suppressed,
+        );
+        self.outbox.send(msg)
     }
 }
 

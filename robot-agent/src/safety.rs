@@ -90,6 +90,16 @@ impl InterventionKind {
             InterventionKind::VelocityLimit => "velocity_limit",
         }
     }
+
+    /// Its counter, `safety.<reason>`.
+    pub fn counter(self) -> &'static str {
+        match self {
+            InterventionKind::NonFinite => "safety.non_finite",
+            InterventionKind::PositionLimit => "safety.position_limit",
+            InterventionKind::GripperRange => "safety.gripper_range",
+            InterventionKind::VelocityLimit => "safety.velocity_limit",
+        }
+    }
 }
 
 /// One change the filter made to one joint this tick.

@@ -2,16 +2,50 @@
 //! measure and AgentStatus and `robot-agent bench` report.
 
 use schemas::messages::Counter;
-use std::collections::BTreeMap;
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
 
 /// Named monotonically increasing counters (`chunk_rejected.too_old`, `decode_error.control.malformed`...).
 ///
-/// One short mutex-protected map: uncontended locking costs tens of nanoseconds, far below a
-/// control period, and keeps every counter reportable by name without a registry.
-#[derive(Debug, Default)]
+/// Shared by the control thread and every Zenoh callback, so it takes no lock: a fixed table of
+/// [`COUNTER_SLOTS`] names, each claimed once (the only allocation, on a name's first use) and
+/// then counted with one atomic add. A full table counts into `counters_overflow` instead, so a
+/// peer that makes the agent count new names cannot grow its status without bound.
+#[derive(Debug)]
 pub struct Counters {
-    map: Mutex<BTreeMap<String, u64>>,
+    slots: Box<[Slot]>,
+    overflow: AtomicU64,
+}
+
+#[derive(Debug, Default)]
+struct Slot {
+    name: OnceLock<Box<str>>,
+    value: AtomicU64,
+}
+
+/// How many distinct counter names an agent keeps.
+pub const COUNTER_SLOTS: usize = 1024;
+
+/// The counter a full table counts into.
+pub const OVERFLOW_COUNTER: &str = "counters_overflow";
+
+impl Default for Counters {
+    fn default() -> Self {
+        Counters {
+            slots: (0..COUNTER_SLOTS).map(|_| Slot::default()).collect(),
+            overflow: AtomicU64::new(0),
+        }
+    }
+}
+
+/// FNV-1a: short names, no allocation, good enough spread for linear probing.
+fn slot_hash(name: &str) -> usize {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in name.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h as usize
 }
 
 impl Counters {
@@ -19,18 +53,34 @@ impl Counters {
         Self::default()
     }
 
+    /// The slot of `name`, claiming a free one if `claim`. Slots are never freed, so a probe
+    /// that reaches a free slot knows the name is absent.
+    fn slot(&self, name: &str, claim: bool) -> Option<&Slot> {
+        let start = slot_hash(name) % COUNTER_SLOTS;
+        for i in 0..COUNTER_SLOTS {
+            let slot = &self.slots[(start + i) % COUNTER_SLOTS];
+            let taken = match slot.name.get() {
+                Some(taken) => taken,
+                None if !claim => return None,
+                // A racing thread may claim it first, for this name or another.
+                None => slot.name.get_or_init(|| name.into()),
+            };
+            if **taken == *name {
+                return Some(slot);
+            }
+        }
+        None
+    }
+
     /// Adds `n` to `name`.
     pub fn add(&self, name: &str, n: u64) {
         if n == 0 {
             return;
         }
-        let mut map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        match map.get_mut(name) {
-            Some(v) => *v += n,
-            None => {
-                map.insert(name.to_string(), n);
-            }
-        }
+        match self.slot(name, true) {
+            Some(slot) => slot.value.fetch_add(n, Ordering::Relaxed),
+            None => self.overflow.fetch_add(n, Ordering::Relaxed),
+        };
     }
 
     /// Adds one to `name`.
@@ -40,32 +90,46 @@ impl Counters {
 
     /// Current value of `name` (0 if never counted).
     pub fn get(&self, name: &str) -> u64 {
-        self.map
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .get(name)
-            .copied()
-            .unwrap_or(0)
+        if name == OVERFLOW_COUNTER {
+            return self.overflow.load(Ordering::Relaxed);
+        }
+        self.slot(name, false)
+            .map_or(0, |s| s.value.load(Ordering::Relaxed))
     }
 
     /// Sum of every counter whose name starts with `prefix`.
     pub fn sum_prefix(&self, prefix: &str) -> u64 {
-        let map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        map.range(prefix.to_string()..)
-            .take_while(|(k, _)| k.starts_with(prefix))
-            .map(|(_, v)| v)
+        self.snapshot()
+            .iter()
+            .filter(|c| c.name.starts_with(prefix))
+            .map(|c| c.value)
             .sum()
     }
 
     /// All counters, sorted by name, as AgentStatus carries them.
     pub fn snapshot(&self) -> Vec<Counter> {
-        let map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        map.iter()
-            .map(|(name, &value)| Counter {
-                name: name.clone(),
-                value,
+        let mut all: Vec<Counter> = self
+            .slots
+            .iter()
+            .filter_map(|s| {
+                let name = s.name.get()?;
+                let value = s.value.load(Ordering::Relaxed);
+                // A name claimed by a racing `add` whose increment has not landed yet.
+                (value > 0).then(|| Counter {
+                    name: name.to_string(),
+                    value,
+                })
             })
-            .collect()
+            .collect();
+        let overflow = self.overflow.load(Ordering::Relaxed);
+        if overflow > 0 {
+            all.push(Counter {
+                name: OVERFLOW_COUNTER.into(),
+                value: overflow,
+            });
+        }
+        all.sort_by(|a, b| a.name.cmp(&b.name));
+        all
     }
 }
 
@@ -205,5 +269,44 @@ mod tests {
         assert_eq!(c.sum_prefix("chunk_rejected."), 3);
         assert_eq!(c.get("chunk_accepted"), 1);
         assert_eq!(c.snapshot().len(), 3);
+    }
+
+    #[test]
+    fn a_full_table_counts_into_overflow_and_stays_bounded() {
+        let c = Counters::new();
+        for i in 0..COUNTER_SLOTS + 10 {
+            c.incr(&format!("decode_error.control.r{i}"));
+        }
+        c.incr("decode_error.control.r0");
+        assert_eq!(c.get("decode_error.control.r0"), 2);
+        assert_eq!(c.get(OVERFLOW_COUNTER), 10);
+        let snap = c.snapshot();
+        assert_eq!(snap.len(), COUNTER_SLOTS + 1);
+        assert_eq!(
+            snap.iter().map(|c| c.value).sum::<u64>(),
+            COUNTER_SLOTS as u64 + 11
+        );
+    }
+
+    #[test]
+    fn counting_from_many_threads_loses_nothing() {
+        let c = std::sync::Arc::new(Counters::new());
+        let threads: Vec<_> = (0..4)
+            .map(|t| {
+                let c = c.clone();
+                std::thread::spawn(move || {
+                    for i in 0..10_000 {
+                        c.incr("shared");
+                        c.incr(&format!("own.{t}.{}", i % 7));
+                    }
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        assert_eq!(c.get("shared"), 40_000);
+        assert_eq!(c.sum_prefix("own."), 40_000);
+        assert_eq!(c.snapshot().len(), 1 + 4 * 7);
     }
 }

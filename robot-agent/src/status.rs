@@ -20,6 +20,17 @@ pub struct StatusBuilder {
     /// Tick starts, seconds since the loop started (their spacing gives the loop rate).
     tick_starts: Window,
     headers: HeaderSource,
+    /// The requester's statistics as last copied.
+    requests: RequestsCopy,
+    last_service: String,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct RequestsCopy {
+    rtt: Option<(f64, f64)>,
+    sent: u64,
+    failed: u64,
+    timed_out: u64,
 }
 
 /// What the control loop knows at status time, besides the tick timing.
@@ -46,6 +57,8 @@ impl StatusBuilder {
             lateness: Window::new(STATUS_WINDOW),
             tick_starts: Window::new(STATUS_WINDOW),
             headers: HeaderSource::new(robot_id),
+            requests: RequestsCopy::default(),
+            last_service: String::new(),
         }
     }
 
@@ -69,8 +82,8 @@ impl StatusBuilder {
         }
     }
 
-    /// The next AgentStatus, from the loop's snapshot, the requester's statistics (locked only
-    /// to copy them) and the agent's counters.
+    /// The next AgentStatus, from the loop's snapshot, the requester's statistics (copied when
+    /// their lock is free) and the agent's counters.
     pub fn build(
         &mut self,
         s: LoopSnapshot<'_>,
@@ -78,11 +91,23 @@ impl StatusBuilder {
         counters: &Counters,
     ) -> AgentStatus {
         let [p50, p99] = self.lateness.quantiles([0.5, 0.99]).unwrap_or([0.0; 2]);
-        let (rtt, sent, failed, timed_out, last_service) = {
-            let r = requests.lock().unwrap_or_else(|p| p.into_inner());
-            let rtt = r.rtt_p50_p95();
-            (rtt, r.sent, r.failed, r.timed_out, r.last_service.clone())
-        };
+        // The requester's lock is never waited for: busy, the last copy is reported again.
+        if let Ok(r) = requests.try_lock() {
+            self.requests = RequestsCopy {
+                rtt: r.rtt_p50_p95(),
+                sent: r.sent,
+                failed: r.failed,
+                timed_out: r.timed_out,
+            };
+            self.last_service.clone_from(&r.last_service);
+        }
+        let RequestsCopy {
+            rtt,
+            sent,
+            failed,
+            timed_out,
+        } = self.requests;
+        let last_service = self.last_service.clone();
         let c = s.executor.counters();
         AgentStatus {
             header: Some(self.headers.next()),
