@@ -81,6 +81,14 @@ pub struct Row {
 }
 
 impl Row {
+    /// The value named `name`, if the row has one.
+    pub fn value(&self, name: &str) -> Option<f64> {
+        self.values
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|&(_, v)| v)
+    }
+
     pub fn to_json(&self) -> serde_json::Value {
         let mut map = serde_json::Map::new();
         map.insert("bench".into(), json!(self.bench));
@@ -132,9 +140,15 @@ pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchR
         values,
     });
     for &rate in &opts.rates {
-        for flood in [false, true] {
-            emit(&loop_jitter(opts, rate, flood)?);
-        }
+        let quiet = loop_jitter(opts, rate, false)?;
+        emit(&quiet);
+        let mut flood = loop_jitter(opts, rate, true)?;
+        // The flood row against the quiet row of the same run.
+        let p99 = |r: &Row| r.value("jitter_p99_us").unwrap_or(f64::NAN);
+        flood
+            .values
+            .push(("p99_vs_quiet", p99(&flood) / p99(&quiet)));
+        emit(&flood);
     }
     Ok(())
 }

@@ -325,20 +325,16 @@ fn malformed_flood_counted_no_crash_jitter_unchanged() -> TestResult {
         accepted_during >= 2,
         "only {accepted_during} chunks accepted during the flood"
     );
-    // Known problem (see the issue note): in about one run in six on this shared 2-core machine
-    // the flood raised jitter p99 to ~10 ms, likely priority inversion on Mutexes the real-time
-    // control thread shares with Zenoh callback threads. Until that is fixed the bound is
-    // enforced only with RDT_STRICT_JITTER=1; otherwise a violation is printed, not failed.
-    let jitter_ok = (during.jitter_p99_us as f64) <= reference + tolerance;
-    let jitter_msg = format!(
+    // Enforced always: the control thread takes no lock it shares with the callbacks the flood
+    // keeps busy (counters are atomic, its events have their own limiter, hand-offs use
+    // try_lock), so the flood may cost it CPU time but never a wait.
+    assert!(
+        (during.jitter_p99_us as f64) <= reference + tolerance,
         "control-loop jitter p99 {:.0} us during the flood vs {:.0} us before and {:.0} us after (tolerance +{tolerance:.0} us)",
-        during.jitter_p99_us, before.jitter_p99_us, after.jitter_p99_us
+        during.jitter_p99_us,
+        before.jitter_p99_us,
+        after.jitter_p99_us
     );
-    if std::env::var_os("RDT_STRICT_JITTER").is_some() {
-        assert!(jitter_ok, "{jitter_msg}");
-    } else if !jitter_ok {
-        eprintln!("JITTER BOUND VIOLATED (not enforced without RDT_STRICT_JITTER=1): {jitter_msg}");
-    }
     assert_eq!(
         limits.violations(),
         0,
