@@ -7,10 +7,10 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use operator_console::commands::{Commander, ControlVerb};
-use operator_console::live::{LiveFeed, LiveUpdate};
+use operator_console::live::LiveFeed;
 use operator_console::record::reader::{read_all, FileRecord};
 use operator_console::record::{RecordOptions, Recorder};
-use operator_console::tui::{pump, App, AppEvent};
+use operator_console::tui::{pump, App, AppEvent, Inbox};
 use operator_console::zenoh_config;
 use schemas::codec;
 use schemas::keys;
@@ -141,23 +141,13 @@ fn discovery_status_and_bad_samples_reach_the_app() {
 fn a_full_channel_drops_updates_instead_of_blocking_zenoh() {
     let console = open(Some(27642), &[]);
     let agent = open(None, &[27642]);
-    // A channel of one slot that nobody drains: the callbacks must still return.
-    let (tx, rx) = mpsc::sync_channel::<LiveUpdate>(1);
-    let dropped = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let counter = dropped.clone();
-    let feed = LiveFeed::start(
-        &console,
-        std::sync::Arc::new(move |u| {
-            if tx.try_send(u).is_err() {
-                counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            }
-        }),
-    )
-    .unwrap();
+    // The TUI's own inbox with one slot that nobody drains: the callbacks must still return.
+    let (inbox, rx) = Inbox::new(1);
+    let feed = LiveFeed::start(&console, inbox.live_sink()).unwrap();
     feed.watch_robot("r1").unwrap();
     let status = tui_common::status();
     let started = Instant::now();
-    while dropped.load(std::sync::atomic::Ordering::Relaxed) < 100 {
+    while inbox.dropped() < 100 {
         assert!(started.elapsed() < Duration::from_secs(20));
         agent
             .put(keys::status("r1").unwrap(), codec::encode(&status))

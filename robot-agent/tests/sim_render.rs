@@ -5,7 +5,7 @@ mod common;
 
 use common::{aloha, decode, mean_rgb, run_expert, sim, sim_sized, TICK};
 use glam::Vec3;
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use robot_agent::robot::{Robot, RobotError};
 use robot_agent::sim::scene::{CubeColor, Side, CUBE_SIZE};
 use robot_agent::sim::tasks::Task;
@@ -28,6 +28,16 @@ fn is_colour(rgb: [f32; 3], color: CubeColor) -> bool {
         CubeColor::Blue => 2,
     };
     rgb[k] > 60.0 && (0..3).all(|i| i == k || rgb[k] > 1.8 * rgb[i])
+}
+
+/// The share of a frame's pixels that are clearly `color`.
+fn colour_share(frame: &robot_agent::robot::CameraFrame, color: CubeColor) -> f64 {
+    let (pixels, _, _) = decode(frame);
+    let n = pixels
+        .chunks_exact(3)
+        .filter(|p| is_colour([p[0] as f32, p[1] as f32, p[2] as f32], color))
+        .count();
+    n as f64 / (pixels.len() / 3) as f64
 }
 
 /// Pixel coordinates of a world point in a camera, as integers.
@@ -145,7 +155,8 @@ fn a_wrist_camera_sees_what_is_in_front_of_its_gripper() {
             is_colour(seen, CubeColor::Blue),
             "{camera}: pixel ({px}, {py}) shows {seen:?}"
         );
-        // The cube is in front of this gripper only: the other wrist camera does not see it there.
+        // The cube is in front of this gripper only: it fills a good part of this camera's view
+        // and at most a sliver of the other wrist camera's.
         let other = s
             .capture(if camera == "left_wrist" {
                 "right_wrist"
@@ -153,7 +164,12 @@ fn a_wrist_camera_sees_what_is_in_front_of_its_gripper() {
                 "left_wrist"
             })
             .unwrap();
-        assert_ne!(other.jpeg, frame.jpeg);
+        let here = colour_share(&frame, CubeColor::Blue);
+        let there = colour_share(&other, CubeColor::Blue);
+        assert!(
+            here > 0.01 && there < here / 4.0,
+            "{camera}: blue covers {here:.3} of its view and {there:.3} of the other wrist's"
+        );
     }
 }
 
@@ -185,10 +201,28 @@ fn different_seeds_place_the_cubes_differently() {
             "a cube sits at the same place"
         );
     }
-    assert_ne!(
-        a.capture("exterior").unwrap().jpeg,
-        b.capture("exterior").unwrap().jpeg
-    );
+    // Each frame shows each cube where that seed put it.
+    for s in [&a, &b] {
+        let (pixels, width, _) = decode(&s.capture("exterior").unwrap());
+        for (color, pose) in s.with_world(|w| {
+            w.cubes
+                .iter()
+                .map(|c| (c.color, c.pose))
+                .collect::<Vec<_>>()
+        }) {
+            let top = pose * Point3::new(0.0, 0.0, CUBE_SIZE / 2.0);
+            let (px, py) = pixel(
+                s,
+                "exterior",
+                Vec3::new(top.x as f32, top.y as f32, top.z as f32),
+            );
+            let seen = mean_rgb(&pixels, width, px, py, 1);
+            assert!(
+                is_colour(seen, color),
+                "{color:?} at ({px}, {py}) shows {seen:?}"
+            );
+        }
+    }
     // Same seed, same placement, even through a reset.
     let c = sim(Task::LiftRedRight, 7);
     c.reset(1).unwrap();
@@ -282,6 +316,7 @@ fn bad_camera_names_and_configs_are_typed_errors() {
 #[test]
 fn cameras_capture_from_other_threads_while_the_control_thread_commands() {
     let s = Arc::new(sim(Task::LiftRedLeft, 0));
+    let start = s.with_world(|w| w.positions());
     let cameras: Vec<_> = aloha()
         .cameras
         .into_iter()
@@ -298,7 +333,12 @@ fn cameras_capture_from_other_threads_while_the_control_thread_commands() {
     for handle in cameras {
         assert_eq!(handle.join().unwrap(), vec![640; 5]);
     }
-    assert!(s.with_world(
-        |w| w.cube(CubeColor::Red).unwrap().pose.translation.vector != Vector3::zeros()
-    ));
+    // The commands really ran meanwhile: the expert moved the left arm off its start pose.
+    let moved = s
+        .with_world(|w| w.positions())
+        .iter()
+        .zip(&start)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(moved > 0.05, "the arm moved only {moved} rad in 40 ticks");
 }

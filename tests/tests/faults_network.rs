@@ -6,8 +6,11 @@
 //!   interface down long enough for the peers to notice), then stalled (connections stay open
 //!   but nothing is forwarded: a cable pulled for less than Zenoh's 10 s lease, TCP
 //!   retransmitting). Each time the robot holds once its queue drains, still, and resumes
-//!   after the link is back; replies that arrive late (the stall's backlog) are counted and
-//!   never executed.
+//!   after the link is back. Requests time out during the cut; their replies (the stall's
+//!   backlog) never reach the executor: the agent's Zenoh query shares the requester's
+//!   timeout, so Zenoh drops a reply after it (`reply_late`, the agent's count of replies to
+//!   requests it gave up on, stays 0), and no command comes from a chunk the agent did not
+//!   accept within its age limit.
 //! - `slow_policy_no_stale_action`: a relay adds 1.4 s +/- 0.1 s each way, so a chunk arrives
 //!   ~3 s after its observation, longer than the chunk horizon (64 steps at 25 Hz = 2.56 s)
 //!   and the agent's age limit (1.5 s). Every reply is rejected as too old and counted; no
@@ -144,6 +147,14 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
         assert!(
             p.failed + p.timed_out >= 1,
             "{}: no request failed while the link was cut (was it really cut?)",
+            p.name
+        );
+        // The backlog's replies came after their requests were given up: Zenoh must have
+        // dropped them (a reply reaching the agent after its timeout is a reply it could
+        // mistake for a live one if the id check ever slipped).
+        assert_eq!(
+            p.late, 0,
+            "{}: replies to abandoned requests reached the agent",
             p.name
         );
         assert!(

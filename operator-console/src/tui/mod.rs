@@ -26,7 +26,7 @@ use zenoh::Session;
 
 use crate::commands::{Commander, ControlVerb, Sent};
 use crate::foxglove_ws::{FoxgloveLive, FoxgloveWsError};
-use crate::live::{LiveError, LiveFeed};
+use crate::live::{LiveError, LiveFeed, Sink};
 use crate::record::{record_path, RecordOptions, RecordTarget, Recorder, RecorderHandle};
 pub use app::{App, AppEvent, RecordingState, SendFailure};
 use input::Action;
@@ -82,16 +82,8 @@ pub fn run(session: &Session, options: TuiOptions) -> Result<(), TuiError> {
     if let Some(robot) = &options.robot {
         keys::robot_alive(robot)?;
     }
-    let (tx, rx) = mpsc::sync_channel(INBOX_CAPACITY);
-    let inbox = Inbox {
-        tx,
-        dropped: Arc::new(AtomicU64::new(0)),
-    };
-    let live_inbox = inbox.clone();
-    let feed = LiveFeed::start(
-        session,
-        Arc::new(move |update| live_inbox.push(AppEvent::Live(update))),
-    )?;
+    let (inbox, rx) = Inbox::new(INBOX_CAPACITY);
+    let feed = LiveFeed::start(session, inbox.live_sink())?;
     if let Some(robot) = &options.robot {
         feed.watch_robot(robot)?;
     }
@@ -108,7 +100,7 @@ pub fn run(session: &Session, options: TuiOptions) -> Result<(), TuiError> {
         let mut first = true;
         while !app.quit {
             pump(&mut app, &rx);
-            app.dropped_updates = inbox.dropped.load(Ordering::Relaxed);
+            app.dropped_updates = inbox.dropped();
             recording.follow(session, app.selected.as_deref());
             app.recording = recording.state();
             app.foxglove = foxglove.as_ref().map(FoxgloveLive::stats);
@@ -151,16 +143,39 @@ pub fn pump(app: &mut App, rx: &Receiver<AppEvent>) {
 
 /// The sending side of the draw loop's channel; never blocks.
 #[derive(Clone)]
-struct Inbox {
+pub struct Inbox {
     tx: SyncSender<AppEvent>,
     dropped: Arc<AtomicU64>,
 }
 
 impl Inbox {
-    fn push(&self, event: AppEvent) {
+    /// An inbox of `capacity` events and the draw loop's end of it.
+    pub fn new(capacity: usize) -> (Inbox, Receiver<AppEvent>) {
+        let (tx, rx) = mpsc::sync_channel(capacity);
+        let inbox = Inbox {
+            tx,
+            dropped: Arc::new(AtomicU64::new(0)),
+        };
+        (inbox, rx)
+    }
+
+    /// Queues `event`; a full channel drops it and counts it, so a Zenoh callback never waits
+    /// for the draw loop.
+    pub fn push(&self, event: AppEvent) {
         if self.tx.try_send(event).is_err() {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
+    }
+
+    /// The live feed's sink: every update into this inbox.
+    pub fn live_sink(&self) -> Sink {
+        let inbox = self.clone();
+        Arc::new(move |update| inbox.push(AppEvent::Live(update)))
+    }
+
+    /// Events dropped because the channel was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
     }
 }
 
