@@ -86,6 +86,56 @@ pub fn report(line: &str) {
     let _ = writeln!(io::stderr(), "{line}");
 }
 
+/// The variable that allows a skip under `CI=true`; its value says why, and is reported.
+pub const ALLOW_SKIP: &str = "RDT_ALLOW_SKIP";
+
+/// A test that could not run on CI, where nothing allowed it to skip.
+#[derive(Debug, thiserror::Error)]
+#[error("{test}: SKIPPED under CI=true ({why}); set {ALLOW_SKIP}=\"<reason>\" if this machine may skip it")]
+pub struct SkipRefused {
+    pub test: String,
+    pub why: String,
+}
+
+/// Reports that `test` did not run, and why. A green CI run must mean the test ran, so under
+/// `CI=true` this is an error unless `RDT_ALLOW_SKIP` holds a reason (a runner that lost root or
+/// a CPU feature then fails instead of passing with nothing tested). Callers return right after.
+pub fn skip(test: &str, why: &str) -> Result<(), SkipRefused> {
+    let var = |name| std::env::var(name).ok();
+    match skip_verdict(var("CI").as_deref(), var(ALLOW_SKIP).as_deref()) {
+        Verdict::NotCi => report(&format!("{test}: SKIPPED: {why}")),
+        Verdict::Allowed(reason) => report(&format!(
+            "{test}: SKIPPED: {why} (allowed on CI by {ALLOW_SKIP}: {reason})"
+        )),
+        Verdict::Refused => {
+            report(&format!("{test}: SKIPPED: {why}: a failure under CI=true"));
+            return Err(SkipRefused {
+                test: test.to_string(),
+                why: why.to_string(),
+            });
+        }
+    }
+    Ok(())
+}
+
+#[derive(Debug, PartialEq)]
+enum Verdict<'a> {
+    NotCi,
+    Allowed(&'a str),
+    Refused,
+}
+
+/// What a skip means, from `$CI` and `$RDT_ALLOW_SKIP` (a blank reason allows nothing).
+fn skip_verdict<'a>(ci: Option<&str>, allow: Option<&'a str>) -> Verdict<'a> {
+    if ci != Some("true") {
+        return Verdict::NotCi;
+    }
+    match allow.map(str::trim) {
+        Some(reason) if !reason.is_empty() => Verdict::Allowed(reason),
+        _ => Verdict::Refused,
+    }
+}
+
 /// Nanoseconds since the UNIX epoch (the clock every header and MCAP log time uses).
 pub fn now_ns() -> u64 {
     schemas::time::now_ns()
@@ -1023,4 +1073,21 @@ pub fn stale_check(chunks: &[ActionChunk], commands: &[JointCommand]) -> StaleCh
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{skip_verdict, Verdict};
+
+    #[test]
+    fn a_skip_fails_on_ci_unless_a_reason_allows_it() {
+        assert_eq!(skip_verdict(None, None), Verdict::NotCi);
+        assert_eq!(skip_verdict(Some("false"), Some("x")), Verdict::NotCi);
+        assert_eq!(skip_verdict(Some("true"), None), Verdict::Refused);
+        assert_eq!(skip_verdict(Some("true"), Some("  ")), Verdict::Refused);
+        assert_eq!(
+            skip_verdict(Some("true"), Some(" runner has no AVX-512 ")),
+            Verdict::Allowed("runner has no AVX-512")
+        );
+    }
 }

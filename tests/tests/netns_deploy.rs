@@ -14,15 +14,20 @@
 //!   certificates from another CA are refused, certificates with the wrong CN connect but can
 //!   neither change the agent's mode nor answer its inference queries, and the real console can.
 //! - `router_tls_access_control`: robot, policy and console as clients of a router
-//!   (`deploy/zenoh/router-tls`) that holds the access control; the same attacks.
+//!   (`deploy/zenoh/router-tls`, generated for two robots) that holds the access control; the
+//!   same attacks, and a second robot's certificate that tries to pose as the first robot
+//!   (forged status, e-stops) and to read its telemetry, while its own agent works.
 //!
-//! Where namespaces cannot be made (not root, no `ip`), each test prints `SKIPPED` with the
-//! reason and passes; every test prints `RAN` or `SKIPPED` so CI logs show which ran.
+//! Where namespaces cannot be made (not root, no `ip`), each test reports `SKIPPED` with the
+//! reason through `stack::skip` (a failure under `CI=true` unless `RDT_ALLOW_SKIP` says why);
+//! every test prints `RAN` or `SKIPPED` so CI logs show which ran.
 //! Logs, configs and certificates of the last run are kept in
 //! `target/test-logs/netns_deploy/<test>/`.
 
 use integration_tests::netns::{DelayMethod, NetnsError, Topology, TopologySpec};
-use integration_tests::stack::{self, agent_config, policy_config, report, AgentSpec, Bins};
+use integration_tests::stack::{
+    self, agent_config, policy_config, report, skip, AgentSpec, Bins, BoxError,
+};
 use integration_tests::{wait_until, HarnessError, Proc};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -33,6 +38,8 @@ use std::time::{Duration, Instant};
 static SERIAL: Mutex<()> = Mutex::new(());
 
 const ROBOT: &str = "netbot";
+/// The second robot of the router test, whose certificate attacks the first.
+const OTHER_ROBOT: &str = "otherbot";
 const PORT: u16 = 7447;
 const MODE_RUNNING: i64 = 2;
 const MODE_ESTOP: i64 = 5;
@@ -56,63 +63,55 @@ fn bins() -> Result<NetBins, HarnessError> {
     })
 }
 
-fn skip(test: &str, why: &str) {
-    report(&format!("netns_deploy::{test}: SKIPPED: {why}"));
+/// What a namespace test runs on: the programs, its work dir and its three hosts.
+struct Env {
+    bins: NetBins,
+    dir: PathBuf,
+    topo: Topology,
 }
 
-/// Whether this machine can run the namespace tests at all; prints SKIPPED if not.
-fn preflight(test: &str) -> bool {
+/// Builds robot/gpu/console with port 7447 exposed on robot and gpu, or `None` where this
+/// machine cannot make namespaces (reported through `skip`, an error on CI unless allowed).
+fn setup(test: &str) -> Result<Option<Env>, BoxError> {
+    let name = format!("netns_deploy::{test}");
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 {
         skip(
-            test,
+            &name,
             "not root, so no network namespaces (run as root to include this test)",
-        );
-        return false;
-    }
-    if Command::new("ip").arg("-V").output().is_err() {
-        skip(test, "the `ip` command (iproute2) is missing");
-        return false;
-    }
-    true
-}
-
-/// Builds robot/gpu/console with port 7447 exposed on robot and gpu, or `None` (skip).
-fn topology(test: &str, bins: &NetBins, dir: &Path) -> Result<Option<Topology>, NetnsError> {
-    // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
-        skip(
-            test,
-            "not root, so no network namespaces (run as root to include this test)",
-        );
+        )?;
         return Ok(None);
     }
+    if Command::new("ip").arg("-V").output().is_err() {
+        skip(&name, "the `ip` command (iproute2) is missing")?;
+        return Ok(None);
+    }
+    let bins = bins()?;
+    let dir = stack::work_dir("netns_deploy", test);
     let spec = TopologySpec {
         hosts: &["robot", "gpu", "console"],
         exposed: &[("robot", PORT), ("gpu", PORT)],
         delay_ms: 20.0,
         jitter_ms: 5.0,
         relay_program: &bins.relay,
-        log_dir: dir,
+        log_dir: &dir,
     };
-    match Topology::create(&spec) {
-        Ok(t) => {
-            report(&format!(
-                "netns_deploy::{test}: delay by {}",
-                match t.method {
-                    DelayMethod::Netem => "tc netem (20ms 5ms) on each host's veth",
-                    DelayMethod::Relay =>
-                        "delay-relay in the wan namespace (this kernel has no netem)",
-                }
-            ));
-            Ok(Some(t))
-        }
+    let topo = match Topology::create(&spec) {
+        Ok(t) => t,
         Err(NetnsError::Unavailable(why)) => {
-            skip(test, &why);
-            Ok(None)
+            skip(&name, &why)?;
+            return Ok(None);
         }
-        Err(e) => Err(e),
-    }
+        Err(e) => return Err(e.into()),
+    };
+    report(&format!(
+        "{name}: delay by {}",
+        match topo.method {
+            DelayMethod::Netem => "tc netem (20ms 5ms) on each host's veth",
+            DelayMethod::Relay => "delay-relay in the wan namespace (this kernel has no netem)",
+        }
+    ));
+    Ok(Some(Env { bins, dir, topo }))
 }
 
 /// Test certificates whose names include the hosts' public addresses.
@@ -122,6 +121,7 @@ fn make_certs(topo: &Topology, dir: &Path) -> Result<PathBuf, Box<dyn std::error
     let out = Command::new("bash")
         .arg(&script)
         .arg(&tls)
+        .env("ROBOTS", format!("{ROBOT} {OTHER_ROBOT}"))
         .env("SAN_robot", format!("IP:{}", topo.host("robot").public))
         .env("SAN_gpu", format!("IP:{}", topo.host("gpu").public))
         .env("SAN_router", format!("IP:{}", topo.host("gpu").public))
@@ -151,7 +151,19 @@ fn deploy_config(
         .join("deploy/zenoh")
         .join(variant)
         .join(format!("{node}.json5"));
-    let mut text = std::fs::read_to_string(src)?;
+    let text = std::fs::read_to_string(src)?;
+    write_config(&text, tls, swap_cert, dir, name)
+}
+
+/// Writes `text` to `dir/<name>` with the certificate changes of [`deploy_config`].
+fn write_config(
+    text: &str,
+    tls: Option<&Path>,
+    swap_cert: Option<(&str, &str)>,
+    dir: &Path,
+    name: &str,
+) -> Result<PathBuf, std::io::Error> {
+    let mut text = text.to_string();
     if let Some(tls) = tls {
         text = text.replace("/etc/rdt/tls/", &format!("{}/", tls.display()));
     }
@@ -167,8 +179,14 @@ fn deploy_config(
 
 /// The shipped sim config at 320x240, idle until started, with the test's endpoints and the
 /// patience a 20 ms +/- 5 ms link needs.
-fn agent_toml(dir: &Path, zenoh_file: &Path, listen: &[String], connect: &[String]) -> PathBuf {
-    let spec = AgentSpec::small(ROBOT)
+fn agent_toml(
+    dir: &Path,
+    robot: &str,
+    zenoh_file: &Path,
+    listen: &[String],
+    connect: &[String],
+) -> PathBuf {
+    let spec = AgentSpec::small(robot)
         .with("", "autostart", "false")
         .with("control", "status_hz", "5.0")
         .with("cameras", "rate_hz", "10.0")
@@ -324,6 +342,8 @@ struct Wiring {
     agent_listen: Vec<String>,
     agent_connect: Vec<String>,
     console_connect: Vec<String>,
+    /// Whether each robot has its own certificate, `robot-<id>` (else they share `robot`).
+    per_robot_certs: bool,
 }
 
 impl Wiring {
@@ -341,6 +361,7 @@ impl Wiring {
                 topo.endpoint(proto, "robot", PORT),
                 topo.endpoint(proto, "gpu", PORT),
             ],
+            per_robot_certs: false,
         }
     }
 
@@ -355,12 +376,20 @@ impl Wiring {
             agent_listen: vec![],
             agent_connect: vec![topo.endpoint("tls", "gpu", PORT)],
             console_connect: vec![topo.endpoint("tls", "gpu", PORT)],
+            per_robot_certs: true,
         }
     }
 
     fn config(&self, node: &str, swap: Option<(&str, &str)>, dir: &Path, name: &str) -> PathBuf {
         deploy_config(self.variant, node, self.tls.as_deref(), swap, dir, name)
             .expect("writing a zenoh config")
+    }
+
+    /// The config of a program holding `robot`'s certificate (its own, where robots have one).
+    fn robot_config(&self, robot: &str, dir: &Path, name: &str) -> PathBuf {
+        let cert = format!("robot-{robot}");
+        let swap = self.per_robot_certs.then_some(("robot", cert.as_str()));
+        self.config("robot", swap, dir, name)
     }
 
     fn zenoh_args(&self, cmd: &mut Command, config: &Path, connect: &[String], listen: &[String]) {
@@ -394,33 +423,45 @@ fn start_stack(
     dir: &Path,
 ) -> Result<Stack, Box<dyn std::error::Error>> {
     let policy = start_policy(topo, bins, w, dir)?;
-    let agent_cfg = w.config("robot", None, dir, "robot.json5");
-    let toml = agent_toml(dir, &agent_cfg, &w.agent_listen, &w.agent_connect);
-    let mut cmd = topo.command("robot", &bins.programs.agent);
-    cmd.arg("--config").arg(&toml);
-    let agent = Proc::spawn("robot-agent", cmd, dir)?;
-
-    let console_cfg = w.config("console", None, dir, "console.json5");
-    let mut cmd = topo.command("console", &bins.probe);
-    w.zenoh_args(&mut cmd, &console_cfg, &w.console_connect, &[]);
-    cmd.args(["watch", "--robot", ROBOT]);
-    let watcher = Watcher(Proc::spawn("watcher", cmd, dir)?);
-    watcher
-        .0
-        .wait_for_lines(|l| l == "ready", 1, Duration::from_secs(15))?;
-    // The agent starts idle; the first status says it is up and reachable.
-    wait_until(
-        "the agent's first status at the console",
-        Duration::from_secs(30),
-        Duration::from_millis(100),
-        || watcher.last(),
-    )
-    .map_err(|e| agent.with_log(watcher.0.with_log(e)))?;
+    let (agent, watcher) = start_agent(topo, bins, w, dir, ROBOT)?;
     Ok(Stack {
         policy: Some(policy),
         agent,
         watcher,
     })
+}
+
+/// Starts the agent of `robot` in the robot host and a console-side watcher of it, and waits
+/// until the watcher sees the agent's first status (it starts idle).
+fn start_agent(
+    topo: &Topology,
+    bins: &NetBins,
+    w: &Wiring,
+    dir: &Path,
+    robot: &str,
+) -> Result<(Proc, Watcher), HarnessError> {
+    let agent_cfg = w.robot_config(robot, dir, &format!("robot-{robot}.json5"));
+    let toml = agent_toml(dir, robot, &agent_cfg, &w.agent_listen, &w.agent_connect);
+    let mut cmd = topo.command("robot", &bins.programs.agent);
+    cmd.arg("--config").arg(&toml);
+    let agent = Proc::spawn(&format!("robot-agent-{robot}"), cmd, dir)?;
+
+    let console_cfg = w.config("console", None, dir, &format!("watch-{robot}.json5"));
+    let mut cmd = topo.command("console", &bins.probe);
+    w.zenoh_args(&mut cmd, &console_cfg, &w.console_connect, &[]);
+    cmd.args(["watch", "--robot", robot]);
+    let watcher = Watcher(Proc::spawn(&format!("watcher-{robot}"), cmd, dir)?);
+    watcher
+        .0
+        .wait_for_lines(|l| l == "ready", 1, Duration::from_secs(15))?;
+    wait_until(
+        &format!("the first status of {robot} at the console"),
+        Duration::from_secs(30),
+        Duration::from_millis(100),
+        || watcher.last(),
+    )
+    .map_err(|e| agent.with_log(watcher.0.with_log(e)))?;
+    Ok((agent, watcher))
 }
 
 /// Starts `operator-console control --robot R <verb>` in the console namespace.
@@ -430,6 +471,7 @@ fn spawn_console_control(
     bins: &NetBins,
     w: &Wiring,
     dir: &Path,
+    robot: &str,
     verb: &str,
     swap: Option<(&str, &str)>,
     label: &str,
@@ -440,7 +482,7 @@ fn spawn_console_control(
     cmd.args([
         "control",
         "--robot",
-        ROBOT,
+        robot,
         verb,
         "--timeout",
         &timeout_s.to_string(),
@@ -469,10 +511,11 @@ fn console_control(
     bins: &NetBins,
     w: &Wiring,
     dir: &Path,
+    robot: &str,
     verb: &str,
     label: &str,
 ) -> Result<(bool, String), HarnessError> {
-    let mut p = spawn_console_control(topo, bins, w, dir, verb, None, label, 10.0)?;
+    let mut p = spawn_console_control(topo, bins, w, dir, robot, verb, None, label, 10.0)?;
     console_result(&mut p, 10.0)
 }
 
@@ -542,6 +585,170 @@ fn stop_and_review(
     })
 }
 
+/// Starts `netprobe` in the robot host with `robot`'s certificate.
+fn robot_probe(
+    topo: &Topology,
+    bins: &NetBins,
+    w: &Wiring,
+    dir: &Path,
+    robot: &str,
+    label: &str,
+    args: &[&str],
+) -> Result<Proc, HarnessError> {
+    let cfg = w.robot_config(robot, dir, &format!("{label}.json5"));
+    let mut cmd = topo.command("robot", &bins.probe);
+    w.zenoh_args(&mut cmd, &cfg, &w.agent_connect, &[]);
+    cmd.args(args);
+    Proc::spawn(label, cmd, dir)
+}
+
+/// Samples a `netprobe sniff` received.
+fn sampled(p: &Proc, prefix: &str) -> usize {
+    p.lines()
+        .iter()
+        .filter(|l| {
+            l.strip_prefix("sample key=")
+                .is_some_and(|k| k.starts_with(prefix))
+        })
+        .count()
+}
+
+/// A second robot, with its own certificate, beside the running first one: its own agent is
+/// served and commanded as usual, while the same certificate, used to pose as the first robot
+/// (forged e-stop statuses, e-stop controls) or to read the first robot's keys, achieves
+/// nothing: the first robot's console sees no forged status, its agent keeps running, and the
+/// second robot's subscribers get no sample, where a console's subscriber gets many.
+fn other_robot_attacks(
+    test: &str,
+    topo: &Topology,
+    bins: &NetBins,
+    w: &Wiring,
+    dir: &Path,
+    stack: &Stack,
+) -> TestResult {
+    stack
+        .watcher
+        .wait_mode(MODE_RUNNING, Duration::from_secs(5))?;
+    let (_other_agent, other_watcher) = start_agent(topo, bins, w, dir, OTHER_ROBOT)?;
+    let (ok, tail) = console_control(topo, bins, w, dir, OTHER_ROBOT, "start", "legit-other")?;
+    assert!(ok, "the console's start of {OTHER_ROBOT} failed: {tail}");
+    let own = other_watcher.wait_chunks("netgpu", 2, Duration::from_secs(45))?;
+
+    let mark = stack.watcher.line_count();
+    let first_all = format!("rdt/{ROBOT}/**");
+    let first_cam = format!("rdt/{ROBOT}/cam/*");
+    let first_state = format!("rdt/{ROBOT}/joint_state");
+    let sniff_keys = [first_all.as_str(), &first_cam, &first_state, "rdt/**"];
+    let sniff_args: Vec<&str> = std::iter::once("sniff")
+        .chain(sniff_keys.iter().flat_map(|k| ["--key", *k]))
+        .collect();
+    let sniffer = robot_probe(
+        topo,
+        bins,
+        w,
+        dir,
+        OTHER_ROBOT,
+        "sniff-as-other",
+        &sniff_args,
+    )?;
+    // The control experiment: a console's certificate, the same subscriptions, many samples.
+    let cfg = w.config("console", None, dir, "sniff-console.json5");
+    let mut cmd = topo.command("console", &bins.probe);
+    w.zenoh_args(&mut cmd, &cfg, &w.console_connect, &[]);
+    cmd.args(&sniff_args);
+    let console_sniffer = Proc::spawn("sniff-console", cmd, dir)?;
+    for p in [&sniffer, &console_sniffer] {
+        p.wait_for_lines(|l| l == "ready", 1, Duration::from_secs(15))?;
+    }
+    let mut forgers = [
+        robot_probe(
+            topo,
+            bins,
+            w,
+            dir,
+            OTHER_ROBOT,
+            "forge-status-as-other",
+            &["forge-status", "--robot", ROBOT, "--count", "20"],
+        )?,
+        robot_probe(
+            topo,
+            bins,
+            w,
+            dir,
+            OTHER_ROBOT,
+            "put-control-as-other",
+            &[
+                "put-control",
+                "--robot",
+                ROBOT,
+                "--command",
+                "estop",
+                "--count",
+                "20",
+            ],
+        )?,
+    ];
+    for p in &mut forgers {
+        p.wait_exit(Duration::from_secs(30))?;
+        assert!(
+            p.lines().iter().any(|l| l == "done") && ever_connected(p),
+            "a prober with {OTHER_ROBOT}'s certificate did not run:\n{}",
+            p.log_tail(20)
+        );
+    }
+    // Anything that got through has time to cross the delayed links.
+    std::thread::sleep(Duration::from_millis(1500));
+
+    let forged_lines: Vec<String> = stack.watcher.0.lines()[mark..]
+        .iter()
+        .filter(|l| l.contains("last_service=forged") || l.starts_with("bad "))
+        .cloned()
+        .collect();
+    assert!(
+        forged_lines.is_empty(),
+        "{OTHER_ROBOT}'s certificate published as {ROBOT}: the console saw {forged_lines:?}"
+    );
+    let after = stack.watcher.statuses_after(mark);
+    assert!(
+        after.len() >= 5,
+        "too few statuses during the attack: {after:?}"
+    );
+    for s in &after {
+        assert!(
+            s.mode == MODE_RUNNING && !s.estop,
+            "{OTHER_ROBOT}'s certificate changed {ROBOT}'s mode: {s:?}"
+        );
+    }
+    assert!(ever_connected(&sniffer), "the sniffer never got a session");
+    let leaked = sampled(&sniffer, "");
+    assert_eq!(
+        leaked,
+        0,
+        "{OTHER_ROBOT}'s certificate read {leaked} samples (first of them: {:?})",
+        sniffer.lines().iter().find(|l| l.starts_with("sample "))
+    );
+    let (cams, states) = (
+        sampled(&console_sniffer, &format!("rdt/{ROBOT}/cam/")),
+        sampled(&console_sniffer, &first_state),
+    );
+    assert!(
+        cams > 0 && states > 0,
+        "the control sniffer (console certificate) saw {cams} camera and {states} state samples"
+    );
+    let later =
+        other_watcher.wait_chunks("netgpu", own.accepted as usize + 1, Duration::from_secs(20))?;
+    assert_eq!(later.mode, MODE_RUNNING);
+    report(&format!(
+        "netns_deploy::{test}: {OTHER_ROBOT}'s own agent executed {} chunks and its console start worked; \
+         with its certificate, 20 forged e-stop statuses and 60 e-stop puts on {ROBOT}'s keys reached nobody \
+         ({} statuses of {ROBOT} all RUNNING), and its subscribers to {ROBOT}'s camera, state and rdt/** got 0 samples \
+         where a console's got {cams} camera and {states} state samples",
+        later.accepted,
+        after.len(),
+    ));
+    Ok(())
+}
+
 /// Runs every attack against a running, legitimately started stack; see the module docs.
 fn attack_suite(
     test: &str,
@@ -606,6 +813,7 @@ fn attack_suite(
             bins,
             w,
             dir,
+            ROBOT,
             "estop",
             Some(("console", cert)),
             label,
@@ -760,7 +968,7 @@ fn attack_suite(
     drop(evil);
 
     // 3. The legitimate console can.
-    let (ok, tail) = console_control(topo, bins, w, dir, "estop", "legit")?;
+    let (ok, tail) = console_control(topo, bins, w, dir, ROBOT, "estop", "legit")?;
     assert!(ok, "the legitimate console's estop failed: {tail}");
     let s = stack
         .watcher
@@ -776,12 +984,7 @@ fn attack_suite(
 fn peer_tcp_over_delayed_links() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "peer_tcp_over_delayed_links";
-    if !preflight(test) {
-        return Ok(());
-    }
-    let bins = bins()?;
-    let dir = stack::work_dir("netns_deploy", test);
-    let Some(topo) = topology(test, &bins, &dir)? else {
+    let Some(Env { bins, dir, topo }) = setup(test)? else {
         return Ok(());
     };
     let started = Instant::now();
@@ -789,7 +992,7 @@ fn peer_tcp_over_delayed_links() -> TestResult {
     let mut stack = start_stack(&topo, &bins, &w, &dir)?;
     let mcap = dir.join("session.mcap");
     let recorder = start_recorder(&topo, &bins, &w, &dir, &mcap)?;
-    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, ROBOT, "start", "legit")?;
     assert!(ok, "console start failed: {tail}");
     let s = stack
         .watcher
@@ -868,12 +1071,7 @@ fn peer_tcp_over_delayed_links() -> TestResult {
 fn peer_tls_access_control() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "peer_tls_access_control";
-    if !preflight(test) {
-        return Ok(());
-    }
-    let bins = bins()?;
-    let dir = stack::work_dir("netns_deploy", test);
-    let Some(topo) = topology(test, &bins, &dir)? else {
+    let Some(Env { bins, dir, topo }) = setup(test)? else {
         return Ok(());
     };
     let started = Instant::now();
@@ -883,7 +1081,7 @@ fn peer_tls_access_control() -> TestResult {
     let mut stack = start_stack(&topo, &bins, &w, &dir)?;
     let mcap = dir.join("session.mcap");
     let recorder = start_recorder(&topo, &bins, &w, &dir, &mcap)?;
-    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, ROBOT, "start", "legit")?;
     assert!(ok, "the legitimate console's start failed: {tail}");
     let s = stack
         .watcher
@@ -914,18 +1112,19 @@ fn peer_tls_access_control() -> TestResult {
 fn router_tls_access_control() -> TestResult {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let test = "router_tls_access_control";
-    if !preflight(test) {
-        return Ok(());
-    }
-    let bins = bins()?;
-    let dir = stack::work_dir("netns_deploy", test);
-    let Some(topo) = topology(test, &bins, &dir)? else {
+    let Some(Env { bins, dir, topo }) = setup(test)? else {
         return Ok(());
     };
     let started = Instant::now();
     let tls = make_certs(&topo, &dir)?;
     let w = Wiring::router(&topo, tls);
-    let router_cfg = w.config("router", None, &dir, "router.json5");
+    let router_cfg = write_config(
+        &router_config(&[ROBOT, OTHER_ROBOT])?,
+        w.tls.as_deref(),
+        None,
+        &dir,
+        "router.json5",
+    )?;
     let mut cmd = topo.command("gpu", &bins.router);
     cmd.arg("--config").arg(&router_cfg);
     cmd.args([
@@ -937,7 +1136,7 @@ fn router_tls_access_control() -> TestResult {
     let router = Proc::spawn("zenoh-router", cmd, &dir)?;
     router.wait_for_lines(|l| l.starts_with("router zid="), 1, Duration::from_secs(10))?;
     let mut stack = start_stack(&topo, &bins, &w, &dir)?;
-    let (ok, tail) = console_control(&topo, &bins, &w, &dir, "start", "legit")?;
+    let (ok, tail) = console_control(&topo, &bins, &w, &dir, ROBOT, "start", "legit")?;
     assert!(ok, "the legitimate console's start failed: {tail}");
     let s = stack
         .watcher
@@ -948,6 +1147,7 @@ fn router_tls_access_control() -> TestResult {
         "netns_deploy::{test}: through the router the agent executed {} chunks, round trip p50 {:.0} ms",
         s.accepted, s.rtt_p50_ms
     ));
+    other_robot_attacks(test, &topo, &bins, &w, &dir, &stack)?;
     attack_suite(test, &topo, &bins, &w, &dir, &mut stack)?;
     drop(stack);
     drop(router);
@@ -955,6 +1155,48 @@ fn router_tls_access_control() -> TestResult {
         "netns_deploy::{test}: RAN ({:.0} s)",
         started.elapsed().as_secs_f64()
     ));
+    Ok(())
+}
+
+/// `make-router-config.sh` for `robots`: the router's config, with the shipped certificate paths.
+fn router_config(robots: &[&str]) -> Result<String, BoxError> {
+    let script =
+        integration_tests::workspace_root().join("deploy/zenoh/router-tls/make-router-config.sh");
+    let out = Command::new("bash").arg(&script).args(robots).output()?;
+    if !out.status.success() {
+        return Err(format!(
+            "make-router-config.sh failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+        .into());
+    }
+    Ok(String::from_utf8(out.stdout)?)
+}
+
+/// The shipped router config is the generator's output for its example robots, so what the
+/// router test runs (the generator's output for its own robots) is what ships.
+#[test]
+fn router_config_is_generated() -> TestResult {
+    let shipped = std::fs::read_to_string(
+        integration_tests::workspace_root().join("deploy/zenoh/router-tls/router.json5"),
+    )?;
+    assert!(
+        shipped == router_config(&["aloha_sim", "aloha_2"])?,
+        "deploy/zenoh/router-tls/router.json5 is not make-router-config.sh's output for aloha_sim aloha_2: \
+         regenerate it (see the script)"
+    );
+    let refused = Command::new("bash")
+        .arg(
+            integration_tests::workspace_root()
+                .join("deploy/zenoh/router-tls/make-router-config.sh"),
+        )
+        .arg("policy")
+        .output()?;
+    assert!(
+        !refused.status.success(),
+        "the generator accepted the reserved robot id \"policy\""
+    );
+    report("netns_deploy::router_config_is_generated: RAN");
     Ok(())
 }
 

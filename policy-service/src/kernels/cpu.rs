@@ -680,6 +680,7 @@ pub(crate) fn attention(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use integration_tests::stack::{skip, SkipRefused};
 
     #[test]
     fn exp_is_accurate_and_zero_below_range() {
@@ -717,9 +718,12 @@ mod tests {
     }
 
     #[test]
-    fn attention_matches_a_naive_loop() {
+    fn attention_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !attention_available() {
-            return;
+            return skip(
+                "cpu::attention_matches_a_naive_loop",
+                "this CPU lacks AVX-512 F/VL/BW/DQ",
+            );
         }
         let (b, n, l, heads, hd) = (2, 3, 5, 2, 4);
         let width = heads * hd;
@@ -782,6 +786,7 @@ mod tests {
                 }
             }
         }
+        Ok(())
     }
 
     #[test]

@@ -485,11 +485,15 @@ unsafe fn kernel(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use integration_tests::stack::{skip, SkipRefused};
 
     #[test]
-    fn packed_gemm_matches_a_naive_loop() {
+    fn packed_gemm_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !available() {
-            return;
+            return skip(
+                "packed::packed_gemm_matches_a_naive_loop",
+                "this CPU lacks AVX-512 F/VL/BW/DQ",
+            );
         }
         for (m, n, k) in [
             (67, 70, 300),
@@ -541,5 +545,6 @@ mod tests {
                 }
             }
         }
+        Ok(())
     }
 }

@@ -12,6 +12,11 @@
 //!   netprobe [ZENOH OPTIONS] put-control --robot R --command estop [--count 10]
 //!       puts Control messages on rdt/R/control, rdt/*/control and rdt/** without waiting for
 //!       a subscriber (unlike the console), so a peer that ignores the routing still tries
+//!   netprobe [ZENOH OPTIONS] forge-status --robot R [--count 10]
+//!       puts AgentStatus messages on rdt/R/status that say e-stop, with `last_service_id=forged`,
+//!       as another robot posing as R would; prints `put ...` per put and `done`
+//!   netprobe [ZENOH OPTIONS] sniff --key K [--key K2 ...]
+//!       subscribes to each key expression; prints `sample key=..` per sample received
 //!
 //! ZENOH OPTIONS: --zenoh-config FILE, --connect ENDPOINT (repeatable), --listen ENDPOINT.
 //! Every mode prints `peers n=<count>` each second (how many Zenoh peers/routers it has).
@@ -21,6 +26,7 @@ use schemas::codec;
 use schemas::keys;
 use schemas::messages::{
     ActionChunk, AgentStatus, Control, ControlCommand, HeaderSource, InferenceRequest,
+    Mode as WireMode,
 };
 use schemas::transport::ZenohSettings;
 use std::path::PathBuf;
@@ -64,6 +70,43 @@ enum Mode {
         #[arg(long, default_value_t = 10)]
         count: u32,
     },
+    ForgeStatus {
+        #[arg(long)]
+        robot: String,
+        #[arg(long, default_value_t = 10)]
+        count: u32,
+    },
+    Sniff {
+        #[arg(long, required = true)]
+        key: Vec<String>,
+    },
+}
+
+/// Puts `payload` on `key` `count` times, 100 ms apart, without waiting for a subscriber;
+/// prints `put key=.. ok|err=..` each time and `done` at the end.
+fn put_repeatedly<M: codec::WireMessage>(
+    session: &zenoh::Session,
+    keys: &[String],
+    count: u32,
+    message: impl Fn() -> M,
+) {
+    println!("ready");
+    for _ in 0..count {
+        for key in keys {
+            let r = session
+                .put(key, codec::encode(&message()))
+                .encoding(codec::encoding::<M>())
+                .priority(Priority::InteractiveHigh)
+                .congestion_control(CongestionControl::Block)
+                .wait();
+            match r {
+                Ok(()) => println!("put key={key} ok"),
+                Err(e) => println!("put key={key} err={e}"),
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    println!("done");
 }
 
 fn main() -> anyhow::Result<()> {
@@ -209,27 +252,34 @@ fn main() -> anyhow::Result<()> {
                 "rdt/*/control".into(),
                 "rdt/**".into(),
             ];
-            println!("ready");
-            for _ in 0..count {
-                for key in &keys {
-                    let msg = Control {
-                        header: Some(headers.next()),
-                        command: command as i32,
-                    };
-                    let r = session
-                        .put(key, codec::encode(&msg))
-                        .encoding(codec::encoding::<Control>())
-                        .priority(Priority::InteractiveHigh)
-                        .congestion_control(CongestionControl::Block)
-                        .wait();
-                    match r {
-                        Ok(()) => println!("put key={key} ok"),
-                        Err(e) => println!("put key={key} err={e}"),
-                    }
-                }
-                std::thread::sleep(Duration::from_millis(100));
+            put_repeatedly(&session, &keys, count, || Control {
+                header: Some(headers.next()),
+                command: command as i32,
+            });
+        }
+        Mode::ForgeStatus { robot, count } => {
+            let headers = HeaderSource::new(robot.clone());
+            put_repeatedly(&session, &[keys::status(&robot)?], count, || AgentStatus {
+                header: Some(headers.next()),
+                mode: WireMode::Estop as i32,
+                estop_latched: true,
+                last_service_id: "forged".into(),
+                ..Default::default()
+            });
+        }
+        Mode::Sniff { key } => {
+            let mut subscribers = Vec::new();
+            for k in key {
+                let sub = session
+                    .declare_subscriber(&k)
+                    .callback(|sample| println!("sample key={}", sample.key_expr()))
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("subscribing {k}: {e}"))?;
+                subscribers.push(sub);
             }
-            println!("done");
+            println!("ready");
+            park();
+            drop(subscribers);
         }
     }
     session
