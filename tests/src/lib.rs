@@ -8,7 +8,9 @@
 //! - [`wait_for_tcp`]: waits until something accepts connections on an address.
 //! - [`netns`]: network namespaces with delayed links; [`relay`]: the delaying TCP relay.
 //! - [`stack`]: the three programs wired together over loopback or namespaces, an observer
-//!   session, configs from the shipped files, recordings and reviews read back.
+//!   session, configs from the shipped files, recordings and reviews read back; and
+//!   [`stack::report`] and [`stack::skip`], the lines CI logs show (a skip fails under `CI=true`
+//!   unless `RDT_ALLOW_SKIP` says why).
 
 pub mod netns;
 pub mod relay;

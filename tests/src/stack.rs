@@ -108,7 +108,9 @@ pub fn skip(test: &str, why: &str) -> Result<(), SkipRefused> {
             "{test}: SKIPPED: {why} (allowed on CI by {ALLOW_SKIP}: {reason})"
         )),
         Verdict::Refused => {
-            report(&format!("{test}: SKIPPED: {why}: a failure under CI=true"));
+            report(&format!(
+                "{test}: SKIPPED: {why}: a failure under CI=true (set {ALLOW_SKIP}=\"<reason>\" to allow it)"
+            ));
             return Err(SkipRefused {
                 test: test.to_string(),
                 why: why.to_string(),

@@ -706,7 +706,9 @@ fn other_robot_attacks(
         .collect();
     assert!(
         forged_lines.is_empty(),
-        "{OTHER_ROBOT}'s certificate published as {ROBOT}: the console saw {forged_lines:?}"
+        "{OTHER_ROBOT}'s certificate published as {ROBOT}: the console saw {} forged lines, first {:?}",
+        forged_lines.len(),
+        forged_lines.first()
     );
     let after = stack.watcher.statuses_after(mark);
     assert!(
@@ -724,8 +726,8 @@ fn other_robot_attacks(
     assert_eq!(
         leaked,
         0,
-        "{OTHER_ROBOT}'s certificate read {leaked} samples (first of them: {:?})",
-        sniffer.lines().iter().find(|l| l.starts_with("sample "))
+        "{OTHER_ROBOT}'s certificate read {leaked} samples, {} of them under rdt/{ROBOT}/",
+        sampled(&sniffer, &format!("rdt/{ROBOT}/"))
     );
     let (cams, states) = (
         sampled(&console_sniffer, &format!("rdt/{ROBOT}/cam/")),

@@ -720,6 +720,8 @@ mod tests {
     #[test]
     fn attention_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !attention_available() {
+            // Every CI machine has these (only AMX, BF16 and VNNI vary, and no kernel uses them),
+            // so on CI this skip fails unless RDT_ALLOW_SKIP says why.
             return skip(
                 "cpu::attention_matches_a_naive_loop",
                 "this CPU lacks AVX-512 F/VL/BW/DQ",

@@ -490,6 +490,8 @@ mod tests {
     #[test]
     fn packed_gemm_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !available() {
+            // Every CI machine has these (only AMX, BF16 and VNNI vary, and no kernel uses them),
+            // so on CI this skip fails unless RDT_ALLOW_SKIP says why.
             return skip(
                 "packed::packed_gemm_matches_a_naive_loop",
                 "this CPU lacks AVX-512 F/VL/BW/DQ",
