@@ -89,31 +89,54 @@ pub fn report(line: &str) {
 /// The variable that allows a skip under `CI=true`; its value says why, and is reported.
 pub const ALLOW_SKIP: &str = "RDT_ALLOW_SKIP";
 
+/// The variable that allows only skips for a missing CPU feature: machines of one kind differ
+/// (AVX-512 on one, AVX2 only on the next), so `.ci/run` sets it, with the reason, exactly when
+/// the runner's CPU lacks what a kernel test needs. It allows no other skip.
+pub const ALLOW_CPU_SKIP: &str = "RDT_ALLOW_SKIP_CPU";
+
 /// A test that could not run on CI, where nothing allowed it to skip.
 #[derive(Debug, thiserror::Error)]
-#[error("{test}: SKIPPED under CI=true ({why}); set {ALLOW_SKIP}=\"<reason>\" if this machine may skip it")]
+#[error(
+    "{test}: SKIPPED under CI=true ({why}); set {allow}=\"<reason>\" if this machine may skip it"
+)]
 pub struct SkipRefused {
     pub test: String,
     pub why: String,
+    pub allow: &'static str,
 }
 
 /// Reports that `test` did not run, and why. A green CI run must mean the test ran, so under
-/// `CI=true` this is an error unless `RDT_ALLOW_SKIP` holds a reason (a runner that lost root or
-/// a CPU feature then fails instead of passing with nothing tested). Callers return right after.
+/// `CI=true` this is an error unless `RDT_ALLOW_SKIP` holds a reason (a runner that lost root
+/// then fails instead of passing with nothing tested). Callers return right after.
 pub fn skip(test: &str, why: &str) -> Result<(), SkipRefused> {
+    skip_allowed_by(test, why, ALLOW_SKIP)
+}
+
+/// [`skip`] for a test whose CPU lacks `feature`; allowed on CI by `RDT_ALLOW_SKIP_CPU` (or
+/// `RDT_ALLOW_SKIP`).
+pub fn skip_cpu(test: &str, feature: &str) -> Result<(), SkipRefused> {
+    let why = format!("this CPU lacks {feature}");
+    if std::env::var(ALLOW_SKIP).is_ok_and(|r| !r.trim().is_empty()) {
+        return skip_allowed_by(test, &why, ALLOW_SKIP);
+    }
+    skip_allowed_by(test, &why, ALLOW_CPU_SKIP)
+}
+
+fn skip_allowed_by(test: &str, why: &str, allow: &'static str) -> Result<(), SkipRefused> {
     let var = |name| std::env::var(name).ok();
-    match skip_verdict(var("CI").as_deref(), var(ALLOW_SKIP).as_deref()) {
+    match skip_verdict(var("CI").as_deref(), var(allow).as_deref()) {
         Verdict::NotCi => report(&format!("{test}: SKIPPED: {why}")),
         Verdict::Allowed(reason) => report(&format!(
-            "{test}: SKIPPED: {why} (allowed on CI by {ALLOW_SKIP}: {reason})"
+            "{test}: SKIPPED: {why} (allowed on CI by {allow}: {reason})"
         )),
         Verdict::Refused => {
             report(&format!(
-                "{test}: SKIPPED: {why}: a failure under CI=true (set {ALLOW_SKIP}=\"<reason>\" to allow it)"
+                "{test}: SKIPPED: {why}: a failure under CI=true (set {allow}=\"<reason>\" to allow it)"
             ));
             return Err(SkipRefused {
                 test: test.to_string(),
                 why: why.to_string(),
+                allow,
             });
         }
     }

@@ -271,10 +271,9 @@ pub fn decode_with_file_schema(schema: &mcap::Schema<'_>, data: &[u8]) -> Dynami
 }
 
 /// Runs the independent Python reader on `file`; `None` when Python or its `mcap` packages are
-/// missing outside CI (printed), a panic when they are missing on CI.
+/// missing (reported through the harness's skip, which fails on CI unless allowed).
 pub fn python_read(file: &std::path::Path) -> Option<serde_json::Value> {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/read_mcap.py");
-    let on_ci = std::env::var("CI").map(|v| v == "true").unwrap_or(false);
     let probe = std::process::Command::new("python3")
         .args(["-c", "import mcap, mcap_protobuf"])
         .output();
@@ -284,14 +283,13 @@ pub fn python_read(file: &std::path::Path) -> Option<serde_json::Value> {
             Ok(o) => String::from_utf8_lossy(&o.stderr).into_owned(),
             Err(e) => format!("python3: {e}"),
         };
-        assert!(
-            !on_ci,
-            "CI=true but the Python mcap reader is not installed: {why}"
-        );
-        println!(
-            "SKIPPED: the independent Python reader needs `pip install mcap mcap-protobuf-support` ({})",
+        let why = format!(
+            "the independent Python reader needs `pip install mcap mcap-protobuf-support` ({})",
             why.trim()
         );
+        if let Err(refused) = integration_tests::stack::skip(&file.display().to_string(), &why) {
+            panic!("{refused}");
+        }
         return None;
     }
     let out = std::process::Command::new("python3")

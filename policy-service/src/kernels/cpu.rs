@@ -680,7 +680,7 @@ pub(crate) fn attention(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use integration_tests::stack::{skip, SkipRefused};
+    use integration_tests::stack::{skip_cpu, SkipRefused};
 
     #[test]
     fn exp_is_accurate_and_zero_below_range() {
@@ -720,12 +720,9 @@ mod tests {
     #[test]
     fn attention_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !attention_available() {
-            // Every CI machine has these (only AMX, BF16 and VNNI vary, and no kernel uses them),
-            // so on CI this skip fails unless RDT_ALLOW_SKIP says why.
-            return skip(
-                "cpu::attention_matches_a_naive_loop",
-                "this CPU lacks AVX-512 F/VL/BW/DQ",
-            );
+            // On CI a failure unless the runner says its CPU lacks them (`.ci/run` does, from
+            // /proc/cpuinfo); the portable path these kernels replace is tested everywhere.
+            return skip_cpu("cpu::attention_matches_a_naive_loop", "AVX-512 F/VL/BW/DQ");
         }
         let (b, n, l, heads, hd) = (2, 3, 5, 2, 4);
         let width = heads * hd;

@@ -485,16 +485,16 @@ unsafe fn kernel(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use integration_tests::stack::{skip, SkipRefused};
+    use integration_tests::stack::{skip_cpu, SkipRefused};
 
     #[test]
     fn packed_gemm_matches_a_naive_loop() -> Result<(), SkipRefused> {
         if !available() {
-            // Every CI machine has these (only AMX, BF16 and VNNI vary, and no kernel uses them),
-            // so on CI this skip fails unless RDT_ALLOW_SKIP says why.
-            return skip(
+            // On CI a failure unless the runner says its CPU lacks them (`.ci/run` does, from
+            // /proc/cpuinfo); the portable path these kernels replace is tested everywhere.
+            return skip_cpu(
                 "packed::packed_gemm_matches_a_naive_loop",
-                "this CPU lacks AVX-512 F/VL/BW/DQ",
+                "AVX-512 F/VL/BW/DQ",
             );
         }
         for (m, n, k) in [
