@@ -2,8 +2,8 @@
 //! are closed by size and by age and reach the OS as soon as they are closed.
 //!
 //! Chunks are built in memory (`disable_seeking`) and written in one piece, then the file is
-//! flushed, so a process killed at any moment leaves every closed chunk intact on disk and at
-//! most one partial record at the end. The recorder and `repair` both write through here, so a
+//! flushed and synced, so a process killed (or a machine losing power) at any moment leaves
+//! every closed chunk intact on disk and at most one partial record at the end. The recorder and `repair` both write through here, so a
 //! repaired file has the same layout as a recorded one.
 
 use std::collections::{BTreeMap, HashMap};
@@ -81,8 +81,12 @@ impl Write for CountingFile {
         self.bytes.fetch_add(n as u64, Ordering::Relaxed);
         Ok(n)
     }
+    /// Called when a chunk or metadata record closes: out of the buffer and onto the disk
+    /// (`fdatasync`), so a power cut, not only a crash, loses at most the open chunk. With the
+    /// default policy that is one sync a second, on the recorder's disk thread.
     fn flush(&mut self) -> io::Result<()> {
-        self.file.flush()
+        self.file.flush()?;
+        self.file.get_ref().sync_data()
     }
 }
 
