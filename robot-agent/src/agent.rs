@@ -10,7 +10,7 @@ use crate::config::{AgentConfig, BackendConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, LoopLinks, LoopReport, LoopSettings};
 use crate::executor::ChunkExecutor;
 use crate::inbound::{self, Admission, InboundTx, Undelivered};
-use crate::publish::{EventSink, LoopEvents, Outbox, Publisher};
+use crate::publish::{EventSink, LoopEvents, Outbox, Publisher, MAX_JOINTS};
 use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
 use crate::robot::Robot;
 use crate::stats::Counters;
@@ -35,6 +35,12 @@ pub enum AgentError {
     Backend(#[from] BackendError),
     #[error("the robot's embodiment ({robot}) does not match the config's ({config})")]
     EmbodimentMismatch { robot: String, config: String },
+    #[error("embodiment {name} has {joints} joints; the agent handles at most {max}")]
+    TooManyJoints {
+        name: String,
+        joints: usize,
+        max: usize,
+    },
     #[error(transparent)]
     Zenoh(#[from] ZenohError),
     #[error(transparent)]
@@ -89,6 +95,13 @@ impl Agent {
                 config: v.embodiment.name.clone(),
             });
         }
+        if v.embodiment.joints.len() > MAX_JOINTS {
+            return Err(AgentError::TooManyJoints {
+                name: v.embodiment.name.clone(),
+                joints: v.embodiment.joints.len(),
+                max: MAX_JOINTS,
+            });
+        }
         let robot_id = config.robot_id.clone();
         let session = zenoh::open(config.zenoh_config()?)
             .wait()
@@ -112,8 +125,15 @@ impl Agent {
             robot_id: robot_id.clone(),
         };
         handle.publisher = Some(
-            Publisher::spawn(&session, &robot_id, out_rx, counters.clone(), stop.clone())
-                .map_err(ZenohError::doing("declaring publishers"))?,
+            Publisher::spawn(
+                &session,
+                &robot_id,
+                v.embodiment.joint_names(),
+                out_rx,
+                counters.clone(),
+                stop.clone(),
+            )
+            .map_err(ZenohError::doing("declaring publishers"))?,
         );
         let alive = keys::robot_alive(&robot_id)?;
         *lock(&handle.token) = Some(

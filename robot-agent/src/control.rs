@@ -12,7 +12,7 @@ use crate::clock::{AgentClocks, WallJumps};
 use crate::executor::{ChunkExecutor, HoldReason, Tick};
 use crate::inbound::{InboundRx, Taken};
 use crate::mode::{self, Effect, Mode};
-use crate::publish::{LoopEvents, Outbox, Outgoing};
+use crate::publish::{LoopEvents, Outbox, Outgoing, TickRecord};
 use crate::requester::{Delivered, RequestContext, RequestStats};
 use crate::robot::{JointReading, Robot, TaskOutcome};
 use crate::safety::{Intervention, SafetyFilter};
@@ -20,8 +20,8 @@ use crate::stats::{Counters, LatenessHistogram};
 use crate::status::{LoopSnapshot, StatusBuilder};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{
-    AgentStatus, CommandSource, ControlCommand, EventKind, HeaderSource, Instruction, JointCommand,
-    JointState, Severity, StageTimings,
+    AgentStatus, CommandSource, ControlCommand, EventKind, HeaderSource, Instruction, Severity,
+    StageTimings,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, TryRecvError};
@@ -152,10 +152,8 @@ struct Filtered {
 }
 
 /// Header sources of the messages the loop publishes (AgentStatus has its own, in
-/// [`StatusBuilder`]).
+/// [`StatusBuilder`]; joint state and commands get theirs on the publisher thread).
 struct Headers {
-    state: HeaderSource,
-    command: HeaderSource,
     /// Accepted chunks are republished under the agent's own header (its clock, its sequence),
     /// so a recording measures their round trip on one clock.
     chunk: HeaderSource,
@@ -180,6 +178,8 @@ pub struct ControlLoop {
     chunks_handled: u64,
     last_timings: Option<StageTimings>,
     headers: Headers,
+    /// Reused every tick: what the publisher turns into joint_state and command.
+    tick_record: TickRecord,
     status: StatusBuilder,
 }
 
@@ -196,6 +196,7 @@ impl ControlLoop {
     ) -> Self {
         let period = Duration::from_secs_f64(1.0 / settings.rate_hz);
         let id = settings.robot_id.clone();
+        let joints = embodiment.joints.len();
         ControlLoop {
             robot,
             joints: Joints {
@@ -228,10 +229,9 @@ impl ControlLoop {
             chunks_handled: 0,
             last_timings: None,
             headers: Headers {
-                state: HeaderSource::new(id.clone()),
-                command: HeaderSource::new(id.clone()),
                 chunk: HeaderSource::new(id.clone()),
             },
+            tick_record: TickRecord::new(joints),
             status: StatusBuilder::new(id),
             settings,
         }
@@ -775,27 +775,27 @@ impl ControlLoop {
     }
 
     fn publish_tick(&mut self, source: CommandSource, request_id: u64, clamped: bool) {
-        let names = self.embodiment.joint_names();
+        let t = &mut self.tick_record;
+        let n = t.joints;
+        t.stamp_ns = schemas::time::now_ns();
+        t.has_state = false;
+        t.has_velocity = false;
         if let Some(r) = &self.joints.last_reading {
-            self.links.outbox.send(Outgoing::JointState(JointState {
-                header: Some(self.headers.state.next()),
-                names: names.clone(),
-                position: r.positions.clone(),
-                velocity: if r.velocities.len() == names.len() {
-                    r.velocities.clone()
-                } else {
-                    Vec::new()
-                },
-            }));
+            if r.positions.len() == n {
+                t.position[..n].copy_from_slice(&r.positions);
+                t.has_state = true;
+                if r.velocities.len() == n {
+                    t.velocity[..n].copy_from_slice(&r.velocities);
+                    t.has_velocity = true;
+                }
+            }
         }
-        self.links.outbox.send(Outgoing::Command(JointCommand {
-            header: Some(self.headers.command.next()),
-            names,
-            position: self.filtered.command.clone(),
-            source: source as i32,
-            request_id,
-            clamped,
-        }));
+        let command = &self.filtered.command;
+        t.command[..n.min(command.len())].copy_from_slice(&command[..n.min(command.len())]);
+        t.source = source;
+        t.request_id = request_id;
+        t.clamped = clamped;
+        self.links.outbox.send(Outgoing::Tick(*t));
     }
 
     /// Hands the requester what it needs for the next request. It never waits: if the

@@ -7,7 +7,8 @@ use crate::stats::Counters;
 use schemas::codec;
 use schemas::keys;
 use schemas::messages::{
-    ActionChunk, AgentStatus, Event, EventKind, HeaderSource, JointCommand, JointState, Severity,
+    ActionChunk, AgentStatus, CommandSource, Event, EventKind, HeaderSource, JointCommand,
+    JointState, Severity,
 };
 use std::collections::hash_map::Entry;
 use std::collections::HashMap;
@@ -20,11 +21,56 @@ use std::time::{Duration, Instant};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
+/// Joints a [`TickRecord`] carries at most: an embodiment maps each joint to its own slot of
+/// the 128-wide unified action space, so none has more.
+pub const MAX_JOINTS: usize = 128;
+
+/// One tick's joint state and command as plain numbers. The control thread copies them in;
+/// the publisher thread builds the JointState and JointCommand messages (names, vectors,
+/// headers), so a tick allocates nothing for publishing.
+#[derive(Debug, Clone, Copy)]
+pub struct TickRecord {
+    /// Wall-clock stamp of the tick, for both messages' headers.
+    pub stamp_ns: u64,
+    /// How many of each array's values are joints.
+    pub joints: usize,
+    /// Whether the tick had a joint reading (`position`, and `velocity` if `has_velocity`).
+    pub has_state: bool,
+    pub has_velocity: bool,
+    pub position: [f32; MAX_JOINTS],
+    pub velocity: [f32; MAX_JOINTS],
+    pub command: [f32; MAX_JOINTS],
+    pub source: CommandSource,
+    pub request_id: u64,
+    pub clamped: bool,
+}
+
+impl TickRecord {
+    /// An empty record for `joints` joints (at most [`MAX_JOINTS`]).
+    pub fn new(joints: usize) -> Self {
+        TickRecord {
+            stamp_ns: 0,
+            joints: joints.min(MAX_JOINTS),
+            has_state: false,
+            has_velocity: false,
+            position: [0.0; MAX_JOINTS],
+            velocity: [0.0; MAX_JOINTS],
+            command: [0.0; MAX_JOINTS],
+            source: CommandSource::Unspecified,
+            request_id: 0,
+            clamped: false,
+        }
+    }
+}
+
 /// A message for one of the agent's own keys.
 #[derive(Debug, Clone)]
+// Inline on purpose: boxing the tick record would allocate on every tick. The queue's slots
+// are allocated once, when it is made.
+#[allow(clippy::large_enum_variant)]
 pub enum Outgoing {
-    JointState(JointState),
-    Command(JointCommand),
+    /// Becomes a JointState (if the tick had a reading) and a JointCommand.
+    Tick(TickRecord),
     Status(AgentStatus),
     Event(Event),
     Chunk(ActionChunk),
@@ -33,8 +79,7 @@ pub enum Outgoing {
 impl Outgoing {
     fn topic(&self) -> Topic {
         match self {
-            Outgoing::JointState(_) => Topic::JointState,
-            Outgoing::Command(_) => Topic::Command,
+            Outgoing::Tick(_) => Topic::Command,
             Outgoing::Status(_) => Topic::Status,
             Outgoing::Event(_) => Topic::Events,
             Outgoing::Chunk(_) => Topic::Chunk,
@@ -138,6 +183,7 @@ impl Publisher {
     pub fn spawn(
         session: &zenoh::Session,
         robot: &str,
+        names: Vec<String>,
         rx: Receiver<Outgoing>,
         counters: Arc<Counters>,
         stop: Arc<AtomicBool>,
@@ -163,23 +209,47 @@ impl Publisher {
                 .wait()?;
             publishers.push((topic, p));
         }
+        let state_headers = HeaderSource::new(robot);
+        let command_headers = HeaderSource::new(robot);
         let thread = std::thread::Builder::new()
             .name("publisher".into())
             .spawn(move || {
-                let put = |msg: Outgoing| {
-                    let topic = msg.topic();
-                    let bytes = match &msg {
-                        Outgoing::JointState(m) => codec::encode(m),
-                        Outgoing::Command(m) => codec::encode(m),
-                        Outgoing::Status(m) => codec::encode(m),
-                        Outgoing::Event(m) => codec::encode(m),
-                        Outgoing::Chunk(m) => codec::encode(m),
-                    };
+                let send = |topic: Topic, bytes: Vec<u8>| {
                     if let Some((_, p)) = publishers.iter().find(|(t, _)| *t == topic) {
                         if p.put(bytes).wait().is_err() {
                             counters.incr(&format!("publish_error.{}", topic.name()));
                         }
                     }
+                };
+                let put = |msg: Outgoing| match msg {
+                    Outgoing::Tick(t) => {
+                        let n = t.joints;
+                        if t.has_state {
+                            let state = JointState {
+                                header: Some(state_headers.next_at(t.stamp_ns)),
+                                names: names.clone(),
+                                position: t.position[..n].to_vec(),
+                                velocity: if t.has_velocity {
+                                    t.velocity[..n].to_vec()
+                                } else {
+                                    Vec::new()
+                                },
+                            };
+                            send(Topic::JointState, codec::encode(&state));
+                        }
+                        let command = JointCommand {
+                            header: Some(command_headers.next_at(t.stamp_ns)),
+                            names: names.clone(),
+                            position: t.command[..n].to_vec(),
+                            source: t.source as i32,
+                            request_id: t.request_id,
+                            clamped: t.clamped,
+                        };
+                        send(Topic::Command, codec::encode(&command));
+                    }
+                    Outgoing::Status(m) => send(Topic::Status, codec::encode(&m)),
+                    Outgoing::Event(m) => send(Topic::Events, codec::encode(&m)),
+                    Outgoing::Chunk(m) => send(Topic::Chunk, codec::encode(&m)),
                 };
                 loop {
                     match rx.recv_timeout(Duration::from_millis(50)) {

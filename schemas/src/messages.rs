@@ -106,12 +106,18 @@ impl HeaderSource {
 
     /// The next header, stamped now.
     pub fn next(&self) -> Header {
+        self.next_at(crate::time::now_ns())
+    }
+
+    /// The next header, stamped `stamp_ns` (when the thing it heads happened, for a message
+    /// built later on another thread).
+    pub fn next_at(&self, stamp_ns: u64) -> Header {
         Header {
             sender_id: self.sender_id.clone(),
             ..Header::new(
                 self.robot_id.clone(),
                 self.seq.fetch_add(1, Ordering::Relaxed) + 1,
-                crate::time::now_ns(),
+                stamp_ns,
             )
         }
     }
