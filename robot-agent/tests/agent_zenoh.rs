@@ -848,3 +848,120 @@ fn a_wall_clock_step_neither_stalls_nor_skips_the_chunk_schedule() {
     }
     agent.stop();
 }
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
+/// Issue 12 item 18: pause, resume, stop and home through the real loop, not only the mode
+/// table. The responder's sine keeps the arm moving, so a hold that drifts, a chunk action
+/// after a stop, or a homing step beyond the embodiment's velocity limit shows.
+#[test]
+fn pause_resume_stop_and_home_run_through_the_control_loop() {
+    let robot = "zt_modes";
+    let port = free_local_port().unwrap();
+    let t0 = schemas::time::now_ns();
+    let agent = start_agent(robot, port, "");
+    let far = peer(port);
+    let (_sub, watched) = watch(&far, robot);
+    let (_q, _seen) = responder(&far, t0, |_| Behaviour::Answer);
+    wait_for("the agent's status", Duration::from_secs(10), || {
+        !watched.lock().unwrap().statuses.is_empty()
+    });
+    let e = aloha();
+    let home: Vec<f32> = e
+        .joints
+        .iter()
+        .map(|j| j.state_to_command(j.home))
+        .collect();
+    // The shipped homing speed (half of each joint's velocity limit), per tick.
+    let homing_steps: Vec<f32> = e
+        .joints
+        .iter()
+        .map(|j| 0.5 * j.command_velocity_max() / e.control_hz as f32)
+        .collect();
+    let in_mode = |m: Mode| agent.status().mode == m as i32;
+    let mark = || watched.lock().unwrap().commands.len();
+    let since = |m: usize| watched.lock().unwrap().commands[m..].to_vec();
+    let from_chunks_since = |m: usize| {
+        since(m)
+            .iter()
+            .filter(|c| c.source == CommandSource::Chunk as i32)
+            .count()
+    };
+
+    control(&far, robot, ControlCommand::Start);
+    wait_for("chunk actions", Duration::from_secs(10), || {
+        from_chunks_since(0) >= 10
+    });
+    // Paused and stopped, the arm holds exactly where it was.
+    for (command, mode) in [
+        (ControlCommand::Pause, Mode::Paused),
+        (ControlCommand::Resume, Mode::Running),
+        (ControlCommand::Stop, Mode::Stopped),
+    ] {
+        if command == ControlCommand::Stop {
+            // Stop where the sine has taken the arm well off home, so that homing has a way
+            // to go.
+            wait_for("the arm off home", Duration::from_secs(10), || {
+                let last = since(mark() - 1)[0].position.clone();
+                max_diff(&last, &home) > 0.05
+            });
+        }
+        control(&far, robot, command);
+        wait_for(&format!("{mode:?}"), Duration::from_secs(5), || {
+            in_mode(mode)
+        });
+        let m = mark();
+        if mode == Mode::Running {
+            wait_for("chunk actions after resume", Duration::from_secs(5), || {
+                from_chunks_since(m) >= 5
+            });
+            continue;
+        }
+        std::thread::sleep(Duration::from_millis(600));
+        let held = since(m);
+        assert!(held.len() >= 10, "{mode:?}: only {} commands", held.len());
+        for c in &held {
+            assert_eq!(c.source, CommandSource::Hold as i32, "{mode:?}: {c:?}");
+            assert_eq!(c.position, held[0].position, "{mode:?}: the hold moved");
+        }
+    }
+    // Home: from where the sine left the arm, velocity-limited steps to the home pose, then idle.
+    let stopped_at = since(mark() - 1)[0].position.clone();
+    let off = max_diff(&stopped_at, &home);
+    assert!(
+        off > 0.04,
+        "the arm stopped near home ({off}); nothing to test"
+    );
+    let m = mark();
+    control(&far, robot, ControlCommand::Home);
+    wait_for("home reached (idle)", Duration::from_secs(15), || {
+        in_mode(Mode::Idle)
+    });
+    let homing: Vec<Vec<f32>> = std::iter::once(stopped_at)
+        .chain(
+            since(m)
+                .into_iter()
+                .filter(|c| c.source == CommandSource::Home as i32)
+                .map(|c| c.position),
+        )
+        .collect();
+    assert!(homing.len() > 2, "no homing commands");
+    for (n, w) in homing.windows(2).enumerate() {
+        for (j, ((a, b), s)) in w[0].iter().zip(&w[1]).zip(&homing_steps).enumerate() {
+            assert!(
+                (b - a).abs() <= s * 1.0001 + 1e-6,
+                "homing step {n}: joint {j} moved {a} -> {b}, limit {s} per tick"
+            );
+        }
+    }
+    let last = homing.last().unwrap();
+    for (j, (a, h)) in last.iter().zip(&home).enumerate() {
+        assert!((a - h).abs() <= 1e-4, "joint {j} ended at {a}, home {h}");
+    }
+    agent.stop();
+}
