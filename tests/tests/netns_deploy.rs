@@ -979,3 +979,43 @@ fn deploy_configs_parse() {
         "netns_deploy::deploy_configs_parse: RAN ({n} configs)"
     ));
 }
+
+/// Every shipped config lowers Zenoh's 1 GiB default message size to just above the largest
+/// message its node takes, so no peer can make a node buffer a gigabyte (issue 12, item 9).
+#[test]
+fn deploy_configs_bound_the_message_size() {
+    use schemas::messages::{ActionChunk, InferenceRequest};
+    use schemas::WireMessage;
+    const MIB: usize = 1 << 20;
+    let root = integration_tests::workspace_root().join("deploy/zenoh");
+    let mut n = 0;
+    for variant in std::fs::read_dir(&root).expect("deploy/zenoh exists") {
+        for file in std::fs::read_dir(variant.unwrap().path()).unwrap() {
+            let path = file.unwrap().path();
+            if path.extension().is_none_or(|e| e != "json5") {
+                continue;
+            }
+            let role = path.file_stem().unwrap().to_string_lossy().into_owned();
+            let largest = match role.as_str() {
+                "gpu" | "router" => InferenceRequest::MAX_BYTES,
+                // The CompressedImage limit in schemas::codec.
+                "console" => 8 * MIB,
+                "robot" => ActionChunk::MAX_BYTES,
+                other => panic!("{}: no message-size rule for a {other}", path.display()),
+            };
+            let config = zenoh::Config::from_file(&path).unwrap();
+            let size: usize = config
+                .get_json("transport/link/rx/max_message_size")
+                .unwrap()
+                .parse()
+                .unwrap();
+            assert!(
+                size > largest && size <= largest + 2 * MIB,
+                "{}: max_message_size {size} for messages up to {largest}",
+                path.display()
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 10, "only {n} configs found");
+}
