@@ -16,8 +16,14 @@ use std::path::{Path, PathBuf};
 pub const PREPROCESS_MEAN_ATOL: f32 = 0.005;
 /// Preprocessing from Pillow's decode: bound on the max abs error.
 pub const PREPROCESS_MAX_ATOL: f32 = 0.1;
-/// Preprocessing from the JPEG bytes with our own decoder: bound on the mean abs error.
-pub const JPEG_MEAN_ATOL: f32 = 0.01;
+/// Preprocessing from the JPEG bytes with our own decoder: bound on the mean abs error. Measured
+/// at most 3.9e-4 over the golden frames (most pixels decode identically to libjpeg).
+pub const JPEG_MEAN_ATOL: f32 = 2e-3;
+/// Preprocessing from the JPEG bytes: bound on the max abs error. One 8-bit level is 2/255 in
+/// normalised units; zune-jpeg and Pillow's libjpeg differ by at most 3 levels on the golden
+/// frames (max 2.353e-2: IDCT rounding and chroma upsampling), so 4 levels leaves one for
+/// another SIMD path, while a wrong upsampling, channel order or padding moves edges by tens.
+pub const JPEG_MAX_ATOL: f32 = 4.0 * 2.0 / 255.0;
 /// Models: element-wise `atol` and `rtol`.
 pub const MODEL_TOL: f32 = 1e-4;
 
@@ -177,7 +183,7 @@ fn verify_preprocess(golden: &Golden) -> Result<Vec<Check>, EncoderError> {
             from_jpeg.data(),
             &want,
             JPEG_MEAN_ATOL,
-            f32::INFINITY,
+            JPEG_MAX_ATOL,
         ));
     }
     if checks.is_empty() {
