@@ -540,7 +540,7 @@ fn precomputed_table_from_pt_and_safetensors() {
     std::fs::remove_file(&tmp).ok();
     assert_eq!((table.len(), table.dim()), (4, Some(8)));
 
-    let enc = CachedInstructionEncoder::new(InstructionEncoder::Precomputed(table), 8);
+    let enc = CachedInstructionEncoder::new(InstructionEncoder::Precomputed(table), 8, usize::MAX);
     let e = enc.encode("pour water into the cup").unwrap();
     assert_eq!((e.dims(), e.dtype()), (&[1, 5, 8][..], DType::F32));
     assert_eq!(
@@ -606,6 +606,7 @@ fn t5_instruction_encoder_tokenizes_encodes_and_caches() {
             tokenizer: tok,
         },
         4,
+        usize::MAX,
     );
     let a = enc.encode(text).unwrap();
     let b = enc.encode(text).unwrap();
@@ -616,6 +617,54 @@ fn t5_instruction_encoder_tokenizes_encodes_and_caches() {
 }
 
 // ---- caches --------------------------------------------------------------------------------
+
+#[test]
+fn a_flood_of_unique_instructions_stays_under_the_byte_bound() {
+    // Each instruction's embedding is (1, tokens, 32) f32: 128 bytes per token plus the text.
+    let tok = T5Tokenizer::from_file(&fixture("t5_tokenizer.json"), RDT_MAX_TOKENS).unwrap();
+    let mut cfg = T5Config::from_json(&golden_meta("t5_config")).unwrap();
+    cfg.vocab_size = tok.vocab_size();
+    let model = T5Encoder::random(&cfg, 3, &Device::Cpu, DType::F32).unwrap();
+    let max_bytes = 16 * 1024;
+    // The count bound alone (256, the service default) would hold the whole flood.
+    let enc = CachedInstructionEncoder::new(
+        InstructionEncoder::T5 {
+            model: Box::new(model),
+            tokenizer: tok,
+        },
+        256,
+        max_bytes,
+    );
+    let mut peak = 0;
+    for i in 0..60 {
+        let text = format!(
+            "pick up the cube number {i} {}",
+            "and put it back ".repeat(i % 7)
+        );
+        enc.encode(&text).unwrap();
+        let s = enc.cache_stats();
+        assert!(
+            s.bytes <= max_bytes,
+            "instruction {i}: {} bytes cached",
+            s.bytes
+        );
+        peak = peak.max(s.bytes);
+    }
+    let s = enc.cache_stats();
+    assert_eq!(s.misses, 60);
+    assert!(s.evictions > 0 && s.len > 1, "{s:?}");
+    assert!(
+        peak > max_bytes / 2,
+        "the bound is used, not avoided: peak {peak}"
+    );
+    // The most recent instruction is still served from the cache.
+    enc.encode(&format!(
+        "pick up the cube number 59 {}",
+        "and put it back ".repeat(59 % 7)
+    ))
+    .unwrap();
+    assert_eq!(enc.cache_stats().hits, 1);
+}
 
 #[test]
 fn lru_cache_evicts_least_recently_used() {

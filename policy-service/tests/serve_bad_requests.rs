@@ -16,6 +16,7 @@ use zenoh::Wait;
 
 const PORT: u16 = 27421;
 const OVERLOAD_PORT: u16 = 27422;
+const BYTES_PORT: u16 = 27423;
 
 /// A query with any payload and encoding; returns the ErrorReply it must get.
 fn refused_raw(
@@ -35,6 +36,20 @@ fn refused_raw(
     let err = reply.into_result().expect_err("an error reply");
     codec::decode::<ErrorReply>(&err.payload().to_bytes(), err.encoding())
         .expect("the error payload is an ErrorReply")
+}
+
+/// A mid-grey JPEG of any size: a few KiB even when large.
+fn flat_jpeg(w: u16, h: u16) -> Vec<u8> {
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 50)
+        .encode(
+            &vec![128u8; w as usize * h as usize * 3],
+            w,
+            h,
+            jpeg_encoder::ColorType::Rgb,
+        )
+        .unwrap();
+    out
 }
 
 #[test]
@@ -155,6 +170,13 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
             "image limit",
         ),
         (
+            // A real JPEG of a few KiB whose padding to a square would be 2048x2048.
+            "image too wide",
+            Box::new(|r| r.images[3].data = flat_jpeg(2048, 256)),
+            ErrorKind::TooLarge,
+            "aspect ratio",
+        ),
+        (
             "instruction too large",
             Box::new(|r| r.instruction = "a".repeat(5000)),
             ErrorKind::TooLarge,
@@ -202,6 +224,7 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
         .map(|c| (c.name.clone(), c.value))
         .collect();
     assert_eq!(by_name.get("bad_image"), Some(&4));
+    assert_eq!(by_name.get("too_large"), Some(&4));
     assert_eq!(by_name.get("bad_state"), Some(&3));
     service.stop();
 }
@@ -260,5 +283,66 @@ fn a_full_queue_answers_overloaded_and_recovers() {
     client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT)
         .expect("served after the burst");
     std::thread::sleep(Duration::from_millis(10));
+    service.stop();
+}
+
+#[test]
+fn request_bytes_in_flight_are_bounded() {
+    let mut robot = SimulatedRobot::new("r0", "agilex_aloha", 160, 120).unwrap();
+    let one = codec::encode(&robot.next_request("wave", 0).unwrap()).len();
+    let mut cfg = small_config("bytes-0", BYTES_PORT);
+    cfg.batching.max_batch = 1;
+    cfg.batching.max_wait_ms = 0.0;
+    // The count bound (64) would hold the whole burst; the byte bound holds two requests.
+    cfg.limits.max_request_bytes = 2 * one;
+    cfg.limits.max_in_flight_bytes = 2 * one;
+    let (service, session) = start_with_client(cfg, BYTES_PORT);
+    let payloads: Vec<Vec<u8>> = (0..12)
+        .map(|i| {
+            let mut robot =
+                SimulatedRobot::new(&format!("r{i}"), "agilex_aloha", 160, 120).unwrap();
+            codec::encode(&robot.next_request("wave", 0).unwrap())
+        })
+        .collect();
+    let results: Vec<Result<client::Answer, ClientError>> = std::thread::scope(|s| {
+        let hs: Vec<_> = payloads
+            .into_iter()
+            .map(|p| {
+                let session = &session;
+                s.spawn(move || {
+                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT)
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let ok = results.iter().filter(|r| r.is_ok()).count();
+    let refused: Vec<&ClientError> = results.iter().filter_map(|r| r.as_ref().err()).collect();
+    assert!(ok >= 1, "some requests are served");
+    assert!(
+        !refused.is_empty(),
+        "a burst of 12 passes a 2-request byte budget"
+    );
+    for e in &refused {
+        assert_eq!(e.kind(), Some(ErrorKind::Overloaded), "{e}");
+        assert!(e.to_string().contains("bytes are in flight"), "{e}");
+    }
+    assert_eq!(
+        service.stats().errors_of(ErrorKind::Overloaded),
+        refused.len() as u64
+    );
+    // Every reservation was given back: two requests fit again, one after the other.
+    for _ in 0..2 {
+        let req = robot.next_request("wave", 0).unwrap();
+        client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT)
+            .expect("served after the burst");
+    }
+    // One request larger than the whole budget is refused at arrival as too large.
+    let e = refused_raw(
+        &session,
+        Some(vec![0u8; 2 * one + 1]),
+        codec::encoding::<InferenceRequest>(),
+    );
+    assert_eq!(e.kind(), ErrorKind::TooLarge, "{}", e.message);
     service.stop();
 }

@@ -2,7 +2,8 @@
 //! instruction-embedding cache (keyed by text) and the image-feature cache (keyed by frame).
 //!
 //! Capacities are tens to a few thousand entries and values are reference-counted tensors, so
-//! eviction scans for the oldest entry instead of keeping a linked list.
+//! eviction scans for the oldest entry instead of keeping a linked list. A cache whose values a
+//! client sizes (instruction embeddings: one row per token) is bounded in bytes as well.
 
 use std::collections::HashMap;
 use std::hash::Hash;
@@ -22,31 +23,49 @@ pub struct CacheStats {
     pub len: usize,
     /// Most entries held at once.
     pub capacity: usize,
+    /// Bytes held now, as the cache's weigher counts them (0 for a cache bounded by count only).
+    pub bytes: usize,
 }
 
 struct Inner<K, V> {
-    map: HashMap<K, (V, u64)>,
+    /// Value, last use, weight in bytes.
+    map: HashMap<K, (V, u64, usize)>,
     clock: u64,
+    bytes: usize,
 }
 
-/// A thread-safe LRU cache; `capacity == 0` disables storing (every lookup is a miss).
+/// A thread-safe LRU cache bounded by entry count and, with [`LruCache::with_max_bytes`], by
+/// bytes; `capacity == 0` disables storing (every lookup is a miss).
 pub struct LruCache<K, V> {
     inner: Mutex<Inner<K, V>>,
     capacity: usize,
+    max_bytes: usize,
+    weigh: fn(&K, &V) -> usize,
     hits: AtomicU64,
     misses: AtomicU64,
     evictions: AtomicU64,
 }
 
 impl<K: Hash + Eq + Clone, V: Clone> LruCache<K, V> {
-    /// An empty cache holding at most `capacity` entries.
+    /// An empty cache holding at most `capacity` entries (for values of one size, where the
+    /// count bounds the bytes).
     pub fn new(capacity: usize) -> Self {
+        Self::with_max_bytes(capacity, usize::MAX, |_, _| 0)
+    }
+
+    /// An empty cache holding at most `capacity` entries weighing at most `max_bytes` together,
+    /// `weigh` giving each entry's bytes: for values whose size a client chooses (an instruction's
+    /// embedding grows with its length), where a count alone bounds nothing.
+    pub fn with_max_bytes(capacity: usize, max_bytes: usize, weigh: fn(&K, &V) -> usize) -> Self {
         Self {
             inner: Mutex::new(Inner {
                 map: HashMap::new(),
                 clock: 0,
+                bytes: 0,
             }),
             capacity,
+            max_bytes,
+            weigh,
             hits: AtomicU64::new(0),
             misses: AtomicU64::new(0),
             evictions: AtomicU64::new(0),
@@ -65,7 +84,7 @@ impl<K: Hash + Eq + Clone, V: Clone> LruCache<K, V> {
         inner.clock += 1;
         let now = inner.clock;
         match inner.map.get_mut(key) {
-            Some((v, used)) => {
+            Some((v, used, _)) => {
                 *used = now;
                 self.hits.fetch_add(1, Ordering::Relaxed);
                 Some(v.clone())
@@ -82,41 +101,54 @@ impl<K: Hash + Eq + Clone, V: Clone> LruCache<K, V> {
         self.lock().map.contains_key(key)
     }
 
-    /// Stores `value`, evicting the least recently used entry when full.
+    /// Stores `value`, evicting least recently used entries until both bounds hold. A value
+    /// heavier than `max_bytes` on its own is not stored.
     pub fn insert(&self, key: K, value: V) {
-        if self.capacity == 0 {
+        let weight = (self.weigh)(&key, &value);
+        if self.capacity == 0 || weight > self.max_bytes {
             return;
         }
         let mut inner = self.lock();
         inner.clock += 1;
         let now = inner.clock;
-        if !inner.map.contains_key(&key) && inner.map.len() >= self.capacity {
+        if let Some((_, _, old)) = inner.map.remove(&key) {
+            inner.bytes -= old;
+        }
+        while !inner.map.is_empty()
+            && (inner.map.len() >= self.capacity || inner.bytes + weight > self.max_bytes)
+        {
             let oldest = inner
                 .map
                 .iter()
-                .min_by_key(|(_, (_, used))| *used)
+                .min_by_key(|(_, (_, used, _))| *used)
                 .map(|(k, _)| k.clone());
-            if let Some(oldest) = oldest {
-                inner.map.remove(&oldest);
-                self.evictions.fetch_add(1, Ordering::Relaxed);
-            }
+            let Some((_, _, w)) = oldest.and_then(|k| inner.map.remove(&k)) else {
+                break;
+            };
+            inner.bytes -= w;
+            self.evictions.fetch_add(1, Ordering::Relaxed);
         }
-        inner.map.insert(key, (value, now));
+        inner.bytes += weight;
+        inner.map.insert(key, (value, now, weight));
     }
 
     /// Drops every entry (counters are kept).
     pub fn clear(&self) {
-        self.lock().map.clear();
+        let mut inner = self.lock();
+        inner.map.clear();
+        inner.bytes = 0;
     }
 
     /// The counters and fill level.
     pub fn stats(&self) -> CacheStats {
+        let inner = self.lock();
         CacheStats {
             hits: self.hits.load(Ordering::Relaxed),
             misses: self.misses.load(Ordering::Relaxed),
             evictions: self.evictions.load(Ordering::Relaxed),
-            len: self.lock().map.len(),
+            len: inner.map.len(),
             capacity: self.capacity,
+            bytes: inner.bytes,
         }
     }
 }

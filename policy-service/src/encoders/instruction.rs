@@ -199,12 +199,19 @@ pub struct CachedInstructionEncoder {
     cache: LruCache<String, Tensor>,
 }
 
+/// What one cached instruction holds: its text and its `(1, L, D)` embedding.
+fn entry_bytes(text: &str, embedding: &Tensor) -> usize {
+    text.len() + embedding.elem_count() * embedding.dtype().size_in_bytes()
+}
+
 impl CachedInstructionEncoder {
-    /// Caches up to `capacity` instructions (0 disables the cache).
-    pub fn new(encoder: InstructionEncoder, capacity: usize) -> Self {
+    /// Caches up to `capacity` instructions of at most `max_bytes` together (0 disables the
+    /// cache). Both bound it: an embedding has one row per token, so a client that sends long
+    /// unique instructions would fill a count-bounded cache with up to 1024 x 4096 floats each.
+    pub fn new(encoder: InstructionEncoder, capacity: usize, max_bytes: usize) -> Self {
         Self {
             encoder,
-            cache: LruCache::new(capacity),
+            cache: LruCache::with_max_bytes(capacity, max_bytes, |text, e| entry_bytes(text, e)),
         }
     }
 

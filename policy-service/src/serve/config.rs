@@ -212,6 +212,15 @@ pub struct Limits {
     pub max_image_bytes: usize,
     /// Width or height of one decoded image.
     pub max_image_side: usize,
+    /// Width x height of one image, read from its header before it is decoded (a JPEG of a few
+    /// hundred bytes can declare 4096x4096, 48 MiB of RGB).
+    pub max_image_pixels: usize,
+    /// Long side over short side of one image: RDT pads a frame to a square, so a 4096x1 frame
+    /// would cost a 4096x4096 buffer.
+    pub max_image_aspect: f32,
+    /// Request bytes the service holds at once, from arrival to reply, over all clients; a
+    /// query past it is answered "overloaded" at arrival.
+    pub max_in_flight_bytes: usize,
     /// Instruction text, in UTF-8 bytes.
     pub max_instruction_bytes: usize,
     /// A state may lie outside its joint's limits by this fraction of the joint's range (sensor
@@ -225,6 +234,12 @@ impl Default for Limits {
             max_request_bytes: schemas::codec::MAX_REQUEST_BYTES,
             max_image_bytes: 4 << 20,
             max_image_side: 4096,
+            // 4K UHD.
+            max_image_pixels: 3840 * 2160,
+            // 32:9 panoramas pass.
+            max_image_aspect: 4.0,
+            // Eight requests of the largest size, or hundreds of typical ones (~200 KiB).
+            max_in_flight_bytes: 128 << 20,
             max_instruction_bytes: 4096,
             state_limit_margin: 0.05,
         }
@@ -237,6 +252,9 @@ impl Default for Limits {
 pub struct CacheSection {
     /// Instruction embeddings, by text.
     pub instructions: usize,
+    /// Bytes the instruction embeddings may hold together (an RDT-1B embedding is 16 KiB per
+    /// token in f32, so 256 long instructions would hold gigabytes).
+    pub instruction_bytes: usize,
     /// Image features, by frame content.
     pub frames: usize,
 }
@@ -246,6 +264,7 @@ impl Default for CacheSection {
         // Frames: the t frames of 16 robots with 3 cameras, which become their t-1 frames.
         CacheSection {
             instructions: 256,
+            instruction_bytes: 128 << 20,
             frames: 96,
         }
     }
@@ -390,9 +409,25 @@ impl ServeConfig {
         if l.max_request_bytes == 0
             || l.max_image_bytes == 0
             || l.max_image_side == 0
+            || l.max_image_pixels == 0
             || l.max_instruction_bytes == 0
         {
             return Err(field("limits", "every size limit must be positive".into()));
+        }
+        if l.max_in_flight_bytes < l.max_request_bytes {
+            return Err(field(
+                "limits.max_in_flight_bytes",
+                format!(
+                    "{} is below max_request_bytes {}: no request of the largest size could be served",
+                    l.max_in_flight_bytes, l.max_request_bytes
+                ),
+            ));
+        }
+        if !(l.max_image_aspect.is_finite() && l.max_image_aspect >= 1.0) {
+            return Err(field(
+                "limits.max_image_aspect",
+                format!("{} must be >= 1", l.max_image_aspect),
+            ));
         }
         if !(l.state_limit_margin.is_finite() && l.state_limit_margin >= 0.0) {
             return Err(field(

@@ -135,7 +135,11 @@ impl ConditionEncoders {
         let language = load_language(cfg, runner, device, dtype)?;
         Ok(ConditionEncoders {
             images: ImageEncoder::new(vision, cfg.caches.frames),
-            language: CachedInstructionEncoder::new(language, cfg.caches.instructions),
+            language: CachedInstructionEncoder::new(
+                language,
+                cfg.caches.instructions,
+                cfg.caches.instruction_bytes,
+            ),
         })
     }
 

@@ -389,15 +389,7 @@ impl Preparer {
             return Ok((key, FramePixels::Jpeg(data)));
         }
         let (w, h) = jpeg_dimensions(&data).map_err(|m| (ErrorKind::BadImage, m))?;
-        if w > limits.max_image_side || h > limits.max_image_side {
-            return Err((
-                ErrorKind::TooLarge,
-                format!(
-                    "{w}x{h} exceeds the {} pixel side limit",
-                    limits.max_image_side
-                ),
-            ));
-        }
+        check_dimensions(w, h, limits)?;
         let bad = |e: crate::encoders::EncoderError| (ErrorKind::BadImage, e.to_string());
         let image = RgbImage::from_jpeg(&data).map_err(bad)?;
         let image = image
@@ -409,6 +401,33 @@ impl Preparer {
     }
 }
 
+/// The bounds on a frame's declared size, checked before any pixel is decoded: what decoding,
+/// padding to a square and resizing would allocate is set by the header, not by the bytes sent.
+fn check_dimensions(w: usize, h: usize, limits: &Limits) -> Result<(), (ErrorKind, String)> {
+    let too_large = |m: String| Err((ErrorKind::TooLarge, m));
+    if w > limits.max_image_side || h > limits.max_image_side {
+        return too_large(format!(
+            "{w}x{h} exceeds the {} pixel side limit",
+            limits.max_image_side
+        ));
+    }
+    if w * h > limits.max_image_pixels {
+        return too_large(format!(
+            "{w}x{h} = {} pixels exceeds the {}-pixel limit",
+            w * h,
+            limits.max_image_pixels
+        ));
+    }
+    let (long, short) = (w.max(h), w.min(h).max(1));
+    if long as f32 > limits.max_image_aspect * short as f32 {
+        return too_large(format!(
+            "{w}x{h} exceeds the aspect ratio limit {}:1 (padded to a square for the model)",
+            limits.max_image_aspect
+        ));
+    }
+    Ok(())
+}
+
 /// Width and height from the JPEG headers, without decoding the pixels. Also refuses a stream
 /// without its end-of-image marker: the decoder fills a truncated frame with grey instead of
 /// failing, and half a frame is not an observation.
@@ -418,7 +437,14 @@ fn jpeg_dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
     if end < 2 || bytes[end - 2..end] != [0xFF, 0xD9] {
         return Err("JPEG stream has no end-of-image marker (truncated?)".into());
     }
-    let mut decoder = zune_jpeg::JpegDecoder::new(ZCursor::new(bytes));
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    // Any size a header can state (u16), so that an oversized frame is refused by the service's
+    // own limits as too large, not by the decoder's as a bad image.
+    let any = usize::from(u16::MAX);
+    let options = DecoderOptions::default()
+        .set_max_width(any)
+        .set_max_height(any);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
     decoder
         .decode_headers()
         .map_err(|e| format!("not a JPEG: {e:?}"))?;
@@ -629,6 +655,42 @@ mod tests {
         assert_eq!(wrong_type.kind, ErrorKind::Decode);
         let big = decode(&vec![0; limits.max_request_bytes + 1], None, &limits).unwrap_err();
         assert_eq!(big.kind, ErrorKind::TooLarge);
+    }
+
+    /// A real 16x16 JPEG whose frame header claims `w x h`: a few hundred bytes.
+    fn declaring(w: u16, h: u16) -> Vec<u8> {
+        let mut j = jpeg(16, 16);
+        let sof = j.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        j[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+        j[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+        j
+    }
+
+    #[test]
+    fn declared_dimensions_are_refused_before_decoding() {
+        for (w, h, mention) in [
+            (60000, 60000, "side limit"),
+            (4000, 4000, "16000000 pixels"),
+            (4096, 16, "aspect ratio"),
+        ] {
+            let mut r = request();
+            r.images[3].data = declaring(w, h);
+            assert!(r.images[3].data.len() < 1024);
+            let t = Instant::now();
+            let err = run(&r).expect_err("refused");
+            let took = t.elapsed();
+            assert_eq!(err.kind, ErrorKind::TooLarge, "{w}x{h}: {err}");
+            assert!(err.message.contains(mention), "{w}x{h}: {err}");
+            assert!(
+                took < std::time::Duration::from_millis(50),
+                "{w}x{h} took {took:?}"
+            );
+        }
+        // Within the bounds the same forged header is decoded (the decoder pads the missing
+        // scan data): the refusals above come from the bounds, not from the forgery.
+        let mut r = request();
+        r.images[3].data = declaring(640, 480);
+        run(&r).expect("a forged but small header decodes");
     }
 
     #[test]

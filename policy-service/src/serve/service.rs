@@ -2,13 +2,15 @@
 //!
 //! ```text
 //! zenoh callback ──> intake queue ──> preprocess workers ──> batch queue ──> inference worker
-//!  (enqueue only)     (bounded)        decode, validate,      (bounded)       one forward per batch,
+//!  (enqueue only)  (count + bytes)     decode, validate,      (bounded)       one forward per batch,
 //!                                      map, JPEG decode                       reply per request
 //! ```
 //!
-//! Zenoh's callback threads only enqueue (or answer "overloaded"); everything heavy runs on the
-//! service's own threads. The liveliness token and the queryables are undeclared before the
-//! workers stop, so a replica takes over the key space while in-flight requests still finish.
+//! Zenoh's callback threads only enqueue (or answer "too large" or "overloaded"); everything heavy
+//! runs on the service's own threads, each stage of a request guarded against panics and each
+//! worker loop restarted if a panic escapes anyway. The liveliness token and the queryables are
+//! undeclared before the workers stop, so a replica takes over the key space while in-flight
+//! requests still finish.
 
 use super::batcher::{BatchQueue, PushError, Queued};
 use super::config::{ConfigError, ServeConfig};
@@ -23,7 +25,7 @@ use schemas::messages::HeaderSource;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
 use schemas::transport::ZenohError;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -64,6 +66,7 @@ fn service_id_error(e: schemas::keys::KeyError) -> ServeError {
 struct Incoming {
     query: Query,
     arrived: Instant,
+    held: Reservation,
 }
 
 /// A validated request waiting for a batch.
@@ -73,6 +76,54 @@ struct Job {
     /// Time from arrival until a preprocess worker took it.
     intake_wait: Duration,
     request: PreparedRequest,
+    /// Given back when the job is dropped, after its reply.
+    _held: Reservation,
+}
+
+/// The request bytes the service holds, from arrival until the reply: the queues are bounded by
+/// count, and 64 requests of 16 MiB would be a gigabyte.
+struct ByteBudget {
+    held: Arc<AtomicUsize>,
+    max: usize,
+}
+
+/// One request's share of the [`ByteBudget`], given back when it is dropped (replied, refused,
+/// or lost to a panic alike).
+struct Reservation {
+    held: Arc<AtomicUsize>,
+    bytes: usize,
+}
+
+impl ByteBudget {
+    fn new(max: usize) -> Self {
+        ByteBudget {
+            held: Arc::new(AtomicUsize::new(0)),
+            max,
+        }
+    }
+
+    /// Reserves `bytes`, or `None` when that would pass the budget.
+    fn reserve(&self, bytes: usize) -> Option<Reservation> {
+        self.held
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |held| {
+                held.checked_add(bytes).filter(|&total| total <= self.max)
+            })
+            .ok()?;
+        Some(Reservation {
+            held: self.held.clone(),
+            bytes,
+        })
+    }
+
+    fn held(&self) -> usize {
+        self.held.load(Ordering::Acquire)
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.held.fetch_sub(self.bytes, Ordering::AcqRel);
+    }
 }
 
 /// State shared by the callback, the workers, the status thread and the handle.
@@ -84,6 +135,7 @@ struct Shared {
     model: ModelStack,
     intake: BatchQueue<Incoming>,
     batches: BatchQueue<Job>,
+    in_flight: ByteBudget,
     infer_key: KeyExpr<'static>,
     /// Headers of chunks and error replies (robot id empty: service-wide sequence).
     reply_headers: HeaderSource,
@@ -131,15 +183,43 @@ impl Shared {
         }
     }
 
-    /// The zenoh callback: enqueue, or refuse at once when the queues are full.
+    /// The zenoh callback: enqueue, or refuse at once when the request is too large or the
+    /// queues or the byte budget are full.
     fn accept(&self, query: Query) {
         let arrived = Instant::now();
+        let bytes = query.payload().map_or(0, |p| p.len());
+        let limits = &self.config.limits;
+        if bytes > limits.max_request_bytes {
+            let err = RequestError::new(
+                ErrorKind::TooLarge,
+                format!(
+                    "request of {bytes} bytes exceeds the {}-byte limit",
+                    limits.max_request_bytes
+                ),
+            );
+            return self.reply_error(&query, 0, &err);
+        }
         if self.queue_depth() >= self.config.batching.queue_capacity {
             let err = overloaded(self.queue_depth());
             self.reply_error(&query, 0, &err);
             return;
         }
-        match self.intake.push(Incoming { query, arrived }) {
+        let Some(held) = self.in_flight.reserve(bytes) else {
+            let err = RequestError::new(
+                ErrorKind::Overloaded,
+                format!(
+                    "{} request bytes are in flight; {bytes} more would pass the {}-byte limit; retry later or add a replica",
+                    self.in_flight.held(),
+                    limits.max_in_flight_bytes
+                ),
+            );
+            return self.reply_error(&query, 0, &err);
+        };
+        match self.intake.push(Incoming {
+            query,
+            arrived,
+            held,
+        }) {
             Ok(()) => {}
             Err(PushError::Full(inc)) => {
                 self.reply_error(&inc.query, 0, &overloaded(self.queue_depth()))
@@ -161,23 +241,34 @@ impl Shared {
         }
     }
 
-    fn preprocess(&self, Incoming { query, arrived }: Incoming) {
+    fn preprocess(
+        &self,
+        Incoming {
+            query,
+            arrived,
+            held,
+        }: Incoming,
+    ) {
         let started = Instant::now();
         let limits = &self.config.limits;
         let payload = query
             .payload()
             .map(|p| p.to_bytes().into_owned())
             .unwrap_or_default();
-        let decoded = request::decode(&payload, query.encoding(), limits);
-        let decode_ns = started.elapsed().as_nanos() as u64;
-        let mut request_id = match &decoded {
-            Err(e) if e.kind != ErrorKind::TooLarge => request::request_id_of(&payload),
-            _ => 0,
-        };
-        let prepared = decoded.and_then(|req| {
-            request_id = req.request_id;
-            let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
-            self.preparer.prepare(req, seed, decode_ns)
+        let mut request_id = 0;
+        let prepared = caught("preprocessing", || {
+            let decoded = request::decode(&payload, query.encoding(), limits);
+            let decode_ns = started.elapsed().as_nanos() as u64;
+            if let Err(e) = &decoded {
+                if e.kind != ErrorKind::TooLarge {
+                    request_id = request::request_id_of(&payload);
+                }
+            }
+            decoded.and_then(|req| {
+                request_id = req.request_id;
+                let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
+                self.preparer.prepare(req, seed, decode_ns)
+            })
         });
         match prepared {
             Ok(request) => {
@@ -186,6 +277,7 @@ impl Shared {
                     arrived,
                     intake_wait: started - arrived,
                     request,
+                    _held: held,
                 };
                 match self.batches.push(job) {
                     Ok(()) => {}
@@ -209,25 +301,16 @@ impl Shared {
     fn run_batch(&self, batch: Vec<Queued<Job>>) {
         let taken = Instant::now();
         let requests: Vec<&PreparedRequest> = batch.iter().map(|q| &q.item.request).collect();
-        let result = catch_unwind(AssertUnwindSafe(|| self.model.run_batch(&requests)));
+        let result = caught("the forward pass", || {
+            self.model.run_batch(&requests).map_err(|e| {
+                tracing::error!(batch = requests.len(), "forward pass failed: {e}");
+                RequestError::new(ErrorKind::Internal, format!("forward pass failed: {e}"))
+            })
+        });
         self.stats.record_batch(batch.len());
         let output = match result {
-            Ok(Ok(out)) => out,
-            Ok(Err(e)) => {
-                tracing::error!(batch = batch.len(), "forward pass failed: {e}");
-                let err =
-                    RequestError::new(ErrorKind::Internal, format!("forward pass failed: {e}"));
-                for q in &batch {
-                    self.reply_error(&q.item.query, q.item.request.request_id, &err);
-                }
-                return;
-            }
-            Err(_) => {
-                tracing::error!(batch = batch.len(), "forward pass panicked");
-                let err = RequestError::new(
-                    ErrorKind::Internal,
-                    "forward pass panicked; see the service log",
-                );
+            Ok(out) => out,
+            Err(err) => {
                 for q in &batch {
                     self.reply_error(&q.item.query, q.item.request.request_id, &err);
                 }
@@ -340,6 +423,28 @@ impl Shared {
     }
 }
 
+/// Runs one stage of a request, turning a panic into an `Internal` error reply, so that an input
+/// that trips a bug costs its own request and not the worker that took it.
+fn caught<T>(stage: &str, f: impl FnOnce() -> Result<T, RequestError>) -> Result<T, RequestError> {
+    catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|_| {
+        tracing::error!("{stage} panicked");
+        Err(RequestError::new(
+            ErrorKind::Internal,
+            format!("{stage} panicked; see the service log"),
+        ))
+    })
+}
+
+/// Runs a worker loop, starting it again when a panic escapes the per-request guards (in a reply
+/// or a queue), so the service never silently runs with fewer workers; each restart is counted
+/// (`worker_restarts` in PolicyStatus) and logged.
+fn supervise(stats: &ServiceStats, worker: &str, work: impl Fn()) {
+    while catch_unwind(AssertUnwindSafe(&work)).is_err() {
+        stats.record_worker_restart();
+        tracing::error!(worker, "worker panicked; replaced by a fresh loop");
+    }
+}
+
 /// The wire kind of a per-request model failure: an instruction the precomputed table does not
 /// hold is the client's to fix; anything else is the service's.
 fn model_error(e: &ModelError) -> RequestError {
@@ -425,6 +530,7 @@ impl Service {
             model,
             intake: BatchQueue::new(capacity),
             batches: BatchQueue::new(capacity),
+            in_flight: ByteBudget::new(config.limits.max_in_flight_bytes),
             infer_key,
             reply_headers: HeaderSource::new(""),
             status_headers: HeaderSource::new(""),
@@ -441,17 +547,18 @@ impl Service {
         };
         for i in 0..shared.config.batching.preprocess_workers {
             let s = shared.clone();
+            let name = format!("preprocess-{i}");
             threads.push(spawn(
-                format!("preprocess-{i}"),
+                name.clone(),
                 "preprocess",
-                Box::new(move || s.preprocess_loop()),
+                Box::new(move || supervise(&s.stats, &name, || s.preprocess_loop())),
             )?);
         }
         let s = shared.clone();
         threads.push(spawn(
             "inference".into(),
             "inference",
-            Box::new(move || s.inference_loop()),
+            Box::new(move || supervise(&s.stats, "inference", || s.inference_loop())),
         )?);
         let (stop_tx, stop_rx) = mpsc::channel();
         let (s, sess) = (shared.clone(), session.clone());
@@ -589,5 +696,53 @@ impl Drop for ServiceHandle {
         if !self.threads.is_empty() || !self.queryables.is_empty() {
             self.shutdown();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicU32;
+
+    #[test]
+    fn a_panic_in_a_request_stage_is_an_internal_error() {
+        let err = caught::<()>("preprocessing", || panic!("a bug")).unwrap_err();
+        assert_eq!(err.kind, ErrorKind::Internal);
+        assert!(err.message.contains("preprocessing panicked"), "{err}");
+        let passed = caught("preprocessing", || {
+            Err::<(), _>(RequestError::new(ErrorKind::BadImage, "x"))
+        });
+        assert_eq!(passed.unwrap_err().kind, ErrorKind::BadImage);
+    }
+
+    #[test]
+    fn a_worker_that_panics_is_replaced_and_counted() {
+        let stats = ServiceStats::new();
+        let runs = AtomicU32::new(0);
+        supervise(&stats, "test", || {
+            if runs.fetch_add(1, Ordering::Relaxed) < 2 {
+                panic!("escaped the per-request guard");
+            }
+        });
+        assert_eq!(
+            runs.load(Ordering::Relaxed),
+            3,
+            "ran again until it returned"
+        );
+        assert_eq!(stats.snapshot(0).worker_restarts, 2);
+    }
+
+    #[test]
+    fn the_byte_budget_refuses_past_its_bound_and_frees_on_drop() {
+        let budget = ByteBudget::new(100);
+        let a = budget.reserve(60).expect("fits");
+        assert!(budget.reserve(41).is_none(), "60 + 41 > 100");
+        let b = budget.reserve(40).expect("60 + 40 fits");
+        assert_eq!(budget.held(), 100);
+        drop(a);
+        assert_eq!(budget.held(), 40);
+        assert!(budget.reserve(usize::MAX).is_none(), "no overflow");
+        drop(b);
+        assert_eq!(budget.held(), 0);
     }
 }

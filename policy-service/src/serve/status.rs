@@ -1,7 +1,10 @@
 //! The service's counters and the PolicyStatus message built from them.
 //!
-//! Workers record into [`ServiceStats`] (a few atomics and two short critical sections per
+//! Workers record into [`ServiceStats`] (a few atomics and one short critical section per
 //! request); the status thread turns a snapshot into a PolicyStatus once per period.
+//!
+//! Counter names come from a fixed set (the service's own error kinds, `worker_restarts`, the
+//! cache names), never from a request, so no peer can grow PolicyStatus.
 
 use super::request::kind_name;
 use schemas::messages::{Counter, ErrorKind, Header, PolicyStatus};
@@ -21,8 +24,15 @@ pub struct ServiceStats {
     served: AtomicU64,
     batches: AtomicU64,
     batched_requests: AtomicU64,
-    errors: Mutex<BTreeMap<i32, u64>>,
+    /// Error replies, indexed by the wire value of their kind (every kind has a slot).
+    errors: Vec<AtomicU64>,
+    worker_restarts: AtomicU64,
     latencies_ns: Mutex<VecDeque<u64>>,
+}
+
+/// Every error kind of the wire contract, in wire order (the values are 0, 1, 2, ...).
+fn error_kinds() -> impl Iterator<Item = ErrorKind> {
+    (0..).map_while(|i| ErrorKind::try_from(i).ok())
 }
 
 /// A consistent copy of the counters.
@@ -35,8 +45,10 @@ pub struct StatsSnapshot {
     pub batched_requests: u64,
     /// Requests waiting for a worker or a batch right now.
     pub queue_depth: usize,
-    /// Error replies sent, by kind.
+    /// Error replies sent, by kind (kinds never sent are absent).
     pub errors: BTreeMap<ErrorKind, u64>,
+    /// Worker loops started again after a panic escaped them.
+    pub worker_restarts: u64,
     /// Service-side latency (query arrival to reply) over the recent window, in ms.
     pub latency_p50_ms: f32,
     pub latency_p95_ms: f32,
@@ -67,7 +79,8 @@ impl ServiceStats {
             served: AtomicU64::new(0),
             batches: AtomicU64::new(0),
             batched_requests: AtomicU64::new(0),
-            errors: Mutex::new(BTreeMap::new()),
+            errors: error_kinds().map(|_| AtomicU64::new(0)).collect(),
+            worker_restarts: AtomicU64::new(0),
             latencies_ns: Mutex::new(VecDeque::with_capacity(LATENCY_WINDOW)),
         }
     }
@@ -91,12 +104,14 @@ impl ServiceStats {
 
     /// An error reply of this kind was sent.
     pub fn record_error(&self, kind: ErrorKind) {
-        *self
-            .errors
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .entry(kind as i32)
-            .or_insert(0) += 1;
+        if let Some(c) = self.errors.get(kind as usize) {
+            c.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// A worker loop panicked and was started again.
+    pub fn record_worker_restart(&self) {
+        self.worker_restarts.fetch_add(1, Ordering::Relaxed);
     }
 
     /// The counters now; `queue_depth` is what the service's queues hold.
@@ -109,12 +124,10 @@ impl ServiceStats {
             .copied()
             .collect();
         lat.sort_unstable();
-        let errors = self
-            .errors
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-            .map(|(&k, &v)| (ErrorKind::try_from(k).unwrap_or(ErrorKind::Unspecified), v))
+        let errors = error_kinds()
+            .zip(&self.errors)
+            .map(|(k, c)| (k, c.load(Ordering::Relaxed)))
+            .filter(|&(_, n)| n > 0)
             .collect();
         StatsSnapshot {
             uptime_ns: self.started.elapsed().as_nanos() as u64,
@@ -123,6 +136,7 @@ impl ServiceStats {
             batched_requests: self.batched_requests.load(Ordering::Relaxed),
             queue_depth,
             errors,
+            worker_restarts: self.worker_restarts.load(Ordering::Relaxed),
             latency_p50_ms: nearest_rank(&lat, 0.50).unwrap_or(0) as f32 / 1e6,
             latency_p95_ms: nearest_rank(&lat, 0.95).unwrap_or(0) as f32 / 1e6,
         }
@@ -174,6 +188,10 @@ pub fn policy_status(
                 name: kind_name(k),
                 value: v,
             })
+            .chain((snap.worker_restarts > 0).then(|| Counter {
+                name: "worker_restarts".into(),
+                value: snap.worker_restarts,
+            }))
             .collect(),
         caches: caches
             .iter()
@@ -236,7 +254,36 @@ mod tests {
             .map(|c| (c.name.as_str(), c.value))
             .collect();
         assert_eq!(names, [("bad_image", 2), ("overloaded", 1)]);
+        assert!(msg.errors.iter().all(|c| c.name != "worker_restarts"));
         assert_eq!(msg.caches[0].name, "frames_hits");
         assert_eq!(msg.caches[0].value, 5);
+    }
+
+    #[test]
+    fn every_counter_name_comes_from_the_fixed_set() {
+        let s = ServiceStats::new();
+        for kind in error_kinds() {
+            for _ in 0..3 {
+                s.record_error(kind);
+            }
+        }
+        s.record_worker_restart();
+        let info = ServiceInfo {
+            service_id: "s".into(),
+            model_id: "m".into(),
+            device: "cpu".into(),
+            dtype: "f32".into(),
+            trained: false,
+            max_batch: 1,
+        };
+        let msg = policy_status(Header::default(), &info, &s.snapshot(0), &[]);
+        let mut allowed: Vec<String> = error_kinds().map(kind_name).collect();
+        allowed.push("worker_restarts".into());
+        let names: Vec<String> = msg.errors.iter().map(|c| c.name.clone()).collect();
+        assert_eq!(names, allowed, "one counter per kind, in wire order");
+        assert!(msg
+            .errors
+            .iter()
+            .all(|c| c.value == 3 || c.name == "worker_restarts"));
     }
 }
