@@ -585,6 +585,45 @@ mod tests {
     }
 
     #[test]
+    fn aloha_slots_and_gripper_scales_are_pinned_in_and_out() {
+        // scripts/agilex_model.py: [left j0..j5, left gripper, right j0..j5, right gripper] ->
+        // unified [50..55, 60, 0..5, 10]; the state's grippers / 4.7908 and / 4.7888, the
+        // action's x 11.8997 and x 13.9231; cameras [exterior, right, left] per history slot.
+        let mut r = request();
+        r.state = vec![
+            0.1, 0.5, -0.6, 0.2, -0.3, 0.4, 2.0, -0.2, 0.9, -1.1, -0.15, 0.25, -0.35, 3.1,
+        ];
+        let p = run(&r).unwrap();
+        let u = &p.unified_state;
+        assert_eq!((u[50], u[55]), (r.state[0], r.state[5]), "left arm");
+        assert_eq!((u[0], u[5]), (r.state[7], r.state[12]), "right arm");
+        assert_eq!(u[60], r.state[6] / 4.7908, "left gripper");
+        assert_eq!(u[10], r.state[13] / 4.7888, "right gripper");
+        let on: Vec<usize> = (0..128).filter(|&i| p.mask[i] == 1.0).collect();
+        assert_eq!(on, [0, 1, 2, 3, 4, 5, 10, 50, 51, 52, 53, 54, 55, 60]);
+        assert!((0..128)
+            .filter(|i| !on.contains(i))
+            .all(|i| u[i] == 0.0 && p.mask[i] == 0.0));
+        let data = &r.images[0].data;
+        let key = |f: &Option<PreparedFrame>| f.as_ref().unwrap().key;
+        assert_eq!(key(&p.frames[0]), FrameKey::of_jpeg("exterior", data));
+        assert_eq!(key(&p.frames[1]), FrameKey::of_jpeg("right_wrist", data));
+        assert_eq!(key(&p.frames[5]), FrameKey::of_jpeg("left_wrist", data));
+
+        let mut unified = vec![0f32; 2 * 128];
+        unified[50] = 0.25;
+        unified[60] = 0.5;
+        unified[0] = -0.75;
+        unified[10] = 1.0;
+        unified[128 + 55] = 0.125;
+        let native = p.embodiment.unified_to_native_chunk(&unified, 2).unwrap();
+        assert_eq!((native[0], native[7]), (0.25, -0.75), "arms");
+        assert_eq!(native[6], 0.5 * 11.8997, "left gripper");
+        assert_eq!(native[13], 13.9231, "right gripper");
+        assert_eq!(native[14 + 5], 0.125, "second step, left j5");
+    }
+
+    #[test]
     fn each_bad_input_has_its_kind() {
         let limits = Limits::default();
         let mut cases: Vec<(InferenceRequest, ErrorKind)> = Vec::new();
