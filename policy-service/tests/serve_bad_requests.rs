@@ -17,6 +17,7 @@ use zenoh::Wait;
 const PORT: u16 = 27421;
 const OVERLOAD_PORT: u16 = 27422;
 const BYTES_PORT: u16 = 27423;
+const PER_ROBOT_PORT: u16 = 27424;
 
 /// A query with any payload and encoding; returns the ErrorReply it must get.
 fn refused_raw(
@@ -243,18 +244,7 @@ fn a_full_queue_answers_overloaded_and_recovers() {
             codec::encode(&robot.next_request("wave", 0).unwrap())
         })
         .collect();
-    let results: Vec<Result<client::Answer, ClientError>> = std::thread::scope(|s| {
-        let hs: Vec<_> = payloads
-            .into_iter()
-            .map(|p| {
-                let session = &session;
-                s.spawn(move || {
-                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT)
-                })
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().unwrap()).collect()
-    });
+    let results = burst(&session, payloads);
     let ok = results.iter().filter(|r| r.is_ok()).count();
     let overloaded = results
         .iter()
@@ -286,6 +276,69 @@ fn a_full_queue_answers_overloaded_and_recovers() {
     service.stop();
 }
 
+/// Sends every payload at once from its own thread; the answers in order.
+fn burst(
+    session: &zenoh::Session,
+    payloads: Vec<Vec<u8>>,
+) -> Vec<Result<client::Answer, ClientError>> {
+    std::thread::scope(|s| {
+        let hs: Vec<_> = payloads
+            .into_iter()
+            .map(|p| {
+                s.spawn(move || {
+                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT)
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    })
+}
+
+#[test]
+fn one_robot_cannot_take_the_shared_queue() {
+    let mut cfg = small_config("per-robot-0", PER_ROBOT_PORT);
+    cfg.batching.max_batch = 1;
+    cfg.batching.max_wait_ms = 0.0;
+    cfg.batching.max_in_flight_per_robot = 1;
+    let (service, session) = start_with_client(cfg, PER_ROBOT_PORT);
+    let mut greedy = SimulatedRobot::new("greedy", "agilex_aloha", 160, 120).unwrap();
+    let same: Vec<Vec<u8>> = (0..8)
+        .map(|_| codec::encode(&greedy.next_request("wave", 0).unwrap()))
+        .collect();
+    let results = burst(&session, same);
+    let refused: Vec<&ClientError> = results.iter().filter_map(|r| r.as_ref().err()).collect();
+    assert!(results.iter().any(|r| r.is_ok()), "the robot is served");
+    assert!(
+        !refused.is_empty(),
+        "8 at once from one robot pass its share of 1"
+    );
+    for e in &refused {
+        assert_eq!(e.kind(), Some(ErrorKind::Overloaded), "{e}");
+        assert!(
+            e.to_string().contains("robot \"greedy\" already has"),
+            "{e}"
+        );
+    }
+    // The same burst from eight robots is served whole: the bound is per robot.
+    let distinct: Vec<Vec<u8>> = (0..8)
+        .map(|i| {
+            let mut robot =
+                SimulatedRobot::new(&format!("d{i}"), "agilex_aloha", 160, 120).unwrap();
+            codec::encode(&robot.next_request("wave", 0).unwrap())
+        })
+        .collect();
+    let results = burst(&session, distinct);
+    assert!(
+        results.iter().all(|r| r.is_ok()),
+        "{:?}",
+        results
+            .iter()
+            .filter_map(|r| r.as_ref().err())
+            .collect::<Vec<_>>()
+    );
+    service.stop();
+}
+
 #[test]
 fn request_bytes_in_flight_are_bounded() {
     let mut robot = SimulatedRobot::new("r0", "agilex_aloha", 160, 120).unwrap();
@@ -304,18 +357,7 @@ fn request_bytes_in_flight_are_bounded() {
             codec::encode(&robot.next_request("wave", 0).unwrap())
         })
         .collect();
-    let results: Vec<Result<client::Answer, ClientError>> = std::thread::scope(|s| {
-        let hs: Vec<_> = payloads
-            .into_iter()
-            .map(|p| {
-                let session = &session;
-                s.spawn(move || {
-                    client::infer_bytes(session, schemas::keys::ANY_POLICY_INFER, p, TIMEOUT)
-                })
-            })
-            .collect();
-        hs.into_iter().map(|h| h.join().unwrap()).collect()
-    });
+    let results = burst(&session, payloads);
     let ok = results.iter().filter(|r| r.is_ok()).count();
     let refused: Vec<&ClientError> = results.iter().filter_map(|r| r.as_ref().err()).collect();
     assert!(ok >= 1, "some requests are served");

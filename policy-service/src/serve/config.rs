@@ -182,6 +182,10 @@ pub struct BatchingSection {
     pub queue_capacity: usize,
     /// Threads that decode and validate requests (JPEG decoding) ahead of the model.
     pub preprocess_workers: usize,
+    /// Requests of one robot (by header robot id) waiting for or in a forward pass; more are
+    /// refused as overloaded, so one client cannot take the batch queue that all robots share
+    /// (an agent has one request out, two while a chunk overlaps).
+    pub max_in_flight_per_robot: usize,
 }
 
 impl Default for BatchingSection {
@@ -191,6 +195,7 @@ impl Default for BatchingSection {
             max_wait_ms: 5.0,
             queue_capacity: 64,
             preprocess_workers: 2,
+            max_in_flight_per_robot: 4,
         }
     }
 }
@@ -397,6 +402,12 @@ impl ServeConfig {
             return Err(field(
                 "batching.queue_capacity",
                 format!("{} is below max_batch {}", b.queue_capacity, b.max_batch),
+            ));
+        }
+        if b.max_in_flight_per_robot == 0 {
+            return Err(field(
+                "batching.max_in_flight_per_robot",
+                "must be positive".into(),
             ));
         }
         if b.preprocess_workers == 0 || b.preprocess_workers > 64 {

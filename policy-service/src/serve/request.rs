@@ -39,6 +39,15 @@ pub fn kind_name(kind: ErrorKind) -> String {
         .to_ascii_lowercase()
 }
 
+/// A client's string as an error message quotes it: at most 64 characters, so that a reply
+/// echoing a megabyte of "embodiment name" stays a small ErrorReply.
+pub fn echo(s: &str) -> String {
+    match s.char_indices().nth(64) {
+        None => format!("{s:?}"),
+        Some((cut, _)) => format!("{:?}... ({} bytes)", &s[..cut], s.len()),
+    }
+}
+
 /// The wire kind a decode failure is answered with.
 fn decode_error_kind(e: &DecodeError) -> ErrorKind {
     match e {
@@ -222,8 +231,8 @@ impl Preparer {
             RequestError::new(
                 ErrorKind::UnknownEmbodiment,
                 format!(
-                    "embodiment {:?} is not served here; known: {}",
-                    req.embodiment,
+                    "embodiment {} is not served here; known: {}",
+                    echo(&req.embodiment),
                     embodiments.names().join(", ")
                 ),
             )
@@ -308,8 +317,9 @@ impl Preparer {
                 RequestError::new(
                     ErrorKind::BadImage,
                     format!(
-                        "images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}",
-                        img.camera, embodiment.name
+                        "images[{i}]: camera {} is not one of {}'s cameras {cams:?}",
+                        echo(&img.camera),
+                        embodiment.name
                     ),
                 )
             })?;
@@ -318,8 +328,9 @@ impl Preparer {
                 return Err(RequestError::new(
                     ErrorKind::BadImage,
                     format!(
-                        "images[{i}]: a second entry for camera {:?} at history index {}",
-                        img.camera, img.history_index
+                        "images[{i}]: a second entry for camera {} at history index {}",
+                        echo(&img.camera),
+                        img.history_index
                     ),
                 ));
             }
@@ -365,7 +376,7 @@ impl Preparer {
         if !format.eq_ignore_ascii_case("jpeg") {
             return Err((
                 ErrorKind::BadImage,
-                format!("format {format:?}; only \"jpeg\" is accepted"),
+                format!("format {}; only \"jpeg\" is accepted", echo(format)),
             ));
         }
         if data.is_empty() {
@@ -730,6 +741,17 @@ mod tests {
         let mut r = request();
         r.images[3].data = declaring(640, 480);
         run(&r).expect("a forged but small header decodes");
+    }
+
+    #[test]
+    fn remote_strings_are_quoted_short() {
+        let mut r = request();
+        r.embodiment = "x".repeat(100_000);
+        let err = run(&r).unwrap_err();
+        assert_eq!(err.kind, ErrorKind::UnknownEmbodiment);
+        assert!(err.message.len() < 300, "{} bytes", err.message.len());
+        assert!(err.message.contains("(100000 bytes)"), "{}", err.message);
+        assert_eq!(echo("wrist"), "\"wrist\"");
     }
 
     #[test]

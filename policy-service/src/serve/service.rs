@@ -24,9 +24,10 @@ use schemas::config_file::ConfigFileError;
 use schemas::messages::HeaderSource;
 use schemas::messages::{ActionChunk, ErrorKind, ErrorReply, PolicyStatus, StageTimings};
 use schemas::transport::ZenohError;
+use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::{mpsc, Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use zenoh::key_expr::KeyExpr;
@@ -78,6 +79,56 @@ struct Job {
     request: PreparedRequest,
     /// Given back when the job is dropped, after its reply.
     _held: Reservation,
+    _slot: RobotSlot,
+}
+
+/// Requests each robot has past preprocessing (waiting for or in a forward pass). Only robots
+/// with a request in flight have an entry, so the table holds at most as many ids as there are
+/// requests in flight, whatever ids peers send.
+struct PerRobot {
+    counts: Arc<Mutex<HashMap<String, usize>>>,
+    max: usize,
+}
+
+/// One request's place in its robot's share, given back when the job is dropped.
+struct RobotSlot {
+    counts: Arc<Mutex<HashMap<String, usize>>>,
+    robot: String,
+}
+
+impl PerRobot {
+    fn new(max: usize) -> Self {
+        PerRobot {
+            counts: Arc::default(),
+            max,
+        }
+    }
+
+    /// A place for one more request of `robot`, or the number it already has.
+    fn admit(&self, robot: &str) -> Result<RobotSlot, usize> {
+        let mut counts = self.counts.lock().unwrap_or_else(|e| e.into_inner());
+        let n = counts.entry(robot.to_string()).or_insert(0);
+        if *n >= self.max {
+            return Err(*n);
+        }
+        *n += 1;
+        Ok(RobotSlot {
+            counts: self.counts.clone(),
+            robot: robot.to_string(),
+        })
+    }
+}
+
+impl Drop for RobotSlot {
+    fn drop(&mut self) {
+        let mut counts = self.counts.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = counts.get_mut(&self.robot) {
+            *n -= 1;
+            if *n == 0 {
+                counts.remove(&self.robot);
+            }
+        }
+    }
 }
 
 /// The request bytes the service holds, from arrival until the reply: the queues are bounded by
@@ -136,6 +187,7 @@ struct Shared {
     intake: BatchQueue<Incoming>,
     batches: BatchQueue<Job>,
     in_flight: ByteBudget,
+    per_robot: PerRobot,
     infer_key: KeyExpr<'static>,
     /// Headers of chunks and error replies (robot id empty: service-wide sequence).
     reply_headers: HeaderSource,
@@ -270,14 +322,27 @@ impl Shared {
                 self.preparer.prepare(req, seed, decode_ns)
             })
         });
-        match prepared {
-            Ok(request) => {
+        let admitted = prepared.and_then(|request| {
+            match self.per_robot.admit(&request.robot_id) {
+                Ok(slot) => Ok((request, slot)),
+                Err(n) => Err(RequestError::new(
+                    ErrorKind::Overloaded,
+                    format!(
+                        "robot {} already has {n} requests waiting for the model (batching.max_in_flight_per_robot)",
+                        request::echo(&request.robot_id)
+                    ),
+                )),
+            }
+        });
+        match admitted {
+            Ok((request, slot)) => {
                 let job = Job {
                     query,
                     arrived,
                     intake_wait: started - arrived,
                     request,
                     _held: held,
+                    _slot: slot,
                 };
                 match self.batches.push(job) {
                     Ok(()) => {}
@@ -531,6 +596,7 @@ impl Service {
             intake: BatchQueue::new(capacity),
             batches: BatchQueue::new(capacity),
             in_flight: ByteBudget::new(config.limits.max_in_flight_bytes),
+            per_robot: PerRobot::new(config.batching.max_in_flight_per_robot),
             infer_key,
             reply_headers: HeaderSource::new(""),
             status_headers: HeaderSource::new(""),
