@@ -182,6 +182,10 @@ pub struct BatchingSection {
     pub queue_capacity: usize,
     /// Threads that decode and validate requests (JPEG decoding) ahead of the model.
     pub preprocess_workers: usize,
+    /// Requests of one robot (by header robot id) waiting for or in a forward pass; more are
+    /// refused as overloaded, so one client cannot take the batch queue that all robots share
+    /// (an agent has one request out, two while a chunk overlaps).
+    pub max_in_flight_per_robot: usize,
 }
 
 impl Default for BatchingSection {
@@ -191,6 +195,7 @@ impl Default for BatchingSection {
             max_wait_ms: 5.0,
             queue_capacity: 64,
             preprocess_workers: 2,
+            max_in_flight_per_robot: 4,
         }
     }
 }
@@ -212,6 +217,15 @@ pub struct Limits {
     pub max_image_bytes: usize,
     /// Width or height of one decoded image.
     pub max_image_side: usize,
+    /// Width x height of one image, read from its header before it is decoded (a JPEG of a few
+    /// hundred bytes can declare 4096x4096, 48 MiB of RGB).
+    pub max_image_pixels: usize,
+    /// Long side over short side of one image: RDT pads a frame to a square, so a 4096x1 frame
+    /// would cost a 4096x4096 buffer.
+    pub max_image_aspect: f32,
+    /// Request bytes the service holds at once, from arrival to reply, over all clients; a
+    /// query past it is answered "overloaded" at arrival.
+    pub max_in_flight_bytes: usize,
     /// Instruction text, in UTF-8 bytes.
     pub max_instruction_bytes: usize,
     /// A state may lie outside its joint's limits by this fraction of the joint's range (sensor
@@ -225,6 +239,12 @@ impl Default for Limits {
             max_request_bytes: schemas::codec::MAX_REQUEST_BYTES,
             max_image_bytes: 4 << 20,
             max_image_side: 4096,
+            // 4K UHD.
+            max_image_pixels: 3840 * 2160,
+            // 32:9 panoramas pass.
+            max_image_aspect: 4.0,
+            // Eight requests of the largest size, or hundreds of typical ones (~200 KiB).
+            max_in_flight_bytes: 128 << 20,
             max_instruction_bytes: 4096,
             state_limit_margin: 0.05,
         }
@@ -237,6 +257,9 @@ impl Default for Limits {
 pub struct CacheSection {
     /// Instruction embeddings, by text.
     pub instructions: usize,
+    /// Bytes the instruction embeddings may hold together (an RDT-1B embedding is 16 KiB per
+    /// token in f32, so 256 long instructions would hold gigabytes).
+    pub instruction_bytes: usize,
     /// Image features, by frame content.
     pub frames: usize,
 }
@@ -246,6 +269,7 @@ impl Default for CacheSection {
         // Frames: the t frames of 16 robots with 3 cameras, which become their t-1 frames.
         CacheSection {
             instructions: 256,
+            instruction_bytes: 128 << 20,
             frames: 96,
         }
     }
@@ -380,6 +404,12 @@ impl ServeConfig {
                 format!("{} is below max_batch {}", b.queue_capacity, b.max_batch),
             ));
         }
+        if b.max_in_flight_per_robot == 0 {
+            return Err(field(
+                "batching.max_in_flight_per_robot",
+                "must be positive".into(),
+            ));
+        }
         if b.preprocess_workers == 0 || b.preprocess_workers > 64 {
             return Err(field(
                 "batching.preprocess_workers",
@@ -390,9 +420,25 @@ impl ServeConfig {
         if l.max_request_bytes == 0
             || l.max_image_bytes == 0
             || l.max_image_side == 0
+            || l.max_image_pixels == 0
             || l.max_instruction_bytes == 0
         {
             return Err(field("limits", "every size limit must be positive".into()));
+        }
+        if l.max_in_flight_bytes < l.max_request_bytes {
+            return Err(field(
+                "limits.max_in_flight_bytes",
+                format!(
+                    "{} is below max_request_bytes {}: no request of the largest size could be served",
+                    l.max_in_flight_bytes, l.max_request_bytes
+                ),
+            ));
+        }
+        if !(l.max_image_aspect.is_finite() && l.max_image_aspect >= 1.0) {
+            return Err(field(
+                "limits.max_image_aspect",
+                format!("{} must be >= 1", l.max_image_aspect),
+            ));
         }
         if !(l.state_limit_margin.is_finite() && l.state_limit_margin >= 0.0) {
             return Err(field(

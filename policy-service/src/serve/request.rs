@@ -39,6 +39,15 @@ pub fn kind_name(kind: ErrorKind) -> String {
         .to_ascii_lowercase()
 }
 
+/// A client's string as an error message quotes it: at most 64 characters, so that a reply
+/// echoing a megabyte of "embodiment name" stays a small ErrorReply.
+pub fn echo(s: &str) -> String {
+    match s.char_indices().nth(64) {
+        None => format!("{s:?}"),
+        Some((cut, _)) => format!("{:?}... ({} bytes)", &s[..cut], s.len()),
+    }
+}
+
 /// The wire kind a decode failure is answered with.
 fn decode_error_kind(e: &DecodeError) -> ErrorKind {
     match e {
@@ -222,8 +231,8 @@ impl Preparer {
             RequestError::new(
                 ErrorKind::UnknownEmbodiment,
                 format!(
-                    "embodiment {:?} is not served here; known: {}",
-                    req.embodiment,
+                    "embodiment {} is not served here; known: {}",
+                    echo(&req.embodiment),
                     embodiments.names().join(", ")
                 ),
             )
@@ -308,8 +317,9 @@ impl Preparer {
                 RequestError::new(
                     ErrorKind::BadImage,
                     format!(
-                        "images[{i}]: camera {:?} is not one of {}'s cameras {cams:?}",
-                        img.camera, embodiment.name
+                        "images[{i}]: camera {} is not one of {}'s cameras {cams:?}",
+                        echo(&img.camera),
+                        embodiment.name
                     ),
                 )
             })?;
@@ -318,8 +328,9 @@ impl Preparer {
                 return Err(RequestError::new(
                     ErrorKind::BadImage,
                     format!(
-                        "images[{i}]: a second entry for camera {:?} at history index {}",
-                        img.camera, img.history_index
+                        "images[{i}]: a second entry for camera {} at history index {}",
+                        echo(&img.camera),
+                        img.history_index
                     ),
                 ));
             }
@@ -365,7 +376,7 @@ impl Preparer {
         if !format.eq_ignore_ascii_case("jpeg") {
             return Err((
                 ErrorKind::BadImage,
-                format!("format {format:?}; only \"jpeg\" is accepted"),
+                format!("format {}; only \"jpeg\" is accepted", echo(format)),
             ));
         }
         if data.is_empty() {
@@ -389,15 +400,7 @@ impl Preparer {
             return Ok((key, FramePixels::Jpeg(data)));
         }
         let (w, h) = jpeg_dimensions(&data).map_err(|m| (ErrorKind::BadImage, m))?;
-        if w > limits.max_image_side || h > limits.max_image_side {
-            return Err((
-                ErrorKind::TooLarge,
-                format!(
-                    "{w}x{h} exceeds the {} pixel side limit",
-                    limits.max_image_side
-                ),
-            ));
-        }
+        check_dimensions(w, h, limits)?;
         let bad = |e: crate::encoders::EncoderError| (ErrorKind::BadImage, e.to_string());
         let image = RgbImage::from_jpeg(&data).map_err(bad)?;
         let image = image
@@ -409,6 +412,33 @@ impl Preparer {
     }
 }
 
+/// The bounds on a frame's declared size, checked before any pixel is decoded: what decoding,
+/// padding to a square and resizing would allocate is set by the header, not by the bytes sent.
+fn check_dimensions(w: usize, h: usize, limits: &Limits) -> Result<(), (ErrorKind, String)> {
+    let too_large = |m: String| Err((ErrorKind::TooLarge, m));
+    if w > limits.max_image_side || h > limits.max_image_side {
+        return too_large(format!(
+            "{w}x{h} exceeds the {} pixel side limit",
+            limits.max_image_side
+        ));
+    }
+    if w * h > limits.max_image_pixels {
+        return too_large(format!(
+            "{w}x{h} = {} pixels exceeds the {}-pixel limit",
+            w * h,
+            limits.max_image_pixels
+        ));
+    }
+    let (long, short) = (w.max(h), w.min(h).max(1));
+    if long as f32 > limits.max_image_aspect * short as f32 {
+        return too_large(format!(
+            "{w}x{h} exceeds the aspect ratio limit {}:1 (padded to a square for the model)",
+            limits.max_image_aspect
+        ));
+    }
+    Ok(())
+}
+
 /// Width and height from the JPEG headers, without decoding the pixels. Also refuses a stream
 /// without its end-of-image marker: the decoder fills a truncated frame with grey instead of
 /// failing, and half a frame is not an observation.
@@ -418,7 +448,14 @@ fn jpeg_dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
     if end < 2 || bytes[end - 2..end] != [0xFF, 0xD9] {
         return Err("JPEG stream has no end-of-image marker (truncated?)".into());
     }
-    let mut decoder = zune_jpeg::JpegDecoder::new(ZCursor::new(bytes));
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    // Any size a header can state (u16), so that an oversized frame is refused by the service's
+    // own limits as too large, not by the decoder's as a bad image.
+    let any = usize::from(u16::MAX);
+    let options = DecoderOptions::default()
+        .set_max_width(any)
+        .set_max_height(any);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
     decoder
         .decode_headers()
         .map_err(|e| format!("not a JPEG: {e:?}"))?;
@@ -559,6 +596,45 @@ mod tests {
     }
 
     #[test]
+    fn aloha_slots_and_gripper_scales_are_pinned_in_and_out() {
+        // scripts/agilex_model.py: [left j0..j5, left gripper, right j0..j5, right gripper] ->
+        // unified [50..55, 60, 0..5, 10]; the state's grippers / 4.7908 and / 4.7888, the
+        // action's x 11.8997 and x 13.9231; cameras [exterior, right, left] per history slot.
+        let mut r = request();
+        r.state = vec![
+            0.1, 0.5, -0.6, 0.2, -0.3, 0.4, 2.0, -0.2, 0.9, -1.1, -0.15, 0.25, -0.35, 3.1,
+        ];
+        let p = run(&r).unwrap();
+        let u = &p.unified_state;
+        assert_eq!((u[50], u[55]), (r.state[0], r.state[5]), "left arm");
+        assert_eq!((u[0], u[5]), (r.state[7], r.state[12]), "right arm");
+        assert_eq!(u[60], r.state[6] / 4.7908, "left gripper");
+        assert_eq!(u[10], r.state[13] / 4.7888, "right gripper");
+        let on: Vec<usize> = (0..128).filter(|&i| p.mask[i] == 1.0).collect();
+        assert_eq!(on, [0, 1, 2, 3, 4, 5, 10, 50, 51, 52, 53, 54, 55, 60]);
+        assert!((0..128)
+            .filter(|i| !on.contains(i))
+            .all(|i| u[i] == 0.0 && p.mask[i] == 0.0));
+        let data = &r.images[0].data;
+        let key = |f: &Option<PreparedFrame>| f.as_ref().unwrap().key;
+        assert_eq!(key(&p.frames[0]), FrameKey::of_jpeg("exterior", data));
+        assert_eq!(key(&p.frames[1]), FrameKey::of_jpeg("right_wrist", data));
+        assert_eq!(key(&p.frames[5]), FrameKey::of_jpeg("left_wrist", data));
+
+        let mut unified = vec![0f32; 2 * 128];
+        unified[50] = 0.25;
+        unified[60] = 0.5;
+        unified[0] = -0.75;
+        unified[10] = 1.0;
+        unified[128 + 55] = 0.125;
+        let native = p.embodiment.unified_to_native_chunk(&unified, 2).unwrap();
+        assert_eq!((native[0], native[7]), (0.25, -0.75), "arms");
+        assert_eq!(native[6], 0.5 * 11.8997, "left gripper");
+        assert_eq!(native[13], 13.9231, "right gripper");
+        assert_eq!(native[14 + 5], 0.125, "second step, left j5");
+    }
+
+    #[test]
     fn each_bad_input_has_its_kind() {
         let limits = Limits::default();
         let mut cases: Vec<(InferenceRequest, ErrorKind)> = Vec::new();
@@ -629,6 +705,53 @@ mod tests {
         assert_eq!(wrong_type.kind, ErrorKind::Decode);
         let big = decode(&vec![0; limits.max_request_bytes + 1], None, &limits).unwrap_err();
         assert_eq!(big.kind, ErrorKind::TooLarge);
+    }
+
+    /// A real 16x16 JPEG whose frame header claims `w x h`: a few hundred bytes.
+    fn declaring(w: u16, h: u16) -> Vec<u8> {
+        let mut j = jpeg(16, 16);
+        let sof = j.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        j[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+        j[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+        j
+    }
+
+    #[test]
+    fn declared_dimensions_are_refused_before_decoding() {
+        for (w, h, mention) in [
+            (60000, 60000, "side limit"),
+            (4000, 4000, "16000000 pixels"),
+            (4096, 16, "aspect ratio"),
+        ] {
+            let mut r = request();
+            r.images[3].data = declaring(w, h);
+            assert!(r.images[3].data.len() < 1024);
+            let t = Instant::now();
+            let err = run(&r).expect_err("refused");
+            let took = t.elapsed();
+            assert_eq!(err.kind, ErrorKind::TooLarge, "{w}x{h}: {err}");
+            assert!(err.message.contains(mention), "{w}x{h}: {err}");
+            assert!(
+                took < std::time::Duration::from_millis(50),
+                "{w}x{h} took {took:?}"
+            );
+        }
+        // Within the bounds the same forged header is decoded (the decoder pads the missing
+        // scan data): the refusals above come from the bounds, not from the forgery.
+        let mut r = request();
+        r.images[3].data = declaring(640, 480);
+        run(&r).expect("a forged but small header decodes");
+    }
+
+    #[test]
+    fn remote_strings_are_quoted_short() {
+        let mut r = request();
+        r.embodiment = "x".repeat(100_000);
+        let err = run(&r).unwrap_err();
+        assert_eq!(err.kind, ErrorKind::UnknownEmbodiment);
+        assert!(err.message.len() < 300, "{} bytes", err.message.len());
+        assert!(err.message.contains("(100000 bytes)"), "{}", err.message);
+        assert_eq!(echo("wrist"), "\"wrist\"");
     }
 
     #[test]
