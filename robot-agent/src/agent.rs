@@ -441,10 +441,13 @@ impl AgentHandle {
 
     /// The latest AgentStatus the control loop built (default before the first).
     pub fn status(&self) -> AgentStatus {
-        self.status
+        let mut status = self
+            .status
             .lock()
             .unwrap_or_else(|p| p.into_inner())
-            .clone()
+            .clone();
+        status.counters = self.counters.snapshot();
+        status
     }
 
     /// Loop timing over the whole run.

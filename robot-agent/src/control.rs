@@ -122,6 +122,8 @@ const WALL_STEP: Duration = Duration::from_millis(100);
 /// What the loop knows of the joints: the latest reading and the last command.
 struct Joints {
     last_reading: Option<JointReading>,
+    /// The buffers the next reading is read into (the previous kept reading's, reused).
+    scratch_reading: JointReading,
     /// Whether this tick's joint reading succeeded.
     state_ok: bool,
     /// The last command sent (before the first, the measured pose to hold; empty until a
@@ -147,6 +149,10 @@ struct Episode {
 
 /// The safety filter's output for the current tick, in buffers reused from tick to tick.
 struct Filtered {
+    /// The measured pose in command units, this tick.
+    measured: Vec<f32>,
+    /// What the tick asks for, before the filter.
+    target: Vec<f32>,
     command: Vec<f32>,
     interventions: Vec<Intervention>,
 }
@@ -201,6 +207,7 @@ impl ControlLoop {
             robot,
             joints: Joints {
                 last_reading: None,
+                scratch_reading: JointReading::default(),
                 state_ok: false,
                 last_command: Vec::new(),
                 holding_measured: false,
@@ -214,6 +221,8 @@ impl ControlLoop {
                 outcome: None,
             },
             filtered: Filtered {
+                measured: Vec::new(),
+                target: Vec::new(),
                 command: Vec::new(),
                 interventions: Vec::new(),
             },
@@ -249,15 +258,23 @@ impl ControlLoop {
 
     /// Measured joints in command units (the e-stop hold and the start-up hold).
     fn measured_command(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        self.measured_command_into(&mut out);
+        out
+    }
+
+    /// [`Self::measured_command`] into a reused buffer.
+    fn measured_command_into(&self, out: &mut Vec<f32>) {
+        out.clear();
         match &self.joints.last_reading {
-            Some(r) => self
-                .embodiment
-                .joints
-                .iter()
-                .zip(&r.positions)
-                .map(|(j, &p)| j.state_to_command(p))
-                .collect(),
-            None => self.joints.last_command.clone(),
+            Some(r) => out.extend(
+                self.embodiment
+                    .joints
+                    .iter()
+                    .zip(&r.positions)
+                    .map(|(j, &p)| j.state_to_command(p)),
+            ),
+            None => out.extend_from_slice(&self.joints.last_command),
         }
     }
 
@@ -278,12 +295,15 @@ impl ControlLoop {
         }
     }
 
-    /// What a hold commands (before the safety filter's clamps).
-    fn hold_pose(&self) -> Vec<f32> {
-        self.joints
-            .hold_target
-            .clone()
-            .unwrap_or_else(|| self.joints.last_command.clone())
+    /// What a hold commands (before the safety filter's clamps), into `out`.
+    fn hold_pose_into(&self, out: &mut Vec<f32>) {
+        out.clear();
+        out.extend_from_slice(
+            self.joints
+                .hold_target
+                .as_deref()
+                .unwrap_or(&self.joints.last_command),
+        );
     }
 
     /// Reads the joints; `state_ok` says whether this tick has a fresh, valid reading.
@@ -293,10 +313,14 @@ impl ControlLoop {
     /// never kept, so every hold and e-stop stays on the last valid reading.
     fn read_state(&mut self) {
         self.joints.state_ok = false;
-        match self.robot.read_state() {
-            Ok(r) => match self.embodiment.check_reading(&r.positions) {
+        let mut r = std::mem::take(&mut self.joints.scratch_reading);
+        let read = self.robot.read_state_into(&mut r);
+        // Whatever happens, one of the two readings' buffers goes back to be reused.
+        match read {
+            Ok(()) => match self.embodiment.check_reading(&r.positions) {
                 Ok(()) => {
-                    self.joints.last_reading = Some(r);
+                    let previous = self.joints.last_reading.replace(r);
+                    self.joints.scratch_reading = previous.unwrap_or_default();
                     self.joints.state_ok = true;
                 }
                 Err(e) => {
@@ -313,9 +337,11 @@ impl ControlLoop {
                         e.joint(),
                         || format!("joint reading refused, holding the last command: {e}"),
                     );
+                    self.joints.scratch_reading = r;
                 }
             },
             Err(e) => {
+                self.joints.scratch_reading = r;
                 self.links.counters.incr("robot_error.read_state");
                 self.event(EventKind::BadMessage, Severity::Error, "read_state", || {
                     format!("reading the joints failed: {e}")
@@ -406,20 +432,27 @@ impl ControlLoop {
             self.update_context(now_ns);
             return;
         }
-        let measured = self.measured_command();
+        // The tick's buffers, taken out of `self` while it is borrowed and put back below.
+        let mut measured = std::mem::take(&mut self.filtered.measured);
+        self.measured_command_into(&mut measured);
+        let mut target = std::mem::take(&mut self.filtered.target);
         // A tick without a fresh reading holds: chunk actions assume a known arm state.
-        let (target, source, request_id) = if self.joints.state_ok || self.mode == Mode::Estop {
-            self.choose_target(now_ns)
+        let (source, request_id) = if self.joints.state_ok || self.mode == Mode::Estop {
+            self.choose_target(now_ns, &measured, &mut target)
         } else {
-            (self.hold_pose(), CommandSource::Hold, 0)
+            self.hold_pose_into(&mut target);
+            (CommandSource::Hold, 0)
         };
-        let latched = match self.safety.apply(
+        let applied = self.safety.apply(
             &target,
             &self.joints.last_command,
             &measured,
             &mut self.filtered.command,
             &mut self.filtered.interventions,
-        ) {
+        );
+        self.filtered.measured = measured;
+        self.filtered.target = target;
+        let latched = match applied {
             Ok(latched) => latched,
             Err(e) => {
                 // Unreachable while `holding_measured` keeps a finite last command; if it is
@@ -684,13 +717,23 @@ impl ControlLoop {
         }
     }
 
-    fn choose_target(&mut self, now_ns: u64) -> (Vec<f32>, CommandSource, u64) {
+    /// This tick's target into `target` (reused), and where it comes from.
+    fn choose_target(
+        &mut self,
+        now_ns: u64,
+        measured: &[f32],
+        target: &mut Vec<f32>,
+    ) -> (CommandSource, u64) {
         match self.mode {
             Mode::Running if self.settings.expert => match self.robot.expert_command() {
-                Some(values) => (values, CommandSource::Expert, 0),
+                Some(values) => {
+                    *target = values;
+                    (CommandSource::Expert, 0)
+                }
                 None => {
                     self.links.counters.incr("expert_unavailable");
-                    (self.joints.last_command.clone(), CommandSource::Hold, 0)
+                    target.clone_from(&self.joints.last_command);
+                    (CommandSource::Hold, 0)
                 }
             },
             Mode::Running => match self.executor.tick(now_ns) {
@@ -698,7 +741,9 @@ impl ControlLoop {
                     values, request_id, ..
                 } => {
                     self.joints.hold_target = None;
-                    (values, CommandSource::Chunk, request_id)
+                    target.clone_from(&values);
+                    self.executor.recycle(values);
+                    (CommandSource::Chunk, request_id)
                 }
                 Tick::Hold { reason, first } => {
                     match reason {
@@ -726,22 +771,28 @@ impl ControlLoop {
                             }
                         }
                     }
-                    (self.hold_pose(), CommandSource::Hold, 0)
+                    self.hold_pose_into(target);
+                    (CommandSource::Hold, 0)
                 }
             },
             Mode::Homing => {
-                let home = self.safety.home();
-                let target = (0..home.len())
-                    .map(|i| {
-                        let step = self.safety.max_step(i) * self.settings.homing_speed;
-                        let prev = self.joints.last_command[i];
-                        prev + (home[i] - prev).clamp(-step, step)
-                    })
-                    .collect();
-                (target, CommandSource::Home, 0)
+                target.clear();
+                target.extend(self.safety.homes().enumerate().map(|(i, home)| {
+                    let step = self.safety.max_step(i) * self.settings.homing_speed;
+                    let prev = self.joints.last_command[i];
+                    prev + (home - prev).clamp(-step, step)
+                }));
+                (CommandSource::Home, 0)
             }
-            Mode::Estop => (self.measured_command(), CommandSource::Estop, 0),
-            Mode::Idle | Mode::Paused | Mode::Stopped => (self.hold_pose(), CommandSource::Hold, 0),
+            Mode::Estop => {
+                target.clear();
+                target.extend_from_slice(measured);
+                (CommandSource::Estop, 0)
+            }
+            Mode::Idle | Mode::Paused | Mode::Stopped => {
+                self.hold_pose_into(target);
+                (CommandSource::Hold, 0)
+            }
         }
     }
 

@@ -159,6 +159,13 @@ pub struct ChunkExecutor {
     fed_ns: u64,
     hold: Option<HoldReason>,
     counters: ExecutorCounters,
+    /// Step buffers no longer queued, reused by the next chunk: once the queue has been full,
+    /// accepting and executing allocate nothing.
+    spare: Vec<Vec<f32>>,
+    /// The queue as it was when a chunk arrived (blending reads it), kept for its capacity.
+    old: Vec<Queued>,
+    /// The old trajectory at one due time, while blending.
+    base: Vec<f32>,
 }
 
 impl ChunkExecutor {
@@ -166,6 +173,9 @@ impl ChunkExecutor {
         ChunkExecutor {
             cfg,
             queue: VecDeque::new(),
+            spare: Vec::new(),
+            old: Vec::new(),
+            base: Vec::new(),
             instruction_id: 0,
             episode_id: 0,
             fed_ns: 0,
@@ -197,8 +207,13 @@ impl ChunkExecutor {
 
     /// Drops everything queued (pause, stop, e-stop).
     pub fn clear(&mut self) {
-        self.queue.clear();
+        self.spare.extend(self.queue.drain(..).map(|q| q.values));
         self.hold = None;
+    }
+
+    /// Gives back the values of an executed action ([`Tick::Act`]) for reuse.
+    pub fn recycle(&mut self, values: Vec<f32>) {
+        self.spare.push(values);
     }
 
     /// Restarts the watchdog, e.g. on resume after a pause.
@@ -291,41 +306,52 @@ impl ChunkExecutor {
             .find(|&k| due(k).saturating_add(half) > now_ns)
             .ok_or(Rejection::AllPast { steps })?;
 
-        let old: Vec<Queued> = self.queue.drain(..).collect();
-        let hold_value: &[f32] = old.last().map_or(current, |q| &q.values);
+        let mut old = std::mem::take(&mut self.old);
+        old.clear();
+        old.extend(self.queue.drain(..));
+        let mut base = std::mem::take(&mut self.base);
         let old_end = old.last().map(|q| q.due_ns);
         let mut blended = 0;
         for (i, k) in (first..steps).enumerate() {
             let due_ns = due(k);
             let new = &chunk.values[k * dims..(k + 1) * dims];
+            let hold_value: &[f32] = old.last().map_or(current, |q| &q.values);
             let within_old = old_end.is_some_and(|end| due_ns <= end.saturating_add(half));
-            let (values, weight, count) = match self.cfg.blend {
-                Blend::Replace => (new.to_vec(), 1.0, 1),
+            let mut values = self.spare.pop().unwrap_or_default();
+            values.clear();
+            let (weight, count) = match self.cfg.blend {
+                Blend::Replace => {
+                    values.extend_from_slice(new);
+                    (1.0, 1)
+                }
                 Blend::Crossfade { steps: n } if i < n && hold_value.len() == dims => {
                     let w = (i + 1) as f32 / (n + 1) as f32;
-                    let base = trajectory_at(&old, due_ns, hold_value);
+                    trajectory_at(&old, due_ns, hold_value, &mut base);
                     blended += 1;
-                    (
-                        base.iter().zip(new).map(|(o, v)| o + w * (v - o)).collect(),
-                        1.0,
-                        1,
-                    )
+                    values.extend(base.iter().zip(new).map(|(o, v)| o + w * (v - o)));
+                    (1.0, 1)
                 }
-                Blend::Crossfade { .. } => (new.to_vec(), 1.0, 1),
+                Blend::Crossfade { .. } => {
+                    values.extend_from_slice(new);
+                    (1.0, 1)
+                }
                 Blend::Ensemble { m } => match nearest(&old, due_ns).filter(|_| within_old) {
                     Some(prior) => {
-                        let base = trajectory_at(&old, due_ns, hold_value);
+                        trajectory_at(&old, due_ns, hold_value, &mut base);
                         let w = (-m * prior.count as f32).exp();
                         let sum = prior.weight + w;
                         blended += 1;
-                        let values = base
-                            .iter()
-                            .zip(new)
-                            .map(|(o, v)| (o * prior.weight + v * w) / sum)
-                            .collect();
-                        (values, sum, prior.count + 1)
+                        values.extend(
+                            base.iter()
+                                .zip(new)
+                                .map(|(o, v)| (o * prior.weight + v * w) / sum),
+                        );
+                        (sum, prior.count + 1)
                     }
-                    None => (new.to_vec(), 1.0, 1),
+                    None => {
+                        values.extend_from_slice(new);
+                        (1.0, 1)
+                    }
                 },
             };
             self.queue.push_back(Queued {
@@ -336,6 +362,9 @@ impl ChunkExecutor {
                 count,
             });
         }
+        self.spare.extend(old.drain(..).map(|q| q.values));
+        self.old = old;
+        self.base = base;
         Ok(Accepted {
             dropped_past: first,
             queued: steps - first,
@@ -349,7 +378,7 @@ impl ChunkExecutor {
             let first = self.hold != Some(HoldReason::Watchdog);
             if first {
                 self.counters.watchdog_trips += 1;
-                self.queue.clear();
+                self.spare.extend(self.queue.drain(..).map(|q| q.values));
             }
             return self.hold_tick(HoldReason::Watchdog);
         }
@@ -357,8 +386,9 @@ impl ChunkExecutor {
         let mut taken: Option<Queued> = None;
         let mut skipped = 0;
         while self.queue.front().is_some_and(|q| q.due_ns <= horizon) {
-            if taken.is_some() {
+            if let Some(passed) = taken.take() {
                 skipped += 1;
+                self.spare.push(passed.values);
             }
             taken = self.queue.pop_front();
         }
@@ -390,27 +420,27 @@ impl ChunkExecutor {
     }
 }
 
-/// The queued trajectory at time `t`: linear interpolation between queued actions, the first
-/// action before the queue starts, and `hold` after it ends (or when it is empty).
-fn trajectory_at(old: &[Queued], t: u64, hold: &[f32]) -> Vec<f32> {
+/// The queued trajectory at time `t`, into `out`: linear interpolation between queued actions,
+/// the first action before the queue starts, and `hold` after it ends (or when it is empty).
+fn trajectory_at(old: &[Queued], t: u64, hold: &[f32], out: &mut Vec<f32>) {
+    out.clear();
     let Some(last) = old.last() else {
-        return hold.to_vec();
+        out.extend_from_slice(hold);
+        return;
     };
     if t >= last.due_ns {
-        return hold.to_vec();
+        out.extend_from_slice(hold);
+        return;
     }
     let after = old.partition_point(|q| q.due_ns <= t);
     if after == 0 {
-        return old[0].values.clone();
+        out.extend_from_slice(&old[0].values);
+        return;
     }
     let (a, b) = (&old[after - 1], &old[after]);
     let span = (b.due_ns - a.due_ns).max(1) as f32;
     let w = (t - a.due_ns) as f32 / span;
-    a.values
-        .iter()
-        .zip(&b.values)
-        .map(|(x, y)| x + w * (y - x))
-        .collect()
+    out.extend(a.values.iter().zip(&b.values).map(|(x, y)| x + w * (y - x)));
 }
 
 /// The queued entry due nearest to `t`.

@@ -247,7 +247,10 @@ impl Publisher {
                         };
                         send(Topic::Command, codec::encode(&command));
                     }
-                    Outgoing::Status(m) => send(Topic::Status, codec::encode(&m)),
+                    Outgoing::Status(mut m) => {
+                        m.counters = counters.snapshot();
+                        send(Topic::Status, codec::encode(&m))
+                    }
                     Outgoing::Event(m) => send(Topic::Events, codec::encode(&m)),
                     Outgoing::Chunk(m) => send(Topic::Chunk, codec::encode(&m)),
                 };

@@ -11,7 +11,7 @@ use schemas::embodiment::Embodiment;
 use std::time::Duration;
 
 /// Joint positions and velocities in the embodiment's state units, native joint order.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct JointReading {
     pub positions: Vec<f32>,
     pub velocities: Vec<f32>,
@@ -97,6 +97,14 @@ pub trait Robot: Send + Sync {
 
     /// The latest joint state.
     fn read_state(&self) -> Result<JointReading, RobotError>;
+
+    /// [`Robot::read_state`] into `out`, which the control loop reuses every tick. Override it
+    /// to fill `out`'s vectors in place: then reading allocates nothing on the real-time
+    /// thread. The default allocates a fresh reading.
+    fn read_state_into(&self, out: &mut JointReading) -> Result<(), RobotError> {
+        *out = self.read_state()?;
+        Ok(())
+    }
 
     /// Sets joint targets in the embodiment's command units, one per joint in native order.
     /// The robot moves toward them under its own velocity limits.

@@ -284,7 +284,12 @@ impl SafetyFilter {
 
     /// Home pose in command units.
     pub fn home(&self) -> Vec<f32> {
-        self.limits.iter().map(|l| l.home).collect()
+        self.homes().collect()
+    }
+
+    /// Each joint's home, command units, without collecting them.
+    pub fn homes(&self) -> impl Iterator<Item = f32> + '_ {
+        self.limits.iter().map(|l| l.home)
     }
 
     /// Rejects a chunk with the wrong shape or any non-finite value, before it is queued.

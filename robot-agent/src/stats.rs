@@ -2,6 +2,7 @@
 //! measure and AgentStatus and `robot-agent bench` report.
 
 use schemas::messages::Counter;
+use std::cell::RefCell;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;
 
@@ -97,12 +98,12 @@ impl Counters {
             .map_or(0, |s| s.value.load(Ordering::Relaxed))
     }
 
-    /// Sum of every counter whose name starts with `prefix`.
+    /// Sum of every counter whose name starts with `prefix` (allocates nothing).
     pub fn sum_prefix(&self, prefix: &str) -> u64 {
-        self.snapshot()
+        self.slots
             .iter()
-            .filter(|c| c.name.starts_with(prefix))
-            .map(|c| c.value)
+            .filter(|s| s.name.get().is_some_and(|n| n.starts_with(prefix)))
+            .map(|s| s.value.load(Ordering::Relaxed))
             .sum()
     }
 
@@ -139,6 +140,9 @@ pub struct Window {
     samples: Vec<f64>,
     next: usize,
     capacity: usize,
+    /// Where percentiles sort a copy of the samples, kept so that computing them (on the
+    /// control thread, for status) allocates nothing after the first time.
+    sorted: RefCell<Vec<f64>>,
 }
 
 impl Window {
@@ -148,6 +152,7 @@ impl Window {
             samples: Vec::with_capacity(capacity),
             next: 0,
             capacity,
+            sorted: RefCell::new(Vec::with_capacity(capacity)),
         }
     }
 
@@ -174,8 +179,19 @@ impl Window {
 
     /// Percentiles `qs` (each in [0, 1], nearest-rank) in one sort; `None` when empty.
     pub fn quantiles<const N: usize>(&self, qs: [f64; N]) -> Option<[f64; N]> {
-        let values = schemas::stats::quantiles(&self.samples, &qs)?;
-        Some(std::array::from_fn(|i| values[i]))
+        if self.samples.is_empty() {
+            return None;
+        }
+        let mut sorted = self.sorted.borrow_mut();
+        sorted.clear();
+        sorted.extend_from_slice(&self.samples);
+        sorted.sort_by(f64::total_cmp);
+        Some(qs.map(|q| schemas::stats::nearest_rank(&sorted, q).unwrap_or(0.0)))
+    }
+
+    /// Smallest sample.
+    pub fn min(&self) -> Option<f64> {
+        self.samples.iter().copied().reduce(f64::min)
     }
 
     /// Largest sample.

@@ -73,9 +73,9 @@ impl StatusBuilder {
         match (
             self.tick_starts.len(),
             self.tick_starts.max(),
-            self.tick_starts.quantiles([0.0]),
+            self.tick_starts.min(),
         ) {
-            (n, Some(last), Some([first])) if n > 1 && last > first => {
+            (n, Some(last), Some(first)) if n > 1 && last > first => {
                 (n - 1) as f64 / (last - first)
             }
             _ => 0.0,
@@ -136,7 +136,9 @@ impl StatusBuilder {
             instruction_id: s.instruction_id,
             episode_id: s.episode_id,
             estop_latched: s.estop_latched,
-            counters: counters.snapshot(),
+            // Filled in off this thread: by the publisher for the wire, by
+            // `AgentHandle::status` for callers (a snapshot copies every counter's name).
+            counters: Vec::new(),
             task_success: s.task_success,
             outcome: s.outcome.map_or("", |o| o.name()).to_string(),
         }

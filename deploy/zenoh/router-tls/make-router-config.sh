@@ -46,6 +46,10 @@ cat <<EOF
   },
   transport: {
     link: {
+      // Zenoh drops a fragmented message larger than this on arrival; its default is 1 GiB,
+      // so any peer could make this node buffer a gigabyte. The largest message it takes is
+      // an InferenceRequest it forwards (16 MiB, schemas::codec::MAX_REQUEST_BYTES), plus 1 MiB of framing.
+      rx: { max_message_size: 17825792 },
       protocols: ["tls"],
       tls: {
         root_ca_certificate: "/etc/rdt/tls/ca.pem",

@@ -291,12 +291,22 @@ impl Robot for SimRobot {
     }
 
     fn read_state(&self) -> Result<JointReading, RobotError> {
+        let mut out = JointReading {
+            positions: Vec::new(),
+            velocities: Vec::new(),
+            stamp_ns: 0,
+        };
+        self.read_state_into(&mut out)?;
+        Ok(out)
+    }
+
+    fn read_state_into(&self, out: &mut JointReading) -> Result<(), RobotError> {
         let world = lock(&self.world);
-        Ok(JointReading {
-            positions: world.positions(),
-            velocities: world.velocities().to_vec(),
-            stamp_ns: self.stamp(world.elapsed_ns),
-        })
+        world.positions_into(&mut out.positions);
+        out.velocities.clear();
+        out.velocities.extend_from_slice(world.velocities());
+        out.stamp_ns = self.stamp(world.elapsed_ns);
+        Ok(())
     }
 
     fn command(&self, targets: &[f32]) -> Result<(), RobotError> {

@@ -410,23 +410,43 @@ impl World {
 
     /// Joint positions, native order, state units.
     pub fn positions(&self) -> Vec<f32> {
-        self.native_vector(
+        let mut out = Vec::new();
+        self.positions_into(&mut out);
+        out
+    }
+
+    /// [`Self::positions`] into a reused buffer.
+    pub fn positions_into(&self, out: &mut Vec<f32>) {
+        self.native_vector_into(
             [&self.arms[0].q, &self.arms[1].q],
             [self.arms[0].gripper, self.arms[1].gripper],
-        )
+            out,
+        );
     }
 
     /// Per-arm joint angles and gripper positions (state units) laid out in the embodiment's
     /// native order; arms are indexed by [`Side::index`].
     pub fn native_vector(&self, joints: [&ArmJoints; 2], grippers: [f64; 2]) -> Vec<f32> {
-        let mut out = vec![0.0; self.dims];
+        let mut out = Vec::new();
+        self.native_vector_into(joints, grippers, &mut out);
+        out
+    }
+
+    /// [`Self::native_vector`] into a reused buffer.
+    pub fn native_vector_into(
+        &self,
+        joints: [&ArmJoints; 2],
+        grippers: [f64; 2],
+        out: &mut Vec<f32>,
+    ) {
+        out.clear();
+        out.resize(self.dims, 0.0);
         for (i, arm) in self.arms.iter().enumerate() {
             for k in 0..ARM_DOF {
                 out[arm.spec.joints[k]] = joints[i][k] as f32;
             }
             out[arm.spec.gripper] = grippers[i] as f32;
         }
-        out
     }
 
     /// Joint velocities over the last step, native order, state units per second.
