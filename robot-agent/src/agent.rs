@@ -10,7 +10,7 @@ use crate::config::{AgentConfig, BackendConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, LoopLinks, LoopReport, LoopSettings};
 use crate::executor::ChunkExecutor;
 use crate::inbound::{self, Admission, InboundTx, Undelivered};
-use crate::publish::{EventSink, LoopEvents, Outbox, Publisher, MAX_JOINTS};
+use crate::publish::{EventSink, LoopEvents, Outbox, Publisher, StatusShare, MAX_JOINTS};
 use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
 use crate::robot::Robot;
 use crate::stats::Counters;
@@ -124,6 +124,8 @@ impl Agent {
             inbound: None,
             robot_id: robot_id.clone(),
         };
+        // Two AgentStatus messages circulate between the loop and the publisher.
+        let (status_returns_tx, status_returns) = std::sync::mpsc::sync_channel(2);
         handle.publisher = Some(
             Publisher::spawn(
                 &session,
@@ -131,6 +133,10 @@ impl Agent {
                 v.embodiment.joint_names(),
                 out_rx,
                 counters.clone(),
+                StatusShare {
+                    latest: handle.status.clone(),
+                    returns: status_returns_tx,
+                },
                 stop.clone(),
             )
             .map_err(ZenohError::doing("declaring publishers"))?,
@@ -269,7 +275,7 @@ impl Agent {
                 counters,
                 context,
                 request_stats,
-                status: handle.status.clone(),
+                status_returns,
                 report: handle.report.clone(),
                 stop,
             },

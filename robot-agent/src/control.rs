@@ -93,7 +93,8 @@ pub struct LoopLinks {
     pub counters: Arc<Counters>,
     pub context: Arc<Mutex<RequestContext>>,
     pub request_stats: Arc<Mutex<RequestStats>>,
-    pub status: Arc<Mutex<AgentStatus>>,
+    /// AgentStatus messages the publisher has sent, back for reuse.
+    pub status_returns: Receiver<AgentStatus>,
     pub report: Arc<Mutex<LoopReport>>,
     pub stop: Arc<AtomicBool>,
 }
@@ -706,7 +707,10 @@ impl ControlLoop {
                     .add("chunk_steps_dropped_late", a.dropped_past as u64);
                 self.last_timings = d.chunk.timings;
                 let mut chunk = d.chunk;
-                chunk.header = Some(self.headers.chunk.next());
+                // The service's header becomes the agent's, in the same buffers.
+                self.headers
+                    .chunk
+                    .fill(chunk.header.get_or_insert_with(Default::default));
                 self.links.outbox.send(Outgoing::Chunk(chunk));
             }
             Err(e) => reject(
@@ -922,13 +926,14 @@ impl ControlLoop {
             task_success: self.episode.task_success,
             outcome: self.episode.outcome,
         };
-        let status = self
-            .status
-            .build(snapshot, &self.links.request_stats, &self.links.counters);
-        // For `AgentHandle::status`; a reader holding it now gets this one next period.
-        if let Ok(mut shared) = self.links.status.try_lock() {
-            shared.clone_from(&status);
-        }
+        // A message the publisher is done with, rebuilt in place.
+        let mut status = self.links.status_returns.try_recv().unwrap_or_default();
+        self.status.build_into(
+            &mut status,
+            snapshot,
+            &self.links.request_stats,
+            &self.links.counters,
+        );
         self.links.outbox.send(Outgoing::Status(status));
     }
 }

@@ -174,6 +174,13 @@ impl Outbox {
     }
 }
 
+/// Where the publisher leaves each AgentStatus it sent: the latest for
+/// `AgentHandle::status`, and the message itself back to the control loop to be rebuilt.
+pub struct StatusShare {
+    pub latest: Arc<Mutex<AgentStatus>>,
+    pub returns: SyncSender<AgentStatus>,
+}
+
 /// The publisher thread.
 pub struct Publisher;
 
@@ -186,6 +193,7 @@ impl Publisher {
         names: Vec<String>,
         rx: Receiver<Outgoing>,
         counters: Arc<Counters>,
+        status: StatusShare,
         stop: Arc<AtomicBool>,
     ) -> Result<JoinHandle<()>, zenoh::Error> {
         let mut publishers = Vec::new();
@@ -249,7 +257,14 @@ impl Publisher {
                     }
                     Outgoing::Status(mut m) => {
                         m.counters = counters.snapshot();
-                        send(Topic::Status, codec::encode(&m))
+                        send(Topic::Status, codec::encode(&m));
+                        status
+                            .latest
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .clone_from(&m);
+                        // Full (the loop has one to reuse already) or closed: drop it.
+                        let _ = status.returns.try_send(m);
                     }
                     Outgoing::Event(m) => send(Topic::Events, codec::encode(&m)),
                     Outgoing::Chunk(m) => send(Topic::Chunk, codec::encode(&m)),

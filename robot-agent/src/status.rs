@@ -82,14 +82,18 @@ impl StatusBuilder {
         }
     }
 
-    /// The next AgentStatus, from the loop's snapshot, the requester's statistics (copied when
-    /// their lock is free) and the agent's counters.
-    pub fn build(
+    /// Rebuilds `out` as the next AgentStatus, from the loop's snapshot, the requester's
+    /// statistics (copied when their lock is free) and the agent's counters. `out` is a message
+    /// the publisher handed back, so its strings' buffers are reused: nothing is allocated once
+    /// they are large enough. Its `counters` are left for the publisher to fill (a snapshot
+    /// copies every counter's name).
+    pub fn build_into(
         &mut self,
+        out: &mut AgentStatus,
         s: LoopSnapshot<'_>,
         requests: &Mutex<RequestStats>,
         counters: &Counters,
-    ) -> AgentStatus {
+    ) {
         let [p50, p99] = self.lateness.quantiles([0.5, 0.99]).unwrap_or([0.0; 2]);
         // The requester's lock is never waited for: busy, the last copy is reported again.
         if let Ok(r) = requests.try_lock() {
@@ -107,40 +111,42 @@ impl StatusBuilder {
             failed,
             timed_out,
         } = self.requests;
-        let last_service = self.last_service.clone();
         let c = s.executor.counters();
-        AgentStatus {
-            header: Some(self.headers.next()),
-            mode: s.mode.to_wire() as i32,
-            embodiment: s.embodiment.to_string(),
-            rate_hz: s.rate_hz as f32,
-            loop_hz: self.loop_hz() as f32,
-            jitter_p50_us: p50 as f32,
-            jitter_p99_us: p99 as f32,
-            jitter_max_us: self.lateness.max().unwrap_or(0.0) as f32,
-            queue_depth: s.executor.depth() as u32,
-            queue_seconds: s.executor.remaining_ns(s.now_ns) as f32 / 1e9,
-            ticks: s.ticks,
-            starved_ticks: c.starved_ticks,
-            requests_sent: sent,
-            requests_failed: failed,
-            requests_timed_out: timed_out,
-            chunks_accepted: c.accepted,
-            chunks_rejected: counters.sum_prefix("chunk_rejected."),
-            safety_interventions: counters.sum_prefix("safety."),
-            rtt_p50_ms: rtt.map_or(0.0, |r| r.0 as f32),
-            rtt_p95_ms: rtt.map_or(0.0, |r| r.1 as f32),
-            last_timings: s.last_timings,
-            last_service_id: last_service,
-            instruction: s.instruction.unwrap_or_default().to_string(),
-            instruction_id: s.instruction_id,
-            episode_id: s.episode_id,
-            estop_latched: s.estop_latched,
-            // Filled in off this thread: by the publisher for the wire, by
-            // `AgentHandle::status` for callers (a snapshot copies every counter's name).
-            counters: Vec::new(),
-            task_success: s.task_success,
-            outcome: s.outcome.map_or("", |o| o.name()).to_string(),
-        }
+        self.headers
+            .fill(out.header.get_or_insert_with(Default::default));
+        out.mode = s.mode.to_wire() as i32;
+        set(&mut out.embodiment, s.embodiment);
+        out.rate_hz = s.rate_hz as f32;
+        out.loop_hz = self.loop_hz() as f32;
+        out.jitter_p50_us = p50 as f32;
+        out.jitter_p99_us = p99 as f32;
+        out.jitter_max_us = self.lateness.max().unwrap_or(0.0) as f32;
+        out.queue_depth = s.executor.depth() as u32;
+        out.queue_seconds = s.executor.remaining_ns(s.now_ns) as f32 / 1e9;
+        out.ticks = s.ticks;
+        out.starved_ticks = c.starved_ticks;
+        out.requests_sent = sent;
+        out.requests_failed = failed;
+        out.requests_timed_out = timed_out;
+        out.chunks_accepted = c.accepted;
+        out.chunks_rejected = counters.sum_prefix("chunk_rejected.");
+        out.safety_interventions = counters.sum_prefix("safety.");
+        out.rtt_p50_ms = rtt.map_or(0.0, |r| r.0 as f32);
+        out.rtt_p95_ms = rtt.map_or(0.0, |r| r.1 as f32);
+        out.last_timings = s.last_timings;
+        set(&mut out.last_service_id, &self.last_service);
+        set(&mut out.instruction, s.instruction.unwrap_or_default());
+        out.instruction_id = s.instruction_id;
+        out.episode_id = s.episode_id;
+        out.estop_latched = s.estop_latched;
+        out.counters.clear();
+        out.task_success = s.task_success;
+        set(&mut out.outcome, s.outcome.map_or("", |o| o.name()));
     }
+}
+
+/// Sets `dst` to `src` in its own buffer.
+fn set(dst: &mut String, src: &str) {
+    dst.clear();
+    dst.push_str(src);
 }

@@ -1,7 +1,7 @@
 //! How often the control thread allocates while the whole agent runs a policy's chunks (issue
 //! 12 item 7): a counting global allocator attributes each allocation to the thread that made
 //! it, and the control thread is found by its name in `/proc/self/task`. The bound is a
-//! regression guard on what is left (see `MAX_ALLOCATIONS_PER_TICK`); the number is printed.
+//! regression guard on what is left (see `MAX_ALLOCATIONS_PER_CHUNK`); the count is printed.
 
 use robot_agent::robot::{CameraFrame, JointReading, Robot, RobotError};
 use robot_agent::{Agent, AgentConfig};
@@ -61,11 +61,11 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// What is left, amortised over ticks: the AgentStatus message built 5 times a second (its
-/// strings and header, about 8 allocations each; 1.7 per tick measured at 25 Hz). An ordinary
-/// tick (reading, target, the chunk queue, publishing, event text) allocates nothing; before
-/// this round a tick made 11. This fails if any of that comes back.
-const MAX_ALLOCATIONS_PER_TICK: f64 = 3.0;
+/// What an accepted chunk may still allocate on the control thread: the agent's header on the
+/// republished chunk, where the service's strings are shorter. Everything else (an ordinary
+/// tick, a status tick) allocates nothing once its buffers are sized; before this round a
+/// tick made 11 allocations. This fails if any of that comes back.
+const MAX_ALLOCATIONS_PER_CHUNK: u64 = 4;
 
 /// A robot that holds still and answers without allocating (what a good driver does), so that
 /// what is counted is the agent's own work, not a simulator's physics.
@@ -122,7 +122,7 @@ fn control_thread_tid() -> Option<i64> {
 }
 
 #[test]
-fn the_control_thread_allocates_little_per_tick() {
+fn the_control_thread_allocates_only_when_a_chunk_arrives() {
     let robot = "alloc_bot";
     let port = free_local_port().unwrap();
     let text = format!(
@@ -208,9 +208,10 @@ fn the_control_thread_allocates_little_per_tick() {
         status.chunks_accepted > accepted0,
         "chunks stopped arriving"
     );
+    let chunks = status.chunks_accepted - accepted0;
     assert!(
-        per_tick <= MAX_ALLOCATIONS_PER_TICK,
-        "{per_tick:.2} allocations per tick on the control thread"
+        allocations <= MAX_ALLOCATIONS_PER_CHUNK * (chunks + 1),
+        "{allocations} allocations on the control thread in {ticks} ticks with {chunks} chunks"
     );
     agent.stop();
 }

@@ -109,6 +109,16 @@ impl HeaderSource {
         self.next_at(crate::time::now_ns())
     }
 
+    /// Makes `header` the next header, stamped now, reusing its strings' buffers (for a
+    /// message rebuilt in place on a real-time thread).
+    pub fn fill(&self, header: &mut Header) {
+        header.protocol_version = crate::PROTOCOL_VERSION;
+        header.robot_id.clone_from(&self.robot_id);
+        header.sender_id.clone_from(&self.sender_id);
+        header.seq = self.seq.fetch_add(1, Ordering::Relaxed) + 1;
+        header.stamp_ns = crate::time::now_ns();
+    }
+
     /// The next header, stamped `stamp_ns` (when the thing it heads happened, for a message
     /// built later on another thread).
     pub fn next_at(&self, stamp_ns: u64) -> Header {
