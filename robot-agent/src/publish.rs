@@ -293,8 +293,8 @@ struct Limit {
     suppressed: u64,
 }
 
-/// The rate limit of [`EventSink`] and [`LoopEvents`]: at most one event per (kind, reason,
-/// joint) per interval, keyed by a hash so that checking allocates nothing.
+/// The rate limit of [`LoopEvents`]: at most one event per (kind, reason, joint) per
+/// interval, keyed by a hash so that checking allocates nothing.
 #[derive(Debug)]
 struct EventLimiter {
     limits: HashMap<u64, Limit>,
@@ -334,38 +334,12 @@ impl EventLimiter {
     }
 }
 
-/// An event as published: `message`, plus how many like it were suppressed since the last.
-fn event(
-    headers: &HeaderSource,
-    kind: EventKind,
-    severity: Severity,
-    reason: &str,
-    joint: &str,
-    mut message: String,
-    suppressed: u64,
-) -> Outgoing {
-    if suppressed > 0 {
-        message.push_str(&format!(" (+{suppressed} similar suppressed)"));
-    }
-    Outgoing::Event(Event {
-        header: Some(headers.next()),
-        kind: kind as i32,
-        severity: severity as i32,
-        message,
-        joint: joint.to_string(),
-        reason: reason.to_string(),
-    })
-}
-
-/// Publishes Events for the camera, requester and Zenoh callback threads, at most one per
-/// (kind, reason, joint) per [`EVENT_INTERVAL`]; the next one published says how many were
-/// suppressed. Counting is the caller's job (every occurrence). The control loop has its own,
-/// [`LoopEvents`], so it never waits on this one's lock.
+/// Publishes Events for the camera, requester and Zenoh callback threads: a [`LoopEvents`]
+/// behind a lock. The control loop owns its own [`LoopEvents`], so it never waits on this
+/// lock.
 #[derive(Debug)]
 pub struct EventSink {
-    outbox: Outbox,
-    headers: HeaderSource,
-    limiter: Mutex<EventLimiter>,
+    inner: Mutex<LoopEvents>,
 }
 
 impl EventSink {
@@ -376,9 +350,7 @@ impl EventSink {
     /// A sink with another rate limit (tests).
     pub fn with_interval(outbox: Outbox, robot: &str, interval: Duration) -> Self {
         EventSink {
-            outbox,
-            headers: HeaderSource::new(robot),
-            limiter: Mutex::new(EventLimiter::new(interval)),
+            inner: Mutex::new(LoopEvents::with_interval(outbox, robot, interval)),
         }
     }
 
@@ -392,30 +364,20 @@ impl EventSink {
         joint: &str,
         message: impl Into<String>,
     ) -> bool {
-        let admitted = self
-            .limiter
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .admit(kind, reason, joint, Instant::now());
-        let Some(suppressed) = admitted else {
-            return false;
-        };
-        let msg = event(
-            &self.headers,
+        self.inner.lock().unwrap_or_else(|p| p.into_inner()).emit(
             kind,
             severity,
             reason,
             joint,
-            message.into(),
-            suppressed,
-        );
-        self.outbox.send(msg)
+            || message.into(),
+        )
     }
 }
 
-/// The control loop's events: the same rate limit as [`EventSink`], owned by the loop (no lock
-/// shared with other threads), and the message is built only for an event that goes out, so a
-/// clamp repeated every tick formats nothing.
+/// Publishes one thread's Events, at most one per (kind, reason, joint) per
+/// [`EVENT_INTERVAL`]; the next one published says how many were suppressed. Counting is the
+/// caller's job (every occurrence). The message is built only for an event that goes out, so
+/// a clamp repeated every tick formats nothing.
 #[derive(Debug)]
 pub struct LoopEvents {
     outbox: Outbox,
@@ -425,14 +387,19 @@ pub struct LoopEvents {
 
 impl LoopEvents {
     pub fn new(outbox: Outbox, robot: &str) -> Self {
+        Self::with_interval(outbox, robot, EVENT_INTERVAL)
+    }
+
+    fn with_interval(outbox: Outbox, robot: &str, interval: Duration) -> Self {
         LoopEvents {
             outbox,
             headers: HeaderSource::new(robot),
-            limiter: EventLimiter::new(EVENT_INTERVAL),
+            limiter: EventLimiter::new(interval),
         }
     }
 
-    /// As [`EventSink::emit`], with the message made by `message` only if it is published.
+    /// Publishes an event unless one like it went out less than the interval ago, with the
+    /// message made by `message`. Returns whether it was published.
     pub fn emit(
         &mut self,
         kind: EventKind,
@@ -444,16 +411,18 @@ impl LoopEvents {
         let Some(suppressed) = self.limiter.admit(kind, reason, joint, Instant::now()) else {
             return false;
         };
-        let msg = event(
-            &self.headers,
-            kind,
-            severity,
-            reason,
-            joint,
-            message(),
-            suppressed,
-        );
-        self.outbox.send(msg)
+        let mut message = message();
+        if suppressed > 0 {
+            message.push_str(&format!(" (+{suppressed} similar suppressed)"));
+        }
+        self.outbox.send(Outgoing::Event(Event {
+            header: Some(self.headers.next()),
+            kind: kind as i32,
+            severity: severity as i32,
+            message,
+            joint: joint.to_string(),
+            reason: reason.to_string(),
+        }))
     }
 }
 

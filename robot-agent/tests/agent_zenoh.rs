@@ -254,18 +254,54 @@ fn alive(session: &zenoh::Session, robot: &str) -> bool {
     n > 0
 }
 
+/// The far side of a test: a session that watches every key of the agent and answers its
+/// requests as the test policy.
+struct Far {
+    session: zenoh::Session,
+    watched: Arc<Mutex<Watched>>,
+    seen: Arc<Mutex<Seen>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+    _q: zenoh::query::Queryable<()>,
+}
+
+impl std::ops::Deref for Far {
+    type Target = zenoh::Session;
+    fn deref(&self) -> &zenoh::Session {
+        &self.session
+    }
+}
+
+/// Connects to the agent listening on `port`, watches `robot`, answers as `behaviour` says and
+/// waits for the agent's first status.
+fn far_side(
+    robot: &str,
+    port: u16,
+    t0_ns: u64,
+    behaviour: impl Fn(u64) -> Behaviour + Send + Sync + 'static,
+) -> Far {
+    let session = peer(port);
+    let (_sub, watched) = watch(&session, robot);
+    let (_q, seen) = responder(&session, t0_ns, behaviour);
+    wait_for("the agent's status", Duration::from_secs(10), || {
+        !watched.lock().unwrap().statuses.is_empty()
+    });
+    Far {
+        session,
+        watched,
+        seen,
+        _sub,
+        _q,
+    }
+}
+
 #[test]
 fn the_agent_executes_policy_chunks_and_publishes_every_key() {
     let robot = "zt_main";
     let port = free_local_port().unwrap();
     let t0 = schemas::time::now_ns();
     let agent = start_agent(robot, port, "");
-    let far = peer(port);
-    let (_sub, watched) = watch(&far, robot);
-    let (_q, seen) = responder(&far, t0, |_| Behaviour::Answer);
-    wait_for("the agent's status", Duration::from_secs(10), || {
-        !watched.lock().unwrap().statuses.is_empty()
-    });
+    let far = far_side(robot, port, t0, |_| Behaviour::Answer);
+    let (watched, seen) = (&far.watched, &far.seen);
     assert!(alive(&far, robot), "liveliness token");
 
     let instruction = Instruction {
@@ -492,16 +528,12 @@ fn failed_and_timed_out_requests_are_retried_and_late_replies_never_run() {
         port,
         "timeout_ms = 300\nretry_backoff_ms = 100\ninitial_rtt_ms = 200\n",
     );
-    let far = peer(port);
-    let (_sub, watched) = watch(&far, robot);
-    let (_q, seen) = responder(&far, t0, |id| match id {
+    let far = far_side(robot, port, t0, |id| match id {
         1 => Behaviour::Refuse,
         2 => Behaviour::AnswerLate(Duration::from_millis(700)),
         _ => Behaviour::Answer,
     });
-    wait_for("the agent's status", Duration::from_secs(10), || {
-        !watched.lock().unwrap().statuses.is_empty()
-    });
+    let (watched, seen) = (&far.watched, &far.seen);
     control(&far, robot, ControlCommand::Start);
     wait_for("a chunk from a retry", Duration::from_secs(10), || {
         agent.status().chunks_accepted >= 2
@@ -787,12 +819,8 @@ fn a_wall_clock_step_neither_stalls_nor_skips_the_chunk_schedule() {
         wall: wall.clone(),
     };
     let agent = Agent::start_with_clocks(config, sim, clocks).unwrap();
-    let far = peer(port);
-    let (_sub, watched) = watch(&far, robot);
-    let (_q, _seen) = responder(&far, t0, |_| Behaviour::Answer);
-    wait_for("the agent's status", Duration::from_secs(10), || {
-        !watched.lock().unwrap().statuses.is_empty()
-    });
+    let far = far_side(robot, port, t0, |_| Behaviour::Answer);
+    let (watched, _seen) = (&far.watched, &far.seen);
     control(&far, robot, ControlCommand::Start);
     wait_for("chunks executing", Duration::from_secs(10), || {
         agent.status().chunks_accepted >= 2
@@ -865,12 +893,8 @@ fn pause_resume_stop_and_home_run_through_the_control_loop() {
     let port = free_local_port().unwrap();
     let t0 = schemas::time::now_ns();
     let agent = start_agent(robot, port, "");
-    let far = peer(port);
-    let (_sub, watched) = watch(&far, robot);
-    let (_q, _seen) = responder(&far, t0, |_| Behaviour::Answer);
-    wait_for("the agent's status", Duration::from_secs(10), || {
-        !watched.lock().unwrap().statuses.is_empty()
-    });
+    let far = far_side(robot, port, t0, |_| Behaviour::Answer);
+    let (watched, _seen) = (&far.watched, &far.seen);
     let e = aloha();
     let home: Vec<f32> = e
         .joints
