@@ -140,14 +140,15 @@ pub fn run(opts: &BenchOptions, mut emit: impl FnMut(&Row)) -> Result<(), BenchR
         values,
     });
     for &rate in &opts.rates {
-        let quiet = loop_jitter(opts, rate, false)?;
-        emit(&quiet);
+        let mut quiet = loop_jitter(opts, rate, false)?;
         let mut flood = loop_jitter(opts, rate, true)?;
-        // The flood row against the quiet row of the same run.
+        // Each row against the quiet row of the same run (the table's columns are the first
+        // row's, so the quiet row carries its own 1.0).
         let p99 = |r: &Row| r.value("jitter_p99_us").unwrap_or(f64::NAN);
-        flood
-            .values
-            .push(("p99_vs_quiet", p99(&flood) / p99(&quiet)));
+        let ratio = p99(&flood) / p99(&quiet);
+        quiet.values.push(("p99_vs_quiet", 1.0));
+        flood.values.push(("p99_vs_quiet", ratio));
+        emit(&quiet);
         emit(&flood);
     }
     Ok(())
