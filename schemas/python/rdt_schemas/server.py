@@ -40,6 +40,8 @@ class Limits:
     max_request_bytes: int = codec.MAX_REQUEST_BYTES
     max_image_bytes: int = 4 << 20
     max_image_side: int = 4096
+    max_image_pixels: int = 3840 * 2160
+    max_image_aspect: float = 4.0
     max_instruction_bytes: int = 4096
     state_limit_margin: float = 0.05
 
@@ -102,10 +104,23 @@ def _jpeg_to_rgb(data: bytes, limits: Limits) -> np.ndarray:
         img = Image.open(io.BytesIO(data), formats=["JPEG"])
     except Exception as e:  # noqa: BLE001 - Pillow raises several types for bad streams
         raise PolicyError(ErrorKind.BAD_IMAGE, f"not a JPEG: {e}") from None
+    # Pillow reads the size from the header; nothing is decoded until ``convert``. The bounds
+    # are the Rust service's (``check_dimensions`` in request.rs): what decoding would allocate
+    # is set by the header, not by the bytes sent.
     w, h = img.size
     if w > limits.max_image_side or h > limits.max_image_side:
         raise PolicyError(
             ErrorKind.TOO_LARGE, f"{w}x{h} exceeds the {limits.max_image_side} pixel side limit"
+        )
+    if w * h > limits.max_image_pixels:
+        raise PolicyError(
+            ErrorKind.TOO_LARGE,
+            f"{w}x{h} = {w * h} pixels exceeds the {limits.max_image_pixels}-pixel limit",
+        )
+    if max(w, h) > limits.max_image_aspect * max(min(w, h), 1):
+        raise PolicyError(
+            ErrorKind.TOO_LARGE,
+            f"{w}x{h} exceeds the aspect ratio limit {limits.max_image_aspect}:1",
         )
     try:
         return np.asarray(img.convert("RGB"))

@@ -79,7 +79,21 @@ def bad_requests(client: rdt.PolicyClient) -> dict[str, tuple[bytes, str, int]]:
     case("not_jpeg", r, ErrorKind.BAD_IMAGE)
     r = good_request(client, instruction="x" * 5000)
     case("long_instruction", r, ErrorKind.TOO_LARGE)
+    # Small JPEGs whose headers declare what decoding would have to allocate.
+    r = good_request(client)
+    r.images[0].data = declare_size(r.images[0].data, 4000, 4000)
+    case("declared_pixels", r, ErrorKind.TOO_LARGE)
+    r = good_request(client)
+    r.images[0].data = declare_size(r.images[0].data, 4000, 200)
+    case("declared_aspect", r, ErrorKind.TOO_LARGE)
     return out
+
+
+def declare_size(jpeg: bytes, width: int, height: int) -> bytes:
+    """The same JPEG with its baseline frame header (SOF0) declaring ``width`` x ``height``."""
+    at = jpeg.index(b"\xff\xc0")
+    sof = at + 5  # marker (2), length (2), precision (1), then height and width
+    return jpeg[:sof] + height.to_bytes(2, "big") + width.to_bytes(2, "big") + jpeg[sof + 4 :]
 
 
 def send_raw(session, selector: str, payload: bytes, encoding: str, timeout_s: float = 5.0):
