@@ -2,8 +2,8 @@
 //! are closed by size and by age and reach the OS as soon as they are closed.
 //!
 //! Chunks are built in memory (`disable_seeking`) and written in one piece, then the file is
-//! flushed and synced, so a process killed (or a machine losing power) at any moment leaves
-//! every closed chunk intact on disk and at most one partial record at the end. The recorder and `repair` both write through here, so a
+//! flushed (and synced to disk on a thread of its own), so a process killed at any moment
+//! leaves every closed chunk intact on disk and at most one partial record at the end. The recorder and `repair` both write through here, so a
 //! repaired file has the same layout as a recorded one.
 
 use std::collections::{BTreeMap, HashMap};
@@ -11,7 +11,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use mcap::records::{MessageHeader, Metadata};
@@ -73,6 +73,77 @@ pub struct WrittenSummary {
 struct CountingFile {
     file: BufWriter<File>,
     bytes: Arc<AtomicU64>,
+    syncer: Syncer,
+}
+
+/// Puts what was flushed onto the disk (`fdatasync`) on its own thread: a sync can take long
+/// on a busy disk, and the recorder must keep draining its queue meanwhile. Requests made
+/// while a sync runs are served by the next one; a failed sync is reported by the next request.
+struct Syncer {
+    shared: Arc<(Mutex<SyncState>, Condvar)>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+#[derive(Default)]
+struct SyncState {
+    pending: bool,
+    stop: bool,
+    error: Option<io::Error>,
+}
+
+impl Syncer {
+    fn start(file: File) -> io::Result<Syncer> {
+        let shared = Arc::new((Mutex::new(SyncState::default()), Condvar::new()));
+        let s = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("recorder-sync".into())
+            .spawn(move || {
+                let (lock, wake) = &*s;
+                let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+                loop {
+                    if state.pending {
+                        state.pending = false;
+                        drop(state);
+                        let result = file.sync_data();
+                        state = lock.lock().unwrap_or_else(|p| p.into_inner());
+                        if let Err(e) = result {
+                            state.error.get_or_insert(e);
+                        }
+                    } else if state.stop {
+                        return;
+                    } else {
+                        state = wake.wait(state).unwrap_or_else(|p| p.into_inner());
+                    }
+                }
+            })?;
+        Ok(Syncer {
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    /// Asks for a sync of everything flushed so far; returns the error of an earlier one.
+    fn request(&self) -> io::Result<()> {
+        let (lock, wake) = &*self.shared;
+        let mut state = lock.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(e) = state.error.take() {
+            return Err(e);
+        }
+        state.pending = true;
+        wake.notify_one();
+        Ok(())
+    }
+}
+
+impl Drop for Syncer {
+    fn drop(&mut self) {
+        let (lock, wake) = &*self.shared;
+        lock.lock().unwrap_or_else(|p| p.into_inner()).stop = true;
+        wake.notify_one();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 impl Write for CountingFile {
@@ -81,12 +152,12 @@ impl Write for CountingFile {
         self.bytes.fetch_add(n as u64, Ordering::Relaxed);
         Ok(n)
     }
-    /// Called when a chunk or metadata record closes: out of the buffer and onto the disk
-    /// (`fdatasync`), so a power cut, not only a crash, loses at most the open chunk. With the
-    /// default policy that is one sync a second, on the recorder's disk thread.
+    /// Called when a chunk or metadata record closes: out of the buffer, and soon onto the disk
+    /// ([`Syncer`]), so a power cut, not only a crash, loses little more than the open chunk.
+    /// With the default policy that is one sync a second.
     fn flush(&mut self) -> io::Result<()> {
         self.file.flush()?;
-        self.file.get_ref().sync_data()
+        self.syncer.request()
     }
 }
 
@@ -114,10 +185,16 @@ impl SessionWriter {
                 path: path.to_path_buf(),
                 source,
             })?;
+        let created = |source| WriteError::Create {
+            path: path.to_path_buf(),
+            source,
+        };
+        let syncer = Syncer::start(file.try_clone().map_err(created)?).map_err(created)?;
         let bytes = Arc::new(AtomicU64::new(0));
         let sink = CountingFile {
             file: BufWriter::with_capacity(256 << 10, file),
             bytes: bytes.clone(),
+            syncer,
         };
         let mcap = WriteOptions::new()
             .profile(PROFILE)
