@@ -130,6 +130,15 @@ enum Command {
         /// Loopback port of the benchmarked service (and the next one).
         #[arg(long, default_value_t = 17990)]
         port: u16,
+        /// Batch sizes of the batch table (the model driven directly, against batch 1).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+        batch_sizes: Vec<usize>,
+        /// Timed batches per size in the batch table (small model; 0 skips the table).
+        #[arg(long, default_value_t = 5)]
+        batch_rounds: usize,
+        /// Timed batches per size of RDT-170M in the batch table (0 skips its rows).
+        #[arg(long, default_value_t = 0)]
+        rdt170m_batch_rounds: usize,
     },
 }
 
@@ -382,6 +391,9 @@ fn main() -> anyhow::Result<ExitCode> {
             rdt170m_requests,
             max_wait_ms,
             port,
+            batch_sizes,
+            batch_rounds,
+            rdt170m_batch_rounds,
         } => {
             let opts = BenchServeOptions {
                 robots,
@@ -389,6 +401,13 @@ fn main() -> anyhow::Result<ExitCode> {
                 rdt170m_requests,
                 max_wait_ms,
                 port,
+                batch_sizes: if batch_rounds == 0 {
+                    Vec::new()
+                } else {
+                    batch_sizes
+                },
+                batch_rounds,
+                rdt170m_batch_rounds,
                 ..BenchServeOptions::default()
             };
             bench_serve::run(&opts, json, &mut std::io::stdout().lock())?;

@@ -8,9 +8,15 @@
 //! Each robot is a thread that sends a request, waits for the chunk and sends the next (closed
 //! loop), with new camera frames every request (its previous frames as t-1), as an agent does.
 //! The first requests of each service are warm-up and not counted (cold start excluded).
+//!
+//! Then a batch table: the model stack driven directly (no Zenoh, no batcher) with full batches
+//! of 1, 2, 4 and 8 robots' requests, so what batching buys is read against batch 1 in the same
+//! run, apart from the batcher's wait and the robots' timing.
 
 use super::client::{self, ClientError};
 use super::config::ServeConfig;
+use super::model::{ModelError, ModelStack};
+use super::request::{EmbodimentFileError, Embodiments, PreparedRequest, Preparer};
 use super::service::{ServeError, Service};
 use schemas::codec;
 use schemas::embodiment::{Embodiment, EmbodimentError};
@@ -41,6 +47,12 @@ pub enum BenchServeError {
     Io(#[from] std::io::Error),
     #[error("encoding a test image: {0}")]
     Jpeg(String),
+    #[error("loading the model: {0}")]
+    Model(#[from] ModelError),
+    #[error(transparent)]
+    EmbodimentFile(#[from] EmbodimentFileError),
+    #[error("preparing a request: {0}")]
+    Request(String),
 }
 
 /// A robot that only exists to send realistic requests: real JPEG frames (new ones every
@@ -190,6 +202,12 @@ pub struct BenchServeOptions {
     pub max_wait_ms: f64,
     /// Loopback port the service listens on.
     pub port: u16,
+    /// Batch sizes of the batch table (empty skips it).
+    pub batch_sizes: Vec<usize>,
+    /// Timed batches per size for the small model.
+    pub batch_rounds: usize,
+    /// Timed batches per size for RDT-170M (0 skips its batch rows).
+    pub rdt170m_batch_rounds: usize,
 }
 
 impl Default for BenchServeOptions {
@@ -202,6 +220,9 @@ impl Default for BenchServeOptions {
             height: 480,
             max_wait_ms: 2.0,
             port: 17990,
+            batch_sizes: vec![1, 2, 4, 8],
+            batch_rounds: 5,
+            rdt170m_batch_rounds: 0,
         }
     }
 }
@@ -361,7 +382,148 @@ pub fn run(
             emit(row, out)?;
         }
     }
+    if !opts.batch_sizes.is_empty() {
+        let mut models = vec![(
+            ServeConfig::random("bench-small", super::small::NAME),
+            opts.batch_rounds,
+        )];
+        if opts.rdt170m_batch_rounds > 0 {
+            models.push((
+                ServeConfig::random("bench-170m", "rdt-170m"),
+                opts.rdt170m_batch_rounds,
+            ));
+        }
+        if !json {
+            writeln!(out, "\n{}", batch_header())?;
+        }
+        for (cfg, rounds) in models {
+            for row in batch_rows(&cfg, opts, rounds)? {
+                if json {
+                    writeln!(out, "{}", serde_json::to_string(&row).unwrap_or_default())?;
+                } else {
+                    writeln!(out, "{}", format_batch_row(&row))?;
+                }
+                out.flush()?;
+            }
+        }
+    }
     Ok(rows)
+}
+
+/// One row of the batch table: [`ModelStack::run_batch`] on full batches of one size.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BatchRow {
+    pub model: String,
+    pub batch: usize,
+    /// Timed batches.
+    pub batches: usize,
+    /// Wall time of one `run_batch`, p50, and its stages.
+    pub batch_p50_ms: f64,
+    pub image_p50_ms: f64,
+    pub sample_p50_ms: f64,
+    /// Requests through the model per second (sum of batch times).
+    pub requests_per_s: f64,
+    /// `requests_per_s` over the batch-1 row's.
+    pub vs_batch1: f64,
+    /// Per request: validation, JPEG decode and resize (the preprocess workers' share), p50.
+    pub preprocess_p50_ms: f64,
+}
+
+/// Batch rows for one model: for each size B, B robots (ids of their own, so no size finds
+/// another's frames cached) each send one request per batch, as B robots in step would; one
+/// untimed batch warms the caches (its t-1 frames are missing), then `rounds` are timed.
+fn batch_rows(
+    cfg: &ServeConfig,
+    opts: &BenchServeOptions,
+    rounds: usize,
+) -> Result<Vec<BatchRow>, BenchServeError> {
+    let model = ModelStack::load(cfg)?;
+    let preparer = Preparer::new(
+        Embodiments::load(&cfg.embodiments)?,
+        cfg.limits.clone(),
+        model.image_preprocessor().clone(),
+        cfg.caches.frames,
+    );
+    let mut rows: Vec<BatchRow> = Vec::new();
+    for &b in &opts.batch_sizes {
+        let mut robots = (0..b)
+            .map(|i| {
+                SimulatedRobot::new(
+                    &format!("batch{b}-{i}"),
+                    "agilex_aloha",
+                    opts.width,
+                    opts.height,
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let (mut wall, mut image, mut sample, mut prep) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for round in 0..=rounds {
+            let mut batch: Vec<PreparedRequest> = Vec::with_capacity(b);
+            for r in &mut robots {
+                let req = r.next_request(INSTRUCTION, 1 + round as u64)?;
+                let t = Instant::now();
+                let p = preparer
+                    .prepare(req, 1, 0)
+                    .map_err(|e| BenchServeError::Request(e.message))?;
+                prep.push(t.elapsed().as_nanos() as u64);
+                batch.push(p);
+            }
+            let refs: Vec<&PreparedRequest> = batch.iter().collect();
+            let t = Instant::now();
+            let out = model.run_batch(&refs)?;
+            let took = t.elapsed().as_nanos() as u64;
+            if let Some(Err(e)) = out.actions.iter().find(|a| a.is_err()) {
+                return Err(BenchServeError::Request(e.to_string()));
+            }
+            if round > 0 {
+                wall.push(took);
+                image.push(out.image_encode_ns);
+                sample.push(out.sample_ns);
+            }
+        }
+        let total_s = wall.iter().sum::<u64>() as f64 / 1e9;
+        let requests_per_s = (b * rounds) as f64 / total_s.max(1e-9);
+        let p50 = |v: &mut Vec<u64>| {
+            v.sort_unstable();
+            ms_at(v, 0.5)
+        };
+        let base = rows.first().map_or(requests_per_s, |r| r.requests_per_s);
+        rows.push(BatchRow {
+            model: cfg.model_id(),
+            batch: b,
+            batches: rounds,
+            batch_p50_ms: p50(&mut wall),
+            image_p50_ms: p50(&mut image),
+            sample_p50_ms: p50(&mut sample),
+            requests_per_s,
+            vs_batch1: requests_per_s / base.max(1e-9),
+            preprocess_p50_ms: p50(&mut prep),
+        });
+    }
+    Ok(rows)
+}
+
+fn batch_header() -> String {
+    format!(
+        "{:<16} {:>5} {:>7} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9}",
+        "model", "batch", "batches", "batch p50", "image", "sample", "req/s", "vs b1", "preproc"
+    )
+}
+
+fn format_batch_row(r: &BatchRow) -> String {
+    format!(
+        "{:<16} {:>5} {:>7} {:>10.2} {:>8.2} {:>8.2} {:>8.2} {:>7.2}x {:>9.2}",
+        r.model,
+        r.batch,
+        r.batches,
+        r.batch_p50_ms,
+        r.image_p50_ms,
+        r.sample_p50_ms,
+        r.requests_per_s,
+        r.vs_batch1,
+        r.preprocess_p50_ms
+    )
 }
 
 /// Starts a service, runs the given robot counts against it, and optionally the bare Zenoh row.
