@@ -654,7 +654,8 @@ pub(crate) fn attention_packed(
     out
 }
 
-/// [`attention_packed`] for K/V used once (self-attention): packs them first.
+/// softmax(q k^T * scale + bias) v over strided heads, as [`attention_packed`] computes it:
+/// packed on CPUs that run the packed kernels, else [`attention_strided`].
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn attention(
     q: Heads,
@@ -668,6 +669,9 @@ pub(crate) fn attention(
     bias: Option<&[f32]>,
     scale: f32,
 ) -> Vec<f32> {
+    if !attention_available() {
+        return attention_strided(q, k, v, batch, n, l, heads, hd, bias, scale);
+    }
     attention_packed(
         q,
         &PackedKv::pack(k, v, batch, l, heads, hd),
@@ -675,6 +679,144 @@ pub(crate) fn attention(
         bias,
         scale,
     )
+}
+
+/// dst (m x n, row stride `dst_rs`) = lhs (m x k) * rhs (k x n), each operand addressed by its
+/// row and column strides, on the `gemm` crate, serial.
+#[allow(clippy::too_many_arguments)]
+fn gemm_strided(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    assert!(
+        (m - 1) * dst_rs + n <= dst.len()
+            && (m - 1) * lhs_rs + (k - 1) * lhs_cs < lhs.len()
+            && (k - 1) * rhs_rs + (n - 1) * rhs_cs < rhs.len(),
+        "gemm_strided: slices shorter than their shapes"
+    );
+    // SAFETY: the assert above bounds the largest index each operand's strides reach.
+    unsafe {
+        ::gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            ::gemm::Parallelism::None,
+        );
+    }
+}
+
+/// [`attention`] without the packed kernels (CPUs without AVX-512), by the same algorithm as
+/// [`attention_packed`] (S^T with the queries in vector lanes, 1/sum applied to the output) on
+/// the `gemm` crate reading the heads where they are, one serial task per (batch item, head),
+/// the tasks in parallel. candle's generic ops, which such CPUs took before, cross a thread
+/// hand-off for every (item, head) matmul and allocate a tensor per element-wise step, so a
+/// batch of B cost about B batches of one.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn attention_strided(
+    q: Heads,
+    k: Heads,
+    v: Heads,
+    batch: usize,
+    n: usize,
+    l: usize,
+    heads: usize,
+    hd: usize,
+    bias: Option<&[f32]>,
+    scale: f32,
+) -> Vec<f32> {
+    let width = heads * hd;
+    assert!(
+        q.fits(batch, n, width) && k.fits(batch, l, width) && v.fits(batch, l, width),
+        "attention: q, k or v shorter than its shape"
+    );
+    assert!(
+        bias.is_none_or(|b| b.len() >= batch * l),
+        "attention: bias shorter than (batch, l)"
+    );
+    let task = |bh: usize| -> Vec<f32> {
+        let (bi, h) = (bh / heads, bh % heads);
+        let at = |x: &Heads, tokens: usize| bi * tokens * x.row_stride + x.col + h * hd;
+        let (qo, ko, vo) = (at(&q, n), at(&k, l), at(&v, l));
+        let b = bias.map(|b| &b[bi * l..(bi + 1) * l]);
+        let mut colmax = vec![f32::NEG_INFINITY; n];
+        let mut colsum = vec![0f32; n];
+        let mut o = vec![0f32; n * hd];
+        ATTENTION_SCRATCH.with_borrow_mut(|(st, e)| {
+            st.resize(l * n, 0.0);
+            e.resize(l * n, 0.0);
+            // S^T (l x n) = K_h Q_h^T.
+            gemm_strided(
+                (l, n, hd),
+                st,
+                n,
+                &k.data[ko..],
+                (k.row_stride, 1),
+                &q.data[qo..],
+                (1, q.row_stride),
+            );
+            for (li, row) in st.chunks_exact_mut(n.max(1)).enumerate() {
+                scale_bias_max(row, scale, b.map_or(0.0, |b| b[li]), &mut colmax);
+            }
+            for (row, out) in st.chunks_exact(n.max(1)).zip(e.chunks_exact_mut(n.max(1))) {
+                exp_sum(row, &colmax, &mut colsum, out);
+            }
+            // O (n x hd) = S V_h, S read through its transpose.
+            gemm_strided(
+                (n, hd, l),
+                &mut o,
+                hd,
+                e,
+                (1, n),
+                &v.data[vo..],
+                (v.row_stride, 1),
+            );
+        });
+        for (row, s) in o.chunks_exact_mut(hd.max(1)).zip(&colsum) {
+            let inv = 1.0 / s;
+            for x in row.iter_mut() {
+                *x *= inv;
+            }
+        }
+        o
+    };
+    let tasks = batch * heads;
+    let blocks: Vec<Vec<f32>> = if tasks > 1 && n * l * hd * tasks >= PAR_MIN_MACS {
+        (0..tasks).into_par_iter().map(task).collect()
+    } else {
+        (0..tasks).map(task).collect()
+    };
+    let mut out = vec![0f32; batch * n * width];
+    for (bh, blk) in blocks.iter().enumerate() {
+        let (bi, h) = (bh / heads, bh % heads);
+        for t in 0..n {
+            let dst = (bi * n + t) * width + h * hd;
+            out[dst..dst + hd].copy_from_slice(&blk[t * hd..(t + 1) * hd]);
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -719,11 +861,32 @@ mod tests {
 
     #[test]
     fn attention_matches_a_naive_loop() -> Result<(), SkipRefused> {
+        check_attention(attention_strided as Kernel);
         if !attention_available() {
             // On CI a failure unless the runner says its CPU lacks them (`.ci/run` does, from
             // /proc/cpuinfo); the portable path these kernels replace is tested everywhere.
             return skip_cpu("cpu::attention_matches_a_naive_loop", "AVX-512 F/VL/BW/DQ");
         }
+        check_attention(attention as Kernel);
+        Ok(())
+    }
+
+    /// `attention`'s signature, so both kernels go through one check.
+    type Kernel = fn(
+        Heads<'_>,
+        Heads<'_>,
+        Heads<'_>,
+        usize,
+        usize,
+        usize,
+        usize,
+        usize,
+        Option<&[f32]>,
+        f32,
+    ) -> Vec<f32>;
+
+    /// `kernel` against a naive f64 loop, with strided q, k, v and a masked key.
+    fn check_attention(kernel: Kernel) {
         let (b, n, l, heads, hd) = (2, 3, 5, 2, 4);
         let width = heads * hd;
         let val = |i: usize| ((i * 7919) % 113) as f32 / 37.0 - 1.5;
@@ -733,7 +896,7 @@ mod tests {
         let bias: Vec<f32> = (0..b * l)
             .map(|i| if i == 3 { f32::NEG_INFINITY } else { 0.0 })
             .collect();
-        let got = attention(
+        let got = kernel(
             Heads {
                 data: &q,
                 row_stride: 3 * width,
@@ -785,7 +948,6 @@ mod tests {
                 }
             }
         }
-        Ok(())
     }
 
     #[test]

@@ -118,45 +118,40 @@ impl SelfAttention {
         // qkv(x) is [q | k | v], each head-major: reshape(B, N, 3, heads, hd).
         let qkv = self.qkv.forward(x)?;
         let ts = [&qkv, self.q_norm.weight(), self.k_norm.weight()];
-        let fast = cpu::attention_available()
-            .then(|| {
-                cpu::with_f32(&ts, |s| {
-                    let segs = [
-                        Segment {
-                            start: 0,
-                            end: c,
-                            chunk: hd,
-                            weight: s[1],
-                        },
-                        Segment {
-                            start: c,
-                            end: 2 * c,
-                            chunk: hd,
-                            weight: s[2],
-                        },
-                    ];
-                    let normed =
-                        cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kernel_form(), None);
-                    let at = |col| Heads {
-                        data: &normed,
-                        row_stride: 3 * c,
-                        col,
-                    };
-                    cpu::attention(
-                        at(0),
-                        at(c),
-                        at(2 * c),
-                        b,
-                        n,
-                        n,
-                        heads,
-                        hd,
-                        None,
-                        scale(hd) as f32,
-                    )
-                })
-            })
-            .flatten();
+        let fast = cpu::with_f32(&ts, |s| {
+            let segs = [
+                Segment {
+                    start: 0,
+                    end: c,
+                    chunk: hd,
+                    weight: s[1],
+                },
+                Segment {
+                    start: c,
+                    end: 2 * c,
+                    chunk: hd,
+                    weight: s[2],
+                },
+            ];
+            let normed = cpu::norm_segments(s[0], 3 * c, &segs, self.q_norm.kernel_form(), None);
+            let at = |col| Heads {
+                data: &normed,
+                row_stride: 3 * c,
+                col,
+            };
+            cpu::attention(
+                at(0),
+                at(c),
+                at(2 * c),
+                b,
+                n,
+                n,
+                heads,
+                hd,
+                None,
+                scale(hd) as f32,
+            )
+        });
         let y = match fast {
             Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
             None => {
@@ -509,12 +504,51 @@ impl CrossAttention {
                 Tensor::from_vec(y, (b, n, c), x.device())?
             }
             KvRepr::Tensor(kv) => {
-                let q = self
-                    .q_norm
-                    .forward_generic(&heads_generic(&q, 0, heads, hd)?)?;
-                let k = heads_generic(kv, 0, heads, hd)?;
-                let v = heads_generic(kv, c, heads, hd)?;
-                merge_heads(&attend_generic(&q, &k, &v, cond.bias.as_ref(), scale(hd))?)?
+                // f32 on a CPU without the packed kernels: the fused kernels over the (B, L, 2H)
+                // keys and values where they are.
+                let mut ts = vec![&q, self.q_norm.weight(), kv];
+                ts.extend(cond.bias.as_ref());
+                let fast = cpu::with_f32(&ts, |s| {
+                    let seg = [Segment {
+                        start: 0,
+                        end: c,
+                        chunk: hd,
+                        weight: s[1],
+                    }];
+                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kernel_form(), None);
+                    let kv_at = |col| Heads {
+                        data: s[2],
+                        row_stride: 2 * c,
+                        col,
+                    };
+                    cpu::attention(
+                        Heads {
+                            data: &qn,
+                            row_stride: c,
+                            col: 0,
+                        },
+                        kv_at(0),
+                        kv_at(c),
+                        b,
+                        n,
+                        cond.len,
+                        heads,
+                        hd,
+                        cond.bias.as_ref().map(|_| s[3]),
+                        scale(hd) as f32,
+                    )
+                });
+                match fast {
+                    Some(y) => Tensor::from_vec(y, (b, n, c), x.device())?,
+                    None => {
+                        let q = self
+                            .q_norm
+                            .forward_generic(&heads_generic(&q, 0, heads, hd)?)?;
+                        let k = heads_generic(kv, 0, heads, hd)?;
+                        let v = heads_generic(kv, c, heads, hd)?;
+                        merge_heads(&attend_generic(&q, &k, &v, cond.bias.as_ref(), scale(hd))?)?
+                    }
+                }
             }
         };
         self.proj.forward_fused(&y, Act::Identity, residual)
