@@ -423,7 +423,7 @@ pub struct BatchRow {
     pub sample_p50_ms: f64,
     /// Requests through the model per second (sum of batch times).
     pub requests_per_s: f64,
-    /// `requests_per_s` over the batch-1 row's.
+    /// `requests_per_s` over the first size's row (batch 1 unless `batch_sizes` starts elsewhere).
     pub vs_batch1: f64,
     /// Per request: validation, JPEG decode and resize (the preprocess workers' share), p50.
     pub preprocess_p50_ms: f64,
