@@ -637,21 +637,7 @@ pub(crate) fn attention_packed(
         }
         o
     };
-    let tasks = batch * heads;
-    let blocks: Vec<Vec<f32>> = if tasks > 1 && n * l * hd * tasks >= PAR_MIN_MACS {
-        (0..tasks).into_par_iter().map(task).collect()
-    } else {
-        (0..tasks).map(task).collect()
-    };
-    let mut out = vec![0f32; batch * n * width];
-    for (bh, blk) in blocks.iter().enumerate() {
-        let (bi, h) = (bh / heads, bh % heads);
-        for t in 0..n {
-            let dst = (bi * n + t) * width + h * hd;
-            out[dst..dst + hd].copy_from_slice(&blk[t * hd..(t + 1) * hd]);
-        }
-    }
-    out
+    per_head(batch, heads, (n, l, hd), width, task)
 }
 
 /// softmax(q k^T * scale + bias) v over strided heads, as [`attention_packed`] computes it:
@@ -802,6 +788,19 @@ pub(crate) fn attention_strided(
         }
         o
     };
+    per_head(batch, heads, (n, l, hd), width, task)
+}
+
+/// Runs `task` for every (request, head) pair, `bh = request * heads + head`, each giving that
+/// head's `n x hd` output, in parallel when the work is large enough, and lays the heads out
+/// as `[batch, n, width]` rows.
+fn per_head(
+    batch: usize,
+    heads: usize,
+    (n, l, hd): (usize, usize, usize),
+    width: usize,
+    task: impl Fn(usize) -> Vec<f32> + Sync + Send,
+) -> Vec<f32> {
     let tasks = batch * heads;
     let blocks: Vec<Vec<f32>> = if tasks > 1 && n * l * hd * tasks >= PAR_MIN_MACS {
         (0..tasks).into_par_iter().map(task).collect()
