@@ -22,7 +22,7 @@ pub mod writer;
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -211,27 +211,19 @@ impl Feed {
         } else {
             (bytes + bytes / 4, messages + messages / 4)
         };
-        if self.shared.queued.load(Ordering::Relaxed) >= message_cap {
-            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-            return Err(Rejection::QueueFull);
+        // Both counts are reserved before the send: the disk thread may take the message and
+        // subtract it before this thread returns, and a count incremented only after the send
+        // would briefly wrap below zero and make a concurrent callback drop its sample.
+        let queued_before = self.shared.queued.fetch_add(1, Ordering::Relaxed);
+        let bytes_before = self.shared.queued_bytes.fetch_add(len, Ordering::Relaxed);
+        let fits = queued_before < message_cap && bytes_before + len <= byte_cap;
+        if fits && self.tx.try_send(Item::Message(entry)).is_ok() {
+            return Ok(());
         }
-        let before = self.shared.queued_bytes.fetch_add(len, Ordering::Relaxed);
-        if before + len > byte_cap {
-            self.shared.queued_bytes.fetch_sub(len, Ordering::Relaxed);
-            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-            return Err(Rejection::QueueFull);
-        }
-        match self.tx.try_send(Item::Message(entry)) {
-            Ok(()) => {
-                self.shared.queued.fetch_add(1, Ordering::Relaxed);
-                Ok(())
-            }
-            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
-                self.shared.queued_bytes.fetch_sub(len, Ordering::Relaxed);
-                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-                Err(Rejection::QueueFull)
-            }
-        }
+        self.shared.queued.fetch_sub(1, Ordering::Relaxed);
+        self.shared.queued_bytes.fetch_sub(len, Ordering::Relaxed);
+        self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        Err(Rejection::QueueFull)
     }
 }
 
@@ -607,10 +599,9 @@ mod tests {
 
     /// Issue 12 item 11: with the disk thread stalled, camera frames fill the configured queue
     /// and are dropped after it; an e-stop still gets in, into the reserve on top.
-    #[test]
-    fn camera_frames_leave_room_for_an_estop() {
-        let (tx, _rx) = mpsc::sync_channel(10);
-        let feed = Feed {
+    /// A feed whose queue holds `messages` frames (plus the reserve) and 1 MiB.
+    fn feed(messages: usize, tx: SyncSender<Item>) -> Feed {
+        Feed {
             shared: Arc::new(Shared {
                 file: PathBuf::from("unused.mcap"),
                 started: Instant::now(),
@@ -622,18 +613,28 @@ mod tests {
                 queued: AtomicUsize::new(0),
                 queued_bytes: AtomicUsize::new(0),
                 queue_bytes_cap: 1 << 20,
-                queue_messages_cap: 8,
+                queue_messages_cap: messages,
                 writer_cpu_ns: AtomicU64::new(0),
                 rejected: Mutex::new(BTreeMap::new()),
                 error: Mutex::new(None),
             }),
             tx,
-        };
-        let frame = codec::encode(&foxglove::messages::CompressedImage {
+        }
+    }
+
+    fn frame() -> Vec<u8> {
+        codec::encode(&foxglove::messages::CompressedImage {
             format: "jpeg".into(),
             data: vec![0xff, 0xd8, 0xff, 0xd9].into(),
             ..Default::default()
-        });
+        })
+    }
+
+    #[test]
+    fn camera_frames_leave_room_for_an_estop() {
+        let (tx, _rx) = mpsc::sync_channel(10);
+        let feed = feed(8, tx);
+        let frame = frame();
         let accepted = (0..20)
             .filter(|_| {
                 feed.offer(ingest::RawSample::trusted(
@@ -654,5 +655,47 @@ mod tests {
             feed.offer(ingest::RawSample::trusted("rdt/r1/control", &estop, None))
                 .unwrap();
         }
+    }
+
+    /// Two callbacks offering while the disk thread drains at once: nothing may be dropped
+    /// while the queue has room. (Counting a message only after its send let the disk thread's
+    /// decrement wrap the count below zero, and a concurrent callback then saw a full queue:
+    /// the CI flake "the recorder dropped messages: 1".)
+    #[test]
+    fn concurrent_callbacks_with_room_never_drop() {
+        const PER_THREAD: usize = 20_000;
+        let (tx, rx) = mpsc::sync_channel(4 * PER_THREAD);
+        let feed = feed(2 * PER_THREAD, tx);
+        let shared = feed.shared.clone();
+        let drain = std::thread::spawn(move || {
+            let mut n = 0;
+            while let Ok(Item::Message(entry)) = rx.recv() {
+                shared.queued.fetch_sub(1, Ordering::Relaxed);
+                shared
+                    .queued_bytes
+                    .fetch_sub(entry.data.len(), Ordering::Relaxed);
+                n += 1;
+            }
+            n
+        });
+        let frame = frame();
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                s.spawn(|| {
+                    for _ in 0..PER_THREAD {
+                        let _ = feed.offer(ingest::RawSample::trusted(
+                            "rdt/r1/cam/exterior",
+                            &frame,
+                            None,
+                        ));
+                    }
+                });
+            }
+        });
+        let dropped = feed.shared.dropped.load(Ordering::Relaxed);
+        drop(feed);
+        let drained = drain.join().unwrap();
+        assert_eq!(dropped, 0, "dropped with room in the queue");
+        assert_eq!(drained, 2 * PER_THREAD);
     }
 }
