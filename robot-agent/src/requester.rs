@@ -583,6 +583,12 @@ impl Requester {
             episode_id: ctx.episode_id,
             images: self.images(),
             noise_seed: self.settings.noise_seed,
+            // The queue was measured when the state was read; it has run on since.
+            queue_dry_in_ns: Some(
+                (ctx.queue_remaining.as_nanos() as u64)
+                    .saturating_sub(crate::clock::now_ns().saturating_sub(ctx.state_stamp_ns)),
+            ),
+            give_up_in_ns: self.settings.timeout.as_nanos() as u64,
         };
         let tx = self.reply_tx.clone();
         let guard = DoneGuard {

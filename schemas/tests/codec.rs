@@ -53,6 +53,8 @@ fn request() -> InferenceRequest {
             data: vec![0xff, 0xd8, 0xff, 0xd9],
         }],
         noise_seed: 0,
+        queue_dry_in_ns: Some(0),
+        give_up_in_ns: 2_000_000_000,
     }
 }
 

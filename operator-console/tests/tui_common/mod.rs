@@ -85,6 +85,7 @@ pub fn policy(trained: bool) -> PolicyStatus {
             value: 117,
         }],
         uptime_ns: 60_000_000_000,
+        robots: vec![],
     }
 }
 

@@ -5,6 +5,9 @@
 //! takes a batch, runs it, and while it runs the next batch fills up. With `max_wait = 0` a batch
 //! is whatever is waiting when the worker becomes free, so batching never adds latency to a lone
 //! request; a positive `max_wait` trades a little latency for fuller batches.
+//!
+//! Items leave in order of urgency: [`BatchQueue::push`] uses the arrival time (first in, first
+//! out), [`BatchQueue::push_by`] a deadline the caller gives (earliest deadline first).
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard};
@@ -15,6 +18,8 @@ use std::time::{Duration, Instant};
 pub struct Queued<T> {
     pub item: T,
     pub enqueued: Instant,
+    /// The ordering key: items with earlier urgency leave first, ties in arrival order.
+    pub urgency: Instant,
 }
 
 /// Why an item was not queued; the item comes back so its sender can answer it.
@@ -56,8 +61,14 @@ impl<T> BatchQueue<T> {
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Queues an item, or gives it back when full or closed.
+    /// Queues an item behind everything queued so far, or gives it back when full or closed.
     pub fn push(&self, item: T) -> Result<(), PushError<T>> {
+        self.push_by(item, Instant::now())
+    }
+
+    /// Queues an item ahead of every item less urgent than `urgency` (behind those as urgent),
+    /// or gives it back when full or closed.
+    pub fn push_by(&self, item: T, urgency: Instant) -> Result<(), PushError<T>> {
         let mut s = self.lock();
         if s.closed {
             return Err(PushError::Closed(item));
@@ -65,13 +76,23 @@ impl<T> BatchQueue<T> {
         if s.items.len() >= self.capacity {
             return Err(PushError::Full(item));
         }
-        s.items.push_back(Queued {
-            item,
-            enqueued: Instant::now(),
-        });
+        let at = s.items.partition_point(|q| q.urgency <= urgency);
+        s.items.insert(
+            at,
+            Queued {
+                item,
+                enqueued: Instant::now(),
+                urgency,
+            },
+        );
         drop(s);
         self.ready.notify_all();
         Ok(())
+    }
+
+    /// How many queued items would leave before one pushed now with `urgency`.
+    pub fn ahead_of(&self, urgency: Instant) -> usize {
+        self.lock().items.partition_point(|q| q.urgency <= urgency)
     }
 
     /// Blocks until an item is waiting, then returns up to `max` items, oldest first, after
@@ -148,6 +169,27 @@ mod tests {
             .map(|x| x.item)
             .collect();
         assert_eq!(b, [3, 4]);
+    }
+
+    #[test]
+    fn urgent_items_leave_first_ties_in_arrival_order() {
+        let q = BatchQueue::new(10);
+        let t = Instant::now();
+        let at = |ms| t + Duration::from_millis(ms);
+        q.push_by("late", at(300)).unwrap();
+        q.push_by("soon", at(100)).unwrap();
+        q.push_by("soon-too", at(100)).unwrap();
+        q.push_by("middle", at(200)).unwrap();
+        assert_eq!(q.ahead_of(at(100)), 2);
+        assert_eq!(q.ahead_of(at(150)), 2);
+        assert_eq!(q.ahead_of(at(400)), 4);
+        let order: Vec<&str> = q
+            .pop_batch(4, Duration::ZERO)
+            .unwrap()
+            .into_iter()
+            .map(|x| x.item)
+            .collect();
+        assert_eq!(order, ["soon", "soon-too", "middle", "late"]);
     }
 
     #[test]

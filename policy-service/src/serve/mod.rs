@@ -23,6 +23,7 @@
 //! - [`config`] reads `policy.toml`.
 //! - [`request`] decodes, validates and maps one request to model inputs.
 //! - [`batcher`] is the queue that groups concurrent requests into one forward pass.
+//! - [`deadline`] orders requests by when their robots run dry and refuses hopeless ones.
 //! - [`model`] holds RDT + SigLIP + the language path, loaded from the config, run on a batch.
 //! - [`small`] is the built-in demo model that needs no downloaded file.
 //! - [`status`] keeps counters and latency percentiles and builds PolicyStatus.
@@ -42,6 +43,7 @@ pub mod batcher;
 pub mod bench_serve;
 pub mod client;
 pub mod config;
+pub mod deadline;
 pub mod model;
 pub mod request;
 pub mod service;

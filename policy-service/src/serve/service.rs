@@ -14,6 +14,7 @@
 
 use super::batcher::{BatchQueue, PushError, Queued};
 use super::config::{ConfigError, ServeConfig};
+use super::deadline::{Deadlines, Outcome, RobotLedger, ServiceTime};
 use super::model::{ModelError, ModelStack};
 use super::request::{
     self, EmbodimentFileError, Embodiments, PreparedRequest, Preparer, RequestError,
@@ -63,6 +64,9 @@ fn service_id_error(e: schemas::keys::KeyError) -> ServeError {
     .into()
 }
 
+/// Robots whose on-time / late / refused counts PolicyStatus carries (the most recent ones).
+const ROBOTS_IN_STATUS: usize = 1024;
+
 /// A query waiting for a preprocess worker.
 struct Incoming {
     query: Query,
@@ -77,6 +81,7 @@ struct Job {
     /// Time from arrival until a preprocess worker took it.
     intake_wait: Duration,
     request: PreparedRequest,
+    deadlines: Deadlines,
     /// Given back when the job is dropped, after its reply.
     _held: Reservation,
     _slot: RobotSlot,
@@ -194,6 +199,12 @@ struct Shared {
     status_headers: HeaderSource,
     /// Feeds noise seeds for requests that leave the choice to the service.
     seeds: AtomicU64,
+    /// How long forward passes take here, for refusing requests that would be answered late.
+    service_time: ServiceTime,
+    /// When the forward pass now running is expected to end.
+    busy_until: Mutex<Option<Instant>>,
+    /// Per-robot on-time / late / refused, for PolicyStatus.
+    ledger: RobotLedger,
 }
 
 impl Shared {
@@ -212,7 +223,28 @@ impl Shared {
                 misses: v.misses,
             },
         ));
-        policy_status(self.status_headers.next(), &self.info, &snap, &caches)
+        let mut status = policy_status(self.status_headers.next(), &self.info, &snap, &caches);
+        status.robots = self.ledger.entries();
+        status
+    }
+
+    fn busy_until(&self) -> Option<Instant> {
+        *self.busy_until.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Refuses a request that could not be answered before its robot gives up.
+    fn refuse_late(&self, query: &Query, request: &PreparedRequest, finish: Instant) {
+        let err = RequestError::new(
+            ErrorKind::Deadline,
+            format!(
+                "request {} of robot {} would be answered in {} ms, after the robot gives up; retry with a fresh state or add a replica",
+                request.request_id,
+                request::echo(&request.robot_id),
+                finish.saturating_duration_since(Instant::now()).as_millis()
+            ),
+        );
+        self.ledger.record(&request.robot_id, Outcome::Refused);
+        self.reply_error(query, request.request_id, &err);
     }
 
     /// Answers a query with an ErrorReply and counts it.
@@ -308,6 +340,10 @@ impl Shared {
             .map(|p| p.to_bytes().into_owned())
             .unwrap_or_default();
         let mut request_id = 0;
+        let mut deadlines = Deadlines {
+            dry_at: None,
+            give_up_at: None,
+        };
         let prepared = caught("preprocessing", || {
             let decoded = request::decode(&payload, query.encoding(), limits);
             let decode_ns = started.elapsed().as_nanos() as u64;
@@ -318,6 +354,7 @@ impl Shared {
             }
             decoded.and_then(|req| {
                 request_id = req.request_id;
+                deadlines = Deadlines::of(&req, arrived);
                 let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
                 self.preparer.prepare(req, seed, decode_ns)
             })
@@ -325,26 +362,41 @@ impl Shared {
         let admitted = prepared.and_then(|request| {
             match self.per_robot.admit(&request.robot_id) {
                 Ok(slot) => Ok((request, slot)),
-                Err(n) => Err(RequestError::new(
-                    ErrorKind::Overloaded,
-                    format!(
-                        "robot {} already has {n} requests waiting for the model (batching.max_in_flight_per_robot)",
-                        request::echo(&request.robot_id)
-                    ),
-                )),
+                Err(n) => {
+                    self.ledger.record(&request.robot_id, Outcome::Refused);
+                    Err(RequestError::new(
+                        ErrorKind::Overloaded,
+                        format!(
+                            "robot {} already has {n} requests waiting for the model (batching.max_in_flight_per_robot)",
+                            request::echo(&request.robot_id)
+                        ),
+                    ))
+                }
             }
         });
         match admitted {
             Ok((request, slot)) => {
+                let urgency = deadlines.urgency(arrived);
+                let now = Instant::now();
+                let finish = self.service_time.finish(
+                    now,
+                    self.busy_until(),
+                    self.batches.ahead_of(urgency),
+                    self.config.batching.max_batch,
+                );
+                if let Some(finish) = finish.filter(|&f| deadlines.misses(f)) {
+                    return self.refuse_late(&query, &request, finish);
+                }
                 let job = Job {
                     query,
                     arrived,
                     intake_wait: started - arrived,
                     request,
+                    deadlines,
                     _held: held,
                     _slot: slot,
                 };
-                match self.batches.push(job) {
+                match self.batches.push_by(job, urgency) {
                     Ok(()) => {}
                     Err(PushError::Full(job) | PushError::Closed(job)) => {
                         self.reply_error(&job.query, request_id, &overloaded(self.queue_depth()))
@@ -359,12 +411,25 @@ impl Shared {
     fn inference_loop(&self) {
         let b = &self.config.batching;
         while let Some(batch) = self.batches.pop_batch(b.max_batch, b.max_wait()) {
-            self.run_batch(batch);
+            // Requests that waited past hope are answered now rather than computed in vain.
+            let taken = Instant::now();
+            let alone = self.service_time.predict(1).map(|p| taken + p);
+            let (doomed, batch): (Vec<_>, Vec<_>) = batch
+                .into_iter()
+                .partition(|q| alone.is_some_and(|f| q.item.deadlines.misses(f)));
+            for q in doomed {
+                self.refuse_late(&q.item.query, &q.item.request, alone.unwrap_or(taken));
+            }
+            if !batch.is_empty() {
+                self.run_batch(batch);
+            }
         }
     }
 
     fn run_batch(&self, batch: Vec<Queued<Job>>) {
         let taken = Instant::now();
+        *self.busy_until.lock().unwrap_or_else(|e| e.into_inner()) =
+            self.service_time.predict(batch.len()).map(|p| taken + p);
         let requests: Vec<&PreparedRequest> = batch.iter().map(|q| &q.item.request).collect();
         let result = caught("the forward pass", || {
             self.model.run_batch(&requests).map_err(|e| {
@@ -373,6 +438,9 @@ impl Shared {
             })
         });
         self.stats.record_batch(batch.len());
+        if result.is_ok() {
+            self.service_time.record(batch.len(), taken.elapsed());
+        }
         let output = match result {
             Ok(out) => out,
             Err(err) => {
@@ -387,6 +455,7 @@ impl Shared {
             Queued {
                 item: job,
                 enqueued,
+                ..
             },
             unified,
         ) in batch.into_iter().zip(output.actions)
@@ -444,7 +513,15 @@ impl Shared {
                 .encoding(codec::encoding::<ActionChunk>())
                 .wait();
             match sent {
-                Ok(()) => self.stats.record_served(total_ns),
+                Ok(()) => {
+                    self.stats.record_served(total_ns);
+                    let outcome = if job.deadlines.on_time(Instant::now()) {
+                        Outcome::OnTime
+                    } else {
+                        Outcome::Late
+                    };
+                    self.ledger.record(&r.robot_id, outcome);
+                }
                 Err(e) => tracing::warn!(request_id = r.request_id, "cannot send the chunk: {e}"),
             }
         }
@@ -601,6 +678,9 @@ impl Service {
             reply_headers: HeaderSource::new(""),
             status_headers: HeaderSource::new(""),
             seeds: AtomicU64::new(schemas::time::now_ns()),
+            service_time: ServiceTime::new(config.batching.max_batch),
+            busy_until: Mutex::new(None),
+            ledger: RobotLedger::new(ROBOTS_IN_STATUS),
             config,
         });
 

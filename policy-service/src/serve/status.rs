@@ -209,6 +209,8 @@ pub fn policy_status(
             })
             .collect(),
         uptime_ns: snap.uptime_ns,
+        // The service adds its per-robot ledger (`deadline::RobotLedger`).
+        robots: Vec::new(),
     }
 }
 
