@@ -406,7 +406,9 @@ impl ControlLoop {
             let late_us = late.as_secs_f64() * 1e6;
             self.status
                 .record_tick(late_us, began.duration_since(start).as_secs_f64());
-            self.tick();
+            // Lateness behind the slot now being run (the skipped ones are gone).
+            let slot = start + self.period.mul_f64(k as f64);
+            self.tick(began.saturating_duration_since(slot));
             let work_us = began.elapsed().as_secs_f64() * 1e6;
             pending.push(late_us, work_us);
             // Never wait for a reader of the report: merge when its lock is free.
@@ -418,13 +420,24 @@ impl ControlLoop {
         }
     }
 
-    fn tick(&mut self) {
+    /// One control tick, `late` after its slot in the schedule.
+    fn tick(&mut self, late: Duration) {
+        // The chunk step this tick plays is its slot's, whatever delays the tick: a tick that
+        // runs late (or waits on a slow reading) plays its own step, not the next one, which
+        // the next punctual tick would then find taken and hold as if starved. Slots the loop
+        // skipped after an overrun are skipped steps.
+        let slot_ns = self
+            .clocks
+            .timeline
+            .now_ns()
+            .saturating_sub(late.as_nanos() as u64);
         self.ticks += 1;
         // Controls first: a pending e-stop latches before anything else happens this tick.
         self.drain_controls();
         self.read_state();
         let now_ns = self.clocks.timeline.now_ns();
-        self.drain_inbound(now_ns);
+        // Chunks are merged as of the slot too, so the step this tick plays is still queued.
+        self.drain_inbound(slot_ns);
         if !self.joints.holding_measured {
             self.hold_measured();
         }
@@ -439,7 +452,7 @@ impl ControlLoop {
         let mut target = std::mem::take(&mut self.filtered.target);
         // A tick without a fresh reading holds: chunk actions assume a known arm state.
         let (source, request_id) = if self.joints.state_ok || self.mode == Mode::Estop {
-            self.choose_target(now_ns, &measured, &mut target)
+            self.choose_target(slot_ns, &measured, &mut target)
         } else {
             self.hold_pose_into(&mut target);
             (CommandSource::Hold, 0)
@@ -721,10 +734,11 @@ impl ControlLoop {
         }
     }
 
-    /// This tick's target into `target` (reused), and where it comes from.
+    /// This tick's target into `target` (reused), and where it comes from; `slot_ns` is the
+    /// tick's slot in the schedule, on the agent's timeline.
     fn choose_target(
         &mut self,
-        now_ns: u64,
+        slot_ns: u64,
         measured: &[f32],
         target: &mut Vec<f32>,
     ) -> (CommandSource, u64) {
@@ -740,7 +754,7 @@ impl ControlLoop {
                     (CommandSource::Hold, 0)
                 }
             },
-            Mode::Running => match self.executor.tick(now_ns) {
+            Mode::Running => match self.executor.tick(slot_ns) {
                 Tick::Act {
                     values, request_id, ..
                 } => {

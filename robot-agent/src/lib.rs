@@ -12,6 +12,7 @@ pub mod clock;
 pub mod config;
 pub mod control;
 pub mod executor;
+pub mod fleet;
 pub mod inbound;
 pub mod mode;
 pub mod priority;

@@ -4,6 +4,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use robot_agent::bench::{self, BenchOptions};
 use robot_agent::config::REFERENCE;
+use robot_agent::fleet::{self, FleetOptions};
 use robot_agent::{Agent, AgentConfig};
 use schemas::shutdown::Shutdown;
 use std::path::PathBuf;
@@ -47,6 +48,49 @@ enum Command {
         #[arg(long, default_value_t = 10)]
         realtime_priority: i32,
     },
+    /// Load policy services as a fleet would: N real agents in this process (each its own
+    /// Zenoh session, control loop, executor, requester and cameras) on cheap robots showing
+    /// pre-rendered frames, distinct per robot and capture. Prints per fleet size the round
+    /// trips, chunk rates, starved ticks and refusals after the warm-up, and the ratio of each
+    /// size's worst p95 round trip to the first size's.
+    Fleet {
+        /// Fleet sizes to run one after another, e.g. 1,8,32.
+        #[arg(long, value_delimiter = ',', default_value = "1,8")]
+        robots: Vec<usize>,
+        /// Endpoints every robot connects to (services or routers), e.g. tcp/127.0.0.1:7447.
+        #[arg(long, value_delimiter = ',')]
+        connect: Vec<String>,
+        /// Endpoints assigned round-robin instead (robot i to the (i mod n)-th): robots
+        /// attached to different routers.
+        #[arg(long, value_delimiter = ',')]
+        spread: Vec<String>,
+        /// Seconds per fleet size, warm-up included.
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        /// Seconds excluded from the numbers at the start of each size.
+        #[arg(long, default_value_t = 8.0)]
+        warmup: f64,
+        #[arg(long, default_value_t = 320)]
+        width: u32,
+        #[arg(long, default_value_t = 240)]
+        height: u32,
+        /// Camera capture + publish rate per camera, Hz.
+        #[arg(long, default_value_t = 25.0)]
+        camera_hz: f64,
+        /// Robot ids are <prefix>-<i>.
+        #[arg(long, default_value = "fleet")]
+        prefix: String,
+        /// `[requester]` settings for every agent, e.g. --requester margin_ms=400 (replaces
+        /// the fleet's default, margin_ms = 500).
+        #[arg(long)]
+        requester: Vec<String>,
+        /// Also print every robot's row.
+        #[arg(long)]
+        per_robot: bool,
+        /// One JSON report per size instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -86,6 +130,53 @@ fn main() -> anyhow::Result<()> {
             })?;
             if !json {
                 bench::print_table(&rows);
+            }
+            Ok(())
+        }
+        Some(Command::Fleet {
+            robots,
+            connect,
+            spread,
+            seconds,
+            warmup,
+            width,
+            height,
+            camera_hz,
+            prefix,
+            requester,
+            per_robot,
+            json,
+        }) => {
+            let mut reports = Vec::new();
+            for n in robots {
+                let opts = FleetOptions {
+                    robots: n,
+                    connect: connect.clone(),
+                    spread: spread.clone(),
+                    seconds,
+                    warmup_s: warmup,
+                    width,
+                    height,
+                    camera_hz,
+                    prefix: prefix.clone(),
+                    ..FleetOptions::default()
+                };
+                let opts = if requester.is_empty() {
+                    opts
+                } else {
+                    FleetOptions {
+                        requester: requester.clone(),
+                        ..opts
+                    }
+                };
+                let report = fleet::run(&opts, |m| eprintln!("fleet of {n}: {m}"))?;
+                if json {
+                    println!("{}", serde_json::to_string(&report)?);
+                }
+                reports.push(report);
+            }
+            if !json {
+                fleet::print_table(&reports, per_robot);
             }
             Ok(())
         }

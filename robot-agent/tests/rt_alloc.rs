@@ -3,12 +3,11 @@
 //! it, and the control thread is found by its name in `/proc/self/task`. The bound is a
 //! regression guard on what is left (see `MAX_ALLOCATIONS_PER_CHUNK`); the count is printed.
 
+mod common;
+
 use robot_agent::robot::{CameraFrame, JointReading, Robot, RobotError};
 use robot_agent::{Agent, AgentConfig};
-use schemas::codec;
 use schemas::embodiment::Embodiment;
-use schemas::keys;
-use schemas::messages::{ActionChunk, HeaderSource, InferenceRequest};
 use schemas::transport::{free_local_port, ZenohSettings};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -136,38 +135,7 @@ fn the_control_thread_allocates_only_when_a_chunk_arrives() {
         .unwrap();
     // A policy that answers every request with 64 steps of the robot's own state.
     let e = Embodiment::builtin("agilex_aloha").unwrap();
-    let home: Vec<f32> = e
-        .joints
-        .iter()
-        .map(|j| j.state_to_command(j.home))
-        .collect();
-    let headers = HeaderSource::new("");
-    let _q = far
-        .declare_queryable(keys::policy_infer("alloc").unwrap())
-        .callback(move |query| {
-            let bytes = query.payload().unwrap().to_bytes().into_owned();
-            let req: InferenceRequest = codec::decode(&bytes, query.encoding().unwrap()).unwrap();
-            let chunk = ActionChunk {
-                header: Some(headers.next()),
-                request_id: req.request_id,
-                model_id: "hold".into(),
-                service_id: "alloc".into(),
-                steps: 64,
-                dims: 14,
-                values: (0..64).flat_map(|_| home.iter().copied()).collect(),
-                state_stamp_ns: req.state_stamp_ns,
-                control_hz: req.control_hz,
-                instruction_id: req.instruction_id,
-                episode_id: req.episode_id,
-                ..Default::default()
-            };
-            let _ = query
-                .reply(query.key_expr().clone(), codec::encode(&chunk))
-                .encoding(codec::encoding::<ActionChunk>())
-                .wait();
-        })
-        .wait()
-        .unwrap();
+    let _q = common::hold_policy(&far, "alloc", &e);
     let raster = robot_agent::sim::render::Raster::new(64, 48);
     let mut jpeg = Vec::new();
     robot_agent::sim::render::encode_jpeg(&raster, 80, &mut jpeg).unwrap();

@@ -5,9 +5,12 @@
 
 use robot_agent::robot::{CameraFrame, Robot};
 use robot_agent::sim::{tasks::Task, Expert, SimClock, SimConfig, SimRobot};
+use schemas::codec;
 use schemas::embodiment::Embodiment;
-use schemas::messages::ActionChunk;
+use schemas::keys;
+use schemas::messages::{ActionChunk, HeaderSource, InferenceRequest};
 use std::time::Duration;
+use zenoh::Wait;
 
 /// The AgileX embodiment's control rate.
 pub const HZ: f64 = 25.0;
@@ -97,4 +100,47 @@ pub fn mean_rgb(pixels: &[u8], width: usize, x: usize, y: usize, r: usize) -> [f
         }
     }
     sum.map(|s| s / n)
+}
+
+/// A policy on `session` as service `service` that answers every request with 64 steps of the
+/// embodiment's home pose (command units), for the observation the request carried.
+pub fn hold_policy(
+    session: &zenoh::Session,
+    service: &str,
+    embodiment: &Embodiment,
+) -> zenoh::query::Queryable<()> {
+    let home: Vec<f32> = embodiment
+        .joints
+        .iter()
+        .map(|j| j.state_to_command(j.home))
+        .collect();
+    let dims = home.len() as u32;
+    let headers = HeaderSource::new("");
+    let service_id = service.to_string();
+    session
+        .declare_queryable(keys::policy_infer(service).unwrap())
+        .callback(move |query| {
+            let bytes = query.payload().unwrap().to_bytes().into_owned();
+            let req: InferenceRequest = codec::decode(&bytes, query.encoding().unwrap()).unwrap();
+            let chunk = ActionChunk {
+                header: Some(headers.next()),
+                request_id: req.request_id,
+                model_id: "hold".into(),
+                service_id: service_id.clone(),
+                steps: 64,
+                dims,
+                values: (0..64).flat_map(|_| home.iter().copied()).collect(),
+                state_stamp_ns: req.state_stamp_ns,
+                control_hz: req.control_hz,
+                instruction_id: req.instruction_id,
+                episode_id: req.episode_id,
+                ..Default::default()
+            };
+            let _ = query
+                .reply(query.key_expr().clone(), codec::encode(&chunk))
+                .encoding(codec::encoding::<ActionChunk>())
+                .wait();
+        })
+        .wait()
+        .unwrap()
 }
