@@ -74,6 +74,8 @@ fn policy_panel_is_loud_about_random_weights() {
             "p50 74.0 ms  p95 91.5 ms",
             "errors 2 (decode 2)",
             "lang_hit 117",
+            // This console's robot, not another one the service also serves.
+            "Robot    aloha_1: 115 on time  3 late  1 refused",
         ],
     );
     // Once in the header, once in the panel, on a magenta background.

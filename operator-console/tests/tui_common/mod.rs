@@ -12,7 +12,7 @@ use ratatui::buffer::Buffer;
 use ratatui::Terminal;
 use schemas::messages::{
     AgentStatus, Counter, Event, EventKind, Header, JointCommand, JointState, Mode, PolicyStatus,
-    Severity, StageTimings,
+    RobotServing, Severity, StageTimings,
 };
 
 pub const ROBOT: &str = "aloha_1";
@@ -85,7 +85,20 @@ pub fn policy(trained: bool) -> PolicyStatus {
             value: 117,
         }],
         uptime_ns: 60_000_000_000,
-        robots: vec![],
+        robots: vec![
+            RobotServing {
+                robot_id: "another_robot".into(),
+                on_time: 9,
+                late: 9,
+                refused: 9,
+            },
+            RobotServing {
+                robot_id: ROBOT.into(),
+                on_time: 115,
+                late: 3,
+                refused: 1,
+            },
+        ],
     }
 }
 

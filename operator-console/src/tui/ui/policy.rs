@@ -26,7 +26,12 @@ pub(super) fn draw(frame: &mut Frame, area: Rect, app: &App) {
         frame.render_widget(Paragraph::new("no policy service seen").block(block), area);
         return;
     };
-    let mut lines = policy_detail(active, view, app.is_stale(view.status_at));
+    let mut lines = policy_detail(
+        active,
+        view,
+        app.is_stale(view.status_at),
+        app.robot().map(|(name, _)| name),
+    );
     for (name, other) in app.policies.iter().filter(|(n, _)| n.as_str() != active) {
         let mut spans = vec![
             if other.alive {
@@ -47,7 +52,12 @@ pub(super) fn draw(frame: &mut Frame, area: Rect, app: &App) {
     frame.render_widget(Paragraph::new(lines).block(block), area);
 }
 
-fn policy_detail(name: &str, view: &PolicyView, stale: bool) -> Vec<Line<'static>> {
+fn policy_detail(
+    name: &str,
+    view: &PolicyView,
+    stale: bool,
+    robot: Option<&str>,
+) -> Vec<Line<'static>> {
     let mut head = vec![
         if view.alive {
             "● ".green()
@@ -99,6 +109,23 @@ fn policy_detail(name: &str, view: &PolicyView, stale: bool) -> Vec<Line<'static
             "  no errors".dark_gray()
         },
     ]));
+    // How this service has served the selected robot (deadline-aware serving).
+    if let Some(r) = robot.and_then(|robot| s.robots.iter().find(|r| r.robot_id == robot)) {
+        lines.push(Line::from(vec![
+            label("Robot"),
+            format!("{}: {} on time", r.robot_id, r.on_time).into(),
+            if r.late > 0 {
+                format!("  {} late", r.late).yellow()
+            } else {
+                "  0 late".dark_gray()
+            },
+            if r.refused > 0 {
+                format!("  {} refused", r.refused).red()
+            } else {
+                "  0 refused".dark_gray()
+            },
+        ]));
+    }
     if !s.caches.is_empty() {
         lines.push(Line::from(vec![
             label("Caches"),
