@@ -14,7 +14,7 @@ use schemas::transport::{free_local_port, ZenohSettings};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use zenoh::Wait;
 
 /// A robot whose joint reading takes 70 ms every 20th call (a bus hiccup).
@@ -62,15 +62,7 @@ fn late_ticks_play_their_own_step_and_never_starve() {
         reads: AtomicU64::new(0),
     });
     let agent = Agent::start_with_robot(config, robot).unwrap();
-    let started = Instant::now();
-    while agent.status().chunks_accepted < 2 {
-        assert!(
-            started.elapsed() < Duration::from_secs(10),
-            "no chunks accepted: {:?}",
-            agent.counters()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_for_chunks(&agent, 2);
     let before = agent.status();
     std::thread::sleep(Duration::from_secs(6));
     let after = agent.status();

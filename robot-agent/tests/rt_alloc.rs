@@ -147,15 +147,7 @@ fn the_control_thread_allocates_only_when_a_chunk_arrives() {
         jpeg,
     });
     let agent = Agent::start_with_robot(config, robot).unwrap();
-    let started = std::time::Instant::now();
-    while agent.status().chunks_accepted < 2 {
-        assert!(
-            started.elapsed() < Duration::from_secs(10),
-            "no chunks accepted: {:?}",
-            agent.counters()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_for_chunks(&agent, 2);
     let tid = control_thread_tid().expect("a thread named `control`");
     WATCHED.store(tid, Ordering::SeqCst);
     let (ticks0, accepted0) = (agent.status().ticks, agent.status().chunks_accepted);

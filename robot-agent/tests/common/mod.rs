@@ -144,3 +144,16 @@ pub fn hold_policy(
         .wait()
         .unwrap()
 }
+
+/// Waits (at most 10 s) until `agent` has accepted `n` chunks.
+pub fn wait_for_chunks(agent: &robot_agent::AgentHandle, n: u64) {
+    let started = std::time::Instant::now();
+    while agent.status().chunks_accepted < n {
+        assert!(
+            started.elapsed() < Duration::from_secs(10),
+            "no chunks accepted: {:?}",
+            agent.counters()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
