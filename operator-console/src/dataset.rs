@@ -28,6 +28,7 @@ use schemas::messages::{
     Mode,
 };
 
+use crate::formats::{self, FormatError};
 use crate::record::reader::{End, FileRecord, ReadError, SessionReader};
 
 /// Actions per sample: RDT's chunk length.
@@ -61,13 +62,132 @@ pub enum DatasetError {
     },
     #[error("encoders: {0}")]
     Model(#[from] ModelError),
+    /// A LeRobotDataset or HDF5 episode that could not be read (boxed: it is large).
+    #[error(transparent)]
+    Format(Box<FormatError>),
 }
 
-/// One camera frame as recorded.
+impl From<FormatError> for DatasetError {
+    fn from(e: FormatError) -> Self {
+        match e {
+            FormatError::Dataset(d) => d,
+            other => DatasetError::Format(Box::new(other)),
+        }
+    }
+}
+
+/// One camera frame as recorded (shared: consecutive rows often hold the same frame).
 #[derive(Debug, Clone)]
-struct Frame {
-    stamp_ns: u64,
-    jpeg: Vec<u8>,
+pub struct Frame {
+    /// Capture stamp on the robot's clock.
+    pub stamp_ns: u64,
+    pub jpeg: Arc<[u8]>,
+}
+
+/// One control tick of an episode: what the agent read and commanded, and each camera's newest
+/// frame at that moment (nearest earlier), in the embodiment's camera order.
+#[derive(Debug, Clone)]
+pub struct Row {
+    /// The tick's index in its source (a session's command index, or a dataset's frame index).
+    pub index: usize,
+    /// The tick on the robot's clock.
+    pub stamp_ns: u64,
+    /// Native joint positions, state units.
+    pub state: Vec<f32>,
+    /// The native command executed at this tick.
+    pub action: Vec<f32>,
+    /// `None`: that camera had no frame yet.
+    pub frames: Vec<Option<Frame>>,
+}
+
+/// One episode on the control-rate grid (one row per tick, one instruction): the form every
+/// source takes, a session's running segment as much as a LeRobotDataset episode or an HDF5
+/// file, so all of them become samples through [`Episode::ticks`].
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// The file it came from.
+    pub source: PathBuf,
+    /// The robot that recorded it (`dataset` for an imported one).
+    pub robot: String,
+    pub embodiment: String,
+    pub control_hz: f32,
+    pub instruction: String,
+    /// Camera names, the order of each row's `frames`.
+    pub cameras: Vec<String>,
+    pub rows: Vec<Row>,
+}
+
+impl Episode {
+    /// Every `stride`-th row (counting on from `kept`, the rows earlier episodes of the source
+    /// already passed) as the request the agent's requester would have sent and the next
+    /// [`HORIZON`] actions, the tail past the episode's end repeating its last action (as the
+    /// official pipeline pads). The t-1 frame is the previous row's frame, the first row's
+    /// own for the first row (the official loader's padding).
+    pub fn ticks(
+        &self,
+        stride: usize,
+        kept: &mut usize,
+        report: &mut SessionReport,
+    ) -> Vec<RecordedTick> {
+        let n = self.rows.len();
+        let mut out = Vec::new();
+        for (k, row) in self.rows.iter().enumerate() {
+            let take = kept.is_multiple_of(stride.max(1));
+            *kept += 1;
+            if !take {
+                *report.skipped.entry(SkipReason::Stride.name()).or_default() += 1;
+                continue;
+            }
+            let executed: Vec<f32> = (0..HORIZON)
+                .flat_map(|i| self.rows[(k + i).min(n - 1)].action.iter().copied())
+                .collect();
+            let previous = &self.rows[k.saturating_sub(1)];
+            let mut images = Vec::with_capacity(2 * self.cameras.len());
+            for (c, cam) in self.cameras.iter().enumerate() {
+                let newest = row.frames.get(c).and_then(Option::as_ref);
+                let older = previous.frames.get(c).and_then(Option::as_ref).or(newest);
+                for (h, f) in [(0u32, older), (1, newest)] {
+                    images.push(camera_image(cam, h, f));
+                }
+            }
+            out.push(RecordedTick {
+                index: row.index,
+                request: InferenceRequest {
+                    header: Some(Header::new(&self.robot, row.index as u64, row.stamp_ns)),
+                    request_id: row.index as u64 + 1,
+                    embodiment: self.embodiment.clone(),
+                    state: row.state.clone(),
+                    state_stamp_ns: row.stamp_ns,
+                    control_hz: self.control_hz,
+                    instruction: self.instruction.clone(),
+                    images,
+                    ..Default::default()
+                },
+                executed,
+            });
+        }
+        out
+    }
+}
+
+/// A recorded frame as a request carries it, or the missing-camera marker.
+fn camera_image(camera: &str, history_index: u32, frame: Option<&Frame>) -> CameraImage {
+    match frame {
+        Some(f) => CameraImage {
+            camera: camera.to_string(),
+            history_index,
+            missing: false,
+            stamp_ns: f.stamp_ns,
+            format: "jpeg".into(),
+            data: f.jpeg.to_vec(),
+        },
+        None => CameraImage {
+            camera: camera.to_string(),
+            history_index,
+            missing: true,
+            ..Default::default()
+        },
+    }
 }
 
 /// What a session holds that a sample needs, in stamp order per topic.
@@ -123,7 +243,7 @@ impl Recorded {
                     out.robot = robot;
                     out.cameras.entry(camera).or_default().push(Frame {
                         stamp_ns: t,
-                        jpeg: img.data.to_vec(),
+                        jpeg: Arc::from(&img.data[..]),
                     });
                 }
                 Key::JointState { robot } => {
@@ -190,22 +310,22 @@ impl Recorded {
             .find(|&r| r.is_finite() && r > 0.0)
     }
 
-    /// Every `stride`-th tick the agent ran a policy (or the expert) with an instruction in
-    /// force, as the agent asked the policy about it: the request it would have sent and the
-    /// commands it executed next. Ticks that give none are counted in `report` under a reason,
-    /// and the `t` frames' lag behind their tick is summarised there.
-    pub fn ticks(
+    /// The session's episodes on its control ticks: each running segment (policy or expert
+    /// commands while the agent ran, one agent episode), cut where the instruction changes.
+    /// Each row is one command tick with the state and every camera's newest frame at or before
+    /// it (nearest earlier); ticks without a state or an instruction are counted in `report`,
+    /// and the frames' lag behind their tick is summarised there.
+    pub fn episodes(
         &self,
         embodiment: &Embodiment,
         control_hz: f32,
-        stride: usize,
         report: &mut SessionReport,
-    ) -> Vec<RecordedTick> {
+    ) -> Vec<Episode> {
         let mut lags: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-        let mut out = Vec::new();
-        let mut kept = 0usize;
+        let mut out: Vec<Episode> = Vec::new();
         for seg in running_segments(self, report) {
-            for k in seg.clone() {
+            let mut current: Option<Episode> = None;
+            for k in seg {
                 let stamp = self.commands[k].0;
                 let Some(state) = Recorded::at(&self.states, stamp) else {
                     *report
@@ -223,50 +343,67 @@ impl Recorded {
                         .or_default() += 1;
                     continue;
                 }
-                if !kept.is_multiple_of(stride.max(1)) {
-                    kept += 1;
-                    *report.skipped.entry(SkipReason::Stride.name()).or_default() += 1;
-                    continue;
+                if current
+                    .as_ref()
+                    .is_some_and(|e| e.instruction != instruction)
+                {
+                    out.extend(current.take());
                 }
-                kept += 1;
-                let executed: Vec<f32> = (0..HORIZON)
-                    .flat_map(|i| {
-                        let j = (k + i).min(seg.end - 1);
-                        self.commands[j].1.position.clone()
+                let episode = current.get_or_insert_with(|| Episode {
+                    source: self.path.clone(),
+                    robot: self.robot.clone(),
+                    embodiment: embodiment.name.clone(),
+                    control_hz,
+                    instruction,
+                    cameras: embodiment.cameras.clone(),
+                    rows: Vec::new(),
+                });
+                let frames = embodiment
+                    .cameras
+                    .iter()
+                    .map(|cam| {
+                        let frames = self.cameras.get(cam).map(Vec::as_slice).unwrap_or(&[]);
+                        let n = frames.partition_point(|f| f.stamp_ns <= stamp);
+                        let f = n.checked_sub(1).map(|i| frames[i].clone());
+                        if let Some(f) = &f {
+                            lags.entry(cam.clone())
+                                .or_default()
+                                .push((stamp - f.stamp_ns) as f64 * 1e-6);
+                        }
+                        f
                     })
                     .collect();
-                let images = frames_at(self, embodiment, stamp, &mut lags);
-                out.push(RecordedTick {
+                episode.rows.push(Row {
                     index: k,
-                    request: InferenceRequest {
-                        header: Some(Header::new(&self.robot, k as u64, stamp)),
-                        request_id: k as u64 + 1,
-                        embodiment: embodiment.name.clone(),
-                        state: state.clone(),
-                        state_stamp_ns: stamp,
-                        control_hz,
-                        instruction,
-                        images,
-                        ..Default::default()
-                    },
-                    executed,
+                    stamp_ns: stamp,
+                    state: state.clone(),
+                    action: self.commands[k].1.position.clone(),
+                    frames,
                 });
             }
+            out.extend(current);
         }
         report.frame_lag_ms = lags
             .into_iter()
-            .map(|(cam, v)| {
-                let q = schemas::stats::quantiles(&v, &[0.5, 1.0]).unwrap_or_default();
-                (
-                    cam,
-                    (
-                        q.first().copied().unwrap_or(0.0),
-                        q.get(1).copied().unwrap_or(0.0),
-                    ),
-                )
-            })
+            .map(|(cam, v)| (cam, p50_max(&v)))
             .collect();
         out
+    }
+
+    /// Every `stride`-th tick of [`Recorded::episodes`], as the agent asked the policy about it:
+    /// the request it would have sent and the commands it executed next.
+    pub fn ticks(
+        &self,
+        embodiment: &Embodiment,
+        control_hz: f32,
+        stride: usize,
+        report: &mut SessionReport,
+    ) -> Vec<RecordedTick> {
+        let mut kept = 0;
+        self.episodes(embodiment, control_hz, report)
+            .iter()
+            .flat_map(|e| e.ticks(stride, &mut kept, report))
+            .collect()
     }
 
     /// The newest entry of `series` stamped at or before `t`.
@@ -442,63 +579,45 @@ impl SampleBuilder {
 
     /// Every sample of one session file.
     pub fn session(&self, path: &Path) -> Result<SessionSamples, DatasetError> {
-        let rec = Recorded::read(path)?;
-        let content = |what: String| DatasetError::Content {
-            file: path.to_path_buf(),
-            what,
-        };
-        let name = rec
-            .embodiment_name()
-            .ok_or_else(|| content("no agent status names the embodiment".into()))?
-            .to_string();
-        let embodiment: Arc<Embodiment> = self
-            .preparer
-            .embodiments
-            .get(&name)
-            .cloned()
-            .ok_or_else(|| DatasetError::Embodiment {
-                file: path.to_path_buf(),
-                name: name.clone(),
-                message: format!(
-                    "not known to the service config (known: {})",
-                    self.preparer.embodiments.names().join(", ")
-                ),
-            })?;
-        let control_hz = rec.control_hz().unwrap_or(embodiment.control_hz as f32);
-        let mut report = SessionReport {
-            file: path.to_path_buf(),
-            embodiment: name.clone(),
-            ticks: rec.commands.len(),
-            ..SessionReport::default()
-        };
-        if rec.failed_episode() {
-            report
-                .skipped
-                .insert(SkipReason::FailedEpisode.name(), rec.commands.len());
-            return Ok(SessionSamples {
-                report,
-                samples: Vec::new(),
-            });
-        }
+        let (episodes, report) = session_episodes(path, &self.preparer.embodiments)?;
+        self.samples(&episodes, report)
+    }
+
+    /// The samples of one split unit (a session file, a LeRobotDataset episode, an HDF5 file):
+    /// its episodes' ticks through the service's preprocessing and encoders, the actions mapped
+    /// into the unified space through the embodiment file.
+    pub fn samples(
+        &self,
+        episodes: &[Episode],
+        mut report: SessionReport,
+    ) -> Result<SessionSamples, DatasetError> {
         let mut pending = Vec::new();
-        for tick in rec.ticks(&embodiment, control_hz, self.stride, &mut report) {
-            let stamp = tick.request.state_stamp_ns;
-            let actions = embodiment
-                .native_to_unified_chunk(&tick.executed)
-                .map_err(|e| content(format!("commands at {stamp} ns: {e}")))?;
-            let request = self
-                .preparer
-                .prepare(tick.request, 1, 0)
-                .map_err(|source| DatasetError::Prepare {
-                    file: path.to_path_buf(),
-                    stamp_ns: stamp,
-                    source,
-                })?;
-            pending.push(Pending {
-                state_mask: request.mask.clone(),
-                request,
-                actions,
-            });
+        let mut kept = 0;
+        for episode in episodes {
+            let embodiment = self.embodiment(episode)?;
+            let content = |what: String| DatasetError::Content {
+                file: episode.source.clone(),
+                what,
+            };
+            for tick in episode.ticks(self.stride, &mut kept, &mut report) {
+                let stamp = tick.request.state_stamp_ns;
+                let actions = embodiment
+                    .native_to_unified_chunk(&tick.executed)
+                    .map_err(|e| content(format!("actions at tick {}: {e}", tick.index)))?;
+                let request = self
+                    .preparer
+                    .prepare(tick.request, 1, 0)
+                    .map_err(|source| DatasetError::Prepare {
+                        file: episode.source.clone(),
+                        stamp_ns: stamp,
+                        source,
+                    })?;
+                pending.push(Pending {
+                    state_mask: request.mask.clone(),
+                    request,
+                    actions,
+                });
+            }
         }
         let mut samples = Vec::with_capacity(pending.len());
         for group in pending.chunks(self.batch.max(1)) {
@@ -519,6 +638,127 @@ impl SampleBuilder {
         report.samples = samples.len();
         Ok(SessionSamples { report, samples })
     }
+
+    /// The embodiment file an episode names, as the service config knows it.
+    fn embodiment(&self, episode: &Episode) -> Result<Arc<Embodiment>, DatasetError> {
+        self.preparer
+            .embodiments
+            .get(&episode.embodiment)
+            .cloned()
+            .ok_or_else(|| DatasetError::Embodiment {
+                file: episode.source.clone(),
+                name: episode.embodiment.clone(),
+                message: format!(
+                    "not known to the service config (known: {})",
+                    self.preparer.embodiments.names().join(", ")
+                ),
+            })
+    }
+
+    /// The embodiments the samples are mapped with.
+    pub fn embodiments(&self) -> &Embodiments {
+        &self.preparer.embodiments
+    }
+
+    /// The samples of a source, one [`SessionSamples`] per split unit (a session file, a
+    /// LeRobotDataset episode, an HDF5 file).
+    pub fn source(&self, source: &Source) -> Result<Vec<SessionSamples>, DatasetError> {
+        let embodiments = &self.preparer.embodiments;
+        match source {
+            Source::Session(p) => Ok(vec![self.session(p)?]),
+            Source::LeRobot(dir) => formats::lerobot::read(dir, embodiments)?
+                .into_iter()
+                .map(|(episodes, report)| self.samples(&episodes, report))
+                .collect(),
+            Source::Hdf5(p) => {
+                let (episodes, report) = formats::hdf5::read(p, embodiments)?;
+                Ok(vec![self.samples(&episodes, report)?])
+            }
+        }
+    }
+}
+
+/// One place training samples come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// A recorded session (`.mcap`).
+    Session(PathBuf),
+    /// A LeRobotDataset v3.0 folder (it has `meta/info.json`).
+    LeRobot(PathBuf),
+    /// One RDT / ALOHA HDF5 episode file.
+    Hdf5(PathBuf),
+}
+
+/// What `train --data PATH...` reads: a `.hdf5` file is an episode, any other file a session;
+/// a folder is a LeRobotDataset if it has `meta/info.json`, else its `.mcap` sessions and
+/// every `.hdf5` episode below it.
+pub fn sources(paths: &[PathBuf]) -> Result<Vec<Source>, DatasetError> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() && formats::lerobot::is_dataset(p) {
+            out.push(Source::LeRobot(p.clone()));
+        } else if p.is_dir() {
+            let sessions = session_files(std::slice::from_ref(p)).unwrap_or_default();
+            let episodes = formats::hdf5::episode_files(p)?;
+            if sessions.is_empty() && episodes.is_empty() {
+                return Err(DatasetError::Content {
+                    file: p.clone(),
+                    what: "no .mcap sessions, .hdf5 episodes or LeRobotDataset (meta/info.json)"
+                        .into(),
+                });
+            }
+            out.extend(sessions.into_iter().map(Source::Session));
+            out.extend(episodes.into_iter().map(Source::Hdf5));
+        } else if p.extension().is_some_and(|x| x == "hdf5") {
+            out.push(Source::Hdf5(p.clone()));
+        } else {
+            out.extend(
+                session_files(std::slice::from_ref(p))?
+                    .into_iter()
+                    .map(Source::Session),
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// A session file's episodes and how they were cut: an episode file marked failed gives none
+/// (counted as `failed_episode`), a failed demonstration does not teach the task.
+pub fn session_episodes(
+    path: &Path,
+    embodiments: &Embodiments,
+) -> Result<(Vec<Episode>, SessionReport), DatasetError> {
+    let rec = Recorded::read(path)?;
+    let name = rec
+        .embodiment_name()
+        .ok_or_else(|| DatasetError::Content {
+            file: path.to_path_buf(),
+            what: "no agent status names the embodiment".into(),
+        })?
+        .to_string();
+    let embodiment = embodiments
+        .get(&name)
+        .cloned()
+        .ok_or_else(|| DatasetError::Embodiment {
+            file: path.to_path_buf(),
+            name: name.clone(),
+            message: format!("not known (known: {})", embodiments.names().join(", ")),
+        })?;
+    let control_hz = rec.control_hz().unwrap_or(embodiment.control_hz as f32);
+    let mut report = SessionReport {
+        file: path.to_path_buf(),
+        embodiment: name,
+        ticks: rec.commands.len(),
+        ..SessionReport::default()
+    };
+    if rec.failed_episode() {
+        report
+            .skipped
+            .insert(SkipReason::FailedEpisode.name(), rec.commands.len());
+        return Ok((Vec::new(), report));
+    }
+    let episodes = rec.episodes(&embodiment, control_hz, &mut report);
+    Ok((episodes, report))
 }
 
 /// Index ranges of consecutive commands issued while the agent was running a policy (or the
@@ -562,45 +802,13 @@ fn running_segments(rec: &Recorded, report: &mut SessionReport) -> Vec<std::ops:
     out
 }
 
-/// Each camera's two newest frames at `t` (the t frame is the newest stamped at or before it),
-/// as the agent's request would carry them; a camera with no frame yet is marked missing.
-fn frames_at(
-    rec: &Recorded,
-    embodiment: &Embodiment,
-    t: u64,
-    lags: &mut BTreeMap<String, Vec<f64>>,
-) -> Vec<CameraImage> {
-    let mut out = Vec::with_capacity(2 * embodiment.cameras.len());
-    for cam in &embodiment.cameras {
-        let frames = rec.cameras.get(cam).map(Vec::as_slice).unwrap_or(&[]);
-        let n = frames.partition_point(|f| f.stamp_ns <= t);
-        let newest = n.checked_sub(1).map(|i| &frames[i]);
-        let older = n.checked_sub(2).map(|i| &frames[i]);
-        if let Some(f) = newest {
-            lags.entry(cam.clone())
-                .or_default()
-                .push((t - f.stamp_ns) as f64 * 1e-6);
-        }
-        for (h, f) in [(0u32, older), (1, newest)] {
-            out.push(match f {
-                Some(f) => CameraImage {
-                    camera: cam.clone(),
-                    history_index: h,
-                    missing: false,
-                    stamp_ns: f.stamp_ns,
-                    format: "jpeg".into(),
-                    data: f.jpeg.clone(),
-                },
-                None => CameraImage {
-                    camera: cam.clone(),
-                    history_index: h,
-                    missing: true,
-                    ..Default::default()
-                },
-            });
-        }
-    }
-    out
+/// The median and the maximum of `v` (zeros when empty).
+pub fn p50_max(v: &[f64]) -> (f64, f64) {
+    let q = schemas::stats::quantiles(v, &[0.5, 1.0]).unwrap_or_default();
+    (
+        q.first().copied().unwrap_or(0.0),
+        q.get(1).copied().unwrap_or(0.0),
+    )
 }
 
 /// Samples from every session file under `paths` (files, or folders searched for `.mcap`).

@@ -11,6 +11,8 @@ pub mod demo;
 pub mod eval;
 #[cfg(feature = "demo")]
 pub mod eval_open;
+#[cfg(feature = "demo")]
+pub mod formats;
 pub mod foxglove_ws;
 pub mod live;
 pub mod plot;

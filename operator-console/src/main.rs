@@ -67,6 +67,51 @@ enum Command {
     /// error per joint, MSE per horizon step, gripper agreement); prints a table, writes
     /// OUT/eval_open.json, horizon.png and joints.png. Needs the `demo` cargo feature.
     EvalOpen(EvalOpenArgs),
+    /// Export recorded sessions as a dataset: `lerobot` writes a LeRobotDataset v3.0 folder
+    /// (parquet tables, one H.264 MP4 per camera), `hdf5` the RDT / ALOHA layout (one file per
+    /// episode with JPEG frames, the instruction JSON beside it). One row per control tick with
+    /// each camera's nearest earlier frame; prints how far that moved frames, and the speed.
+    /// `train --data` reads both back. Needs the `demo` cargo feature.
+    Export(ExportArgs),
+    /// Measure export speed on sessions: reading and resampling them (the baseline), then the
+    /// LeRobotDataset and HDF5 exports into a temporary folder; frames/s, MB/s and multiples of
+    /// real time. Needs the `demo` cargo feature.
+    BenchExport(BenchExportArgs),
+}
+
+#[derive(Args)]
+#[cfg_attr(not(feature = "demo"), allow(dead_code))]
+struct BenchExportArgs {
+    /// Session files, or folders of `.mcap` sessions.
+    #[arg(value_name = "SESSION", num_args = 1.., required = true)]
+    sessions: Vec<PathBuf>,
+    /// Folder for the exports (default: the system temp folder); removed after each row.
+    #[arg(long, value_name = "DIR")]
+    dir: Option<PathBuf>,
+    /// One JSON object per row instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+#[cfg_attr(not(feature = "demo"), allow(dead_code))]
+struct ExportArgs {
+    /// Session files, or folders of `.mcap` sessions (one embodiment). Failed episodes are
+    /// left out and listed.
+    #[arg(value_name = "SESSION", num_args = 1.., required = true)]
+    sessions: Vec<PathBuf>,
+    /// lerobot (LeRobotDataset v3.0) or hdf5 (RDT / ALOHA episodes).
+    #[arg(long, value_parser = ["lerobot", "hdf5"])]
+    format: String,
+    /// Output folder (created; must be empty).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Embodiment files besides the built-in ones.
+    #[arg(long, value_name = "FILE")]
+    embodiment: Vec<PathBuf>,
+    /// The report as one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -423,6 +468,8 @@ fn main() -> anyhow::Result<()> {
         Some(Command::Train(args)) => train(args),
         Some(Command::Eval(args)) => eval(args),
         Some(Command::EvalOpen(args)) => eval_open(args),
+        Some(Command::Export(args)) => export(args),
+        Some(Command::BenchExport(args)) => bench_export(args),
         Some(Command::Collect(args)) => {
             log_to_stderr();
             collect(args)
@@ -642,6 +689,56 @@ fn eval(_: EvalArgs) -> anyhow::Result<()> {
         "this operator-console was built without the `demo` feature (the simulated robot and \
          the policy service); build it with default features"
     )
+}
+
+#[cfg(not(feature = "demo"))]
+fn export(_: ExportArgs) -> anyhow::Result<()> {
+    anyhow::bail!(
+        "this operator-console was built without the `demo` feature (which brings the dataset \
+         reader and the dataset formats); build it with default features"
+    )
+}
+
+#[cfg(not(feature = "demo"))]
+fn bench_export(_: BenchExportArgs) -> anyhow::Result<()> {
+    anyhow::bail!("this operator-console was built without the `demo` feature")
+}
+
+#[cfg(feature = "demo")]
+fn bench_export(args: BenchExportArgs) -> anyhow::Result<()> {
+    use operator_console::formats::bench;
+    log_to_stderr();
+    let files = operator_console::dataset::session_files(&args.sessions)?;
+    let embodiments = policy_service::serve::request::Embodiments::load(&[])?;
+    if !args.json {
+        println!("{}", bench::table_header());
+    }
+    let dir = args.dir.unwrap_or_else(std::env::temp_dir);
+    bench::run(&files, &embodiments, &dir, |row| {
+        if args.json {
+            match serde_json::to_string(row) {
+                Ok(line) => println!("{line}"),
+                Err(e) => eprintln!("serialising a row: {e}"),
+            }
+        } else {
+            println!("{row}");
+        }
+    })?;
+    Ok(())
+}
+
+#[cfg(feature = "demo")]
+fn export(args: ExportArgs) -> anyhow::Result<()> {
+    use operator_console::formats::{self, Format};
+    log_to_stderr();
+    let files = operator_console::dataset::session_files(&args.sessions)?;
+    let embodiments = policy_service::serve::request::Embodiments::load(&args.embodiment)?;
+    let format = match args.format.as_str() {
+        "hdf5" => Format::Hdf5,
+        _ => Format::Lerobot,
+    };
+    let report = formats::export(&files, format, &args.out, &embodiments)?;
+    print_report(&report, args.json)
 }
 
 #[cfg(feature = "demo")]

@@ -13,7 +13,7 @@ use policy_service::rdt::RunnerConfig;
 use policy_service::serve::config::{LanguageKind, ServeConfig};
 use policy_service::train::{self, ModelInit, TrainData, TrainError, TrainOptions, TrainReport};
 
-use crate::dataset::{session_files, DatasetError, SampleBuilder, SessionReport, SkipReason};
+use crate::dataset::{sources, DatasetError, SampleBuilder, SessionReport, SkipReason};
 use crate::plot::{self, Canvas, PlotError, Rect, Series};
 
 /// Layers of the built-in language encoder the trained policies use (the `small` default).
@@ -22,7 +22,8 @@ const LANGUAGE_LAYERS: usize = 2;
 /// What `train` is asked to do.
 #[derive(Debug, Clone)]
 pub struct TrainCommand {
-    /// Session files, or folders of them.
+    /// Session files, folders of them, LeRobotDataset folders, or HDF5 episodes (files or
+    /// folders); see [`sources`].
     pub data: Vec<PathBuf>,
     pub out: PathBuf,
     /// The model whose encoders and token layout to use: `small` or a `config.json`.
@@ -34,7 +35,8 @@ pub struct TrainCommand {
     /// Seed of the frozen stand-in encoders (served with the same seed).
     pub encoder_seed: u64,
     pub init: Option<PathBuf>,
-    /// Every `val_every_file`-th session is held out (0 = none).
+    /// Every `val_every_file`-th split unit (session file, dataset episode, HDF5 file) is held
+    /// out (0 = none).
     pub val_every_file: usize,
     pub stride: usize,
     pub options: TrainOptions,
@@ -119,12 +121,19 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     let started = Instant::now();
     let mut builder = SampleBuilder::new(&serve)?;
     builder.stride = cmd.stride.max(1);
-    let files = session_files(&cmd.data)?;
     let (mut train_set, mut val_set, mut reports) = (Vec::new(), Vec::new(), Vec::new());
     let mut embodiment = None;
-    for (i, f) in files.iter().enumerate() {
+    let all = sources(&cmd.data)?;
+    let units = all
+        .iter()
+        .map(|source| builder.source(source))
+        .flat_map(|r| match r {
+            Ok(units) => units.into_iter().map(Ok).collect::<Vec<_>>(),
+            Err(e) => vec![Err(e)],
+        });
+    for (i, s) in units.enumerate() {
+        let s = s?;
         let held_out = cmd.val_every_file > 0 && i % cmd.val_every_file == cmd.val_every_file - 1;
-        let s = builder.session(f)?;
         let note = if s
             .report
             .skipped
@@ -137,10 +146,10 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
             ""
         };
         eprintln!(
-            "dataset {}/{}: {} -> {} samples{note}",
+            "dataset unit {} ({} sources): {} -> {} samples{note}",
             i + 1,
-            files.len(),
-            f.display(),
+            all.len(),
+            s.report.file.display(),
             s.samples.len(),
         );
         if embodiment.is_none() && !s.samples.is_empty() {
@@ -160,8 +169,8 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     let dataset_seconds = started.elapsed().as_secs_f64();
     let (train_samples, val_samples) = (train_set.len(), val_set.len());
     eprintln!(
-        "dataset: {train_samples} training and {val_samples} held-out samples from {} sessions in {dataset_seconds:.0} s",
-        files.len()
+        "dataset: {train_samples} training and {val_samples} held-out samples from {} units in {dataset_seconds:.0} s",
+        reports.len()
     );
     let data = TrainData {
         train: train_set,
