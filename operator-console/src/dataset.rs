@@ -1,11 +1,15 @@
-//! Training samples from recorded sessions, exactly as the policy sees them at inference.
+//! Training samples from recorded sessions and datasets, exactly as the policy sees them at
+//! inference.
 //!
 //! A session (from `collect` or any live recording that has commands) is read into per-topic
-//! time series on the robot's clock (each message's header stamp). Every control tick the agent
-//! ran becomes one sample: the state read that tick, the two newest frames of each camera at
-//! that moment (t-1 and t, the agent's own `latest_two` rule), the instruction in force, and the
-//! next 64 commands, mapped into the unified action space through the embodiment file; a window
-//! that runs past the end of the segment repeats its last action, as the official pipeline pads.
+//! time series on the robot's clock (each message's header stamp) and cut into [`Episode`]s:
+//! each running segment with one instruction, one row per control tick the agent ran, holding
+//! the state read that tick, the command executed and each camera's nearest earlier frame. A
+//! LeRobotDataset or an HDF5 episode ([`crate::formats`]) becomes the same rows. Every row then
+//! becomes one sample: the row's state, the t-1 and t frames of each camera (the previous row's
+//! and this row's, the official loader's history), the instruction, and the next 64 actions,
+//! mapped into the unified action space through the embodiment file; a window that runs past
+//! the end of the episode repeats its last action, as the official pipeline pads.
 //!
 //! The sample is then built the way the service builds a request: an `InferenceRequest` message
 //! goes through the service's own `Preparer` (validation, unified state and mask, JPEG decode,

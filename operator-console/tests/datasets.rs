@@ -129,15 +129,15 @@ fn a_session_round_trips_through_lerobot_and_hdf5_and_python_reads_both() {
 
     // Import: the sources `train --data` would read, then their ticks.
     assert_eq!(
-        sources(&[lerobot_dir.clone()]).unwrap(),
+        sources(std::slice::from_ref(&lerobot_dir)).unwrap(),
         [Source::LeRobot(lerobot_dir.clone())]
     );
-    let hdf5_sources = sources(&[hdf5_dir.clone()]).unwrap();
+    let hdf5_sources = sources(std::slice::from_ref(&hdf5_dir)).unwrap();
     assert_eq!(hdf5_sources.len(), 1, "{hdf5_sources:?}");
     let units = lerobot::read(&lerobot_dir, &embodiments).unwrap();
     assert_eq!(units.len(), 1);
     // H.264 (then JPEG again for the request) against the recorded JPEG.
-    let worst = same_ticks("lerobot", &reference, &ticks_of(&units[0].0), 4.0);
+    let worst = same_ticks("lerobot", &reference, &ticks_of(&units[0].0), 6.0);
     eprintln!("lerobot frames: mean |difference| at most {worst:.2} of 255");
     let Source::Hdf5(h5_file) = &hdf5_sources[0] else {
         panic!("{hdf5_sources:?}")

@@ -610,7 +610,6 @@ fn camera_video(
 struct Table {
     path: PathBuf,
     columns: BTreeMap<String, Vec<Field>>,
-    rows: usize,
 }
 
 impl Table {
@@ -619,17 +618,14 @@ impl Table {
         let file = File::open(path).map_err(io(path))?;
         let reader = SerializedFileReader::new(file).map_err(pq)?;
         let mut columns: BTreeMap<String, Vec<Field>> = BTreeMap::new();
-        let mut rows = 0;
         for row in reader.get_row_iter(None).map_err(pq)? {
             for (name, field) in row.map_err(pq)?.into_columns() {
                 columns.entry(name).or_default().push(field);
             }
-            rows += 1;
         }
         Ok(Table {
             path: path.to_path_buf(),
             columns,
-            rows,
         })
     }
 
@@ -743,6 +739,17 @@ fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, FormatError> {
     Ok(out)
 }
 
+/// One row of `data/`.
+struct DataRow {
+    episode: i64,
+    frame: i64,
+    index: i64,
+    task: i64,
+    timestamp: f64,
+    state: Vec<f32>,
+    action: Vec<f32>,
+}
+
 /// A folder holds a LeRobotDataset when it has `meta/info.json`.
 pub fn is_dataset(dir: &Path) -> bool {
     dir.join("meta/info.json").is_file()
@@ -833,30 +840,34 @@ pub fn read(
     for p in parquet_files(&dir.join("data"))? {
         data.push(Table::read(&p)?);
     }
-    let mut frames: Vec<(i64, i64, i64, i64, f64, Vec<f32>, Vec<f32>)> = Vec::new();
+    let mut frames: Vec<DataRow> = Vec::new();
     for t in &data {
-        let cols = (
+        let (episode, frame, index, task, timestamp) = (
             t.i64s("episode_index")?,
             t.i64s("frame_index")?,
             t.i64s("index")?,
             t.i64s("task_index")?,
             t.f64s("timestamp")?,
-            t.vectors("observation.state", e.dims())?,
-            t.vectors("action", e.dims())?,
         );
-        for i in 0..t.rows {
-            frames.push((
-                cols.0[i],
-                cols.1[i],
-                cols.2[i],
-                cols.3[i],
-                cols.4[i],
-                cols.5[i].clone(),
-                cols.6[i].clone(),
-            ));
+        let state = t.vectors("observation.state", e.dims())?;
+        let action = t.vectors("action", e.dims())?;
+        for (i, (state, action)) in state.into_iter().zip(action).enumerate() {
+            frames.push(DataRow {
+                episode: episode[i],
+                frame: frame[i],
+                index: index[i],
+                task: task[i],
+                timestamp: timestamp[i],
+                state,
+                action,
+            });
         }
     }
-    frames.sort_by_key(|f| f.2);
+    frames.sort_by_key(|f| f.index);
+    let mut by_episode: BTreeMap<i64, Vec<_>> = BTreeMap::new();
+    for f in &frames {
+        by_episode.entry(f.episode).or_default().push(f);
+    }
 
     let mut episodes_meta = Vec::new();
     for p in parquet_files(&dir.join("meta/episodes"))? {
@@ -878,7 +889,7 @@ pub fn read(
         }
         for (m, &ep_index) in index.iter().enumerate() {
             let unit = dir.join(format!("episode {ep_index}"));
-            let rows: Vec<_> = frames.iter().filter(|f| f.0 == ep_index).collect();
+            let rows = by_episode.remove(&ep_index).unwrap_or_default();
             if rows.len() as i64 != length[m] {
                 return Err(FormatError::field(
                     &meta.path,
@@ -892,13 +903,13 @@ pub fn read(
             }
             for (k, r) in rows.iter().enumerate() {
                 let want = k as f64 / fps;
-                if r.1 != k as i64 || (r.4 - want).abs() > TOLERANCE_S {
+                if r.frame != k as i64 || (r.timestamp - want).abs() > TOLERANCE_S {
                     return Err(FormatError::field(
                         &data[0].path,
                         "timestamp",
                         format!(
                             "episode {ep_index} frame {k}: frame_index {} at {} s, want {want} s (1/fps apart within {TOLERANCE_S} s)",
-                            r.1, r.4
+                            r.frame, r.timestamp
                         ),
                     ));
                 }
@@ -931,11 +942,11 @@ pub fn read(
             }
             let mut eps: Vec<Episode> = Vec::new();
             for (k, r) in rows.iter().enumerate() {
-                let instruction = task_text.get(&r.3).cloned().ok_or_else(|| {
+                let instruction = task_text.get(&r.task).cloned().ok_or_else(|| {
                     FormatError::field(
                         &tasks_path,
                         "task_index",
-                        format!("{} is not in the tasks table", r.3),
+                        format!("{} is not in the tasks table", r.task),
                     )
                 })?;
                 if eps.last().is_none_or(|ep| ep.instruction != instruction) {
@@ -949,13 +960,13 @@ pub fn read(
                         rows: Vec::new(),
                     });
                 }
-                let stamp_ns = (r.4 * 1e9).round() as u64;
+                let stamp_ns = (r.timestamp * 1e9).round() as u64;
                 if let Some(ep) = eps.last_mut() {
                     ep.rows.push(Row {
-                        index: r.2 as usize,
+                        index: r.index as usize,
                         stamp_ns,
-                        state: r.5.clone(),
-                        action: r.6.clone(),
+                        state: r.state.clone(),
+                        action: r.action.clone(),
                         frames: camera_frames
                             .iter()
                             .map(|f| {
@@ -976,6 +987,17 @@ pub fn read(
             };
             out.push((eps, report));
         }
+    }
+    if let Some((ep, rows)) = by_episode.iter().next() {
+        return Err(FormatError::field(
+            &data[0].path,
+            "episode_index",
+            format!(
+                "{} frames of episode {ep} (and {} more episodes) have no row in meta/episodes",
+                rows.len(),
+                by_episode.len() - 1
+            ),
+        ));
     }
     Ok(out)
 }

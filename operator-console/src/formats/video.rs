@@ -20,7 +20,8 @@ use openh264::OpenH264API;
 
 /// Frames between keyframes: LeRobot's own encoder setting (`g = 2`).
 pub const KEYFRAME_INTERVAL: u32 = 2;
-/// Quantiser range: near-transparent at camera resolutions, about 10x smaller than the JPEGs.
+/// Quantiser range (rate control off: quality, not bitrate, is fixed): near-transparent at
+/// camera resolutions.
 const QP: QpRange = QpRange::new(16, 26);
 /// Track time units per frame (ffmpeg's 12800 per second at 25 fps).
 const TICKS_PER_FRAME: u32 = 512;
@@ -90,7 +91,7 @@ pub struct VideoWriter {
 impl VideoWriter {
     /// Starts `path` for `width x height` frames at `fps` (even dimensions: 4:2:0 chroma).
     pub fn create(path: &Path, width: usize, height: usize, fps: u32) -> Result<Self, VideoError> {
-        if width % 2 != 0 || height % 2 != 0 || width == 0 || height == 0 {
+        if !width.is_multiple_of(2) || !height.is_multiple_of(2) || width == 0 || height == 0 {
             return Err(codec(
                 path,
                 format!("{width}x{height}: H.264 4:2:0 needs even, non-zero dimensions"),
@@ -98,7 +99,7 @@ impl VideoWriter {
         }
         let config = EncoderConfig::new()
             .max_frame_rate(FrameRate::from_hz(fps as f32))
-            .rate_control_mode(RateControlMode::Quality)
+            .rate_control_mode(RateControlMode::Off)
             .qp(QP)
             .skip_frames(false)
             .complexity(Complexity::Low)
