@@ -50,7 +50,8 @@ enum Command {
     Replay(ReplayArgs),
     /// Measure recorder throughput at a bimanual robot's load and multiples of it.
     BenchRecord(BenchRecordArgs),
-    /// Train a policy on recorded sessions (from `collect` or live ones with commands): the
+    /// Train a policy on recorded sessions (from `collect` or live ones with commands) or on
+    /// LeRobotDataset / RDT HDF5 datasets: the
     /// official RDT objective in candle on frozen encoders, EMA, checkpoints that `serve` and
     /// `demo --policy-config OUT/policy.toml` load; resumes from OUT's latest checkpoint.
     /// Needs the `demo` cargo feature.
@@ -170,7 +171,9 @@ struct EvalArgs {
 
 #[derive(Args)]
 struct TrainArgs {
-    /// Session files, or folders of `.mcap` sessions.
+    /// Session files or folders of `.mcap` sessions, LeRobotDataset v3.0 folders (with
+    /// meta/info.json), `.hdf5` episodes or folders of them (RDT / ALOHA layout); all go through
+    /// the same sample path. `operator-console export` writes both dataset formats.
     #[arg(long, value_name = "PATH", num_args = 1.., required = true)]
     data: Vec<PathBuf>,
     /// Run folder: checkpoints, metrics.jsonl, loss.png, policy.toml.
@@ -207,7 +210,8 @@ struct TrainArgs {
     /// Decay after warm-up: constant or cosine.
     #[arg(long, default_value = "cosine")]
     decay: String,
-    /// Hold out every N-th session for the validation loss (0 = none).
+    /// Hold out every N-th split unit (a session, a dataset episode, an HDF5 file) for the
+    /// validation loss (0 = none).
     #[arg(long, default_value_t = 10)]
     val_every_file: usize,
     /// Held-out loss every N steps.
