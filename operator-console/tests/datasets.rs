@@ -106,11 +106,30 @@ fn a_session_round_trips_through_lerobot_and_hdf5_and_python_reads_both() {
     let reference = ticks_of(&episodes);
     assert!(reference.len() > 30, "{} ticks", reference.len());
 
+    // A failed episode (the expert needs about 2.5 s: one second times it out) is left out of
+    // an export and listed, not dropped silently.
+    let failed = collect::run(
+        &CollectOptions {
+            tasks: collect::parse_tasks("lift_green_left").unwrap(),
+            time_limit: Duration::from_secs(1),
+            out: dir.path().join("failed"),
+            ..options.clone()
+        },
+        |_| {},
+    )
+    .unwrap();
+    assert!(!failed[0].success, "{failed:?}");
+    let failed = dir.path().join("failed").join(&failed[0].file);
+
     let lerobot_dir = dir.path().join("lerobot");
     let hdf5_dir = dir.path().join("hdf5");
     let files = [session.clone()];
     let lr = formats::export(&files, Format::Lerobot, &lerobot_dir, &embodiments).unwrap();
-    let h5 = formats::export(&files, Format::Hdf5, &hdf5_dir, &embodiments).unwrap();
+    let both = [session.clone(), failed.clone()];
+    let h5 = formats::export(&both, Format::Hdf5, &hdf5_dir, &embodiments).unwrap();
+    assert_eq!(h5.skipped.len(), 1, "{h5}");
+    assert_eq!(h5.skipped[0].file, failed);
+    assert!(h5.ticks_left_out["failed_episode"] > 10, "{h5}");
     for r in [&lr, &h5] {
         assert_eq!(r.frames, reference.len(), "{r}");
         assert_eq!(
