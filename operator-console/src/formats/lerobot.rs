@@ -4,7 +4,8 @@
 //! `videos/observation.images.<camera>/chunk-000/file-000.mp4`, every episode one after the
 //! other in each file. Vectors are parquet LISTs of float32 (pyarrow reads `list<float>`, which
 //! LeRobot's loader casts to its fixed-length feature); state and action are the embodiment's
-//! native joints in its order, with its joint names. Image statistics are not computed.
+//! native joints in its order, with its joint names. Image statistics (per channel, pixels
+//! scaled to 0..1, shape [3, 1, 1]) are in `meta/stats.json` only, not per episode.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -290,7 +291,7 @@ pub fn write(
         None,
     )?;
 
-    let (width, height) = write_videos(episodes, e, fps, out)?;
+    let (width, height, pixel_stats) = write_videos(episodes, e, fps, out)?;
 
     // Episodes table with per-episode statistics, and the dataset's statistics.
     let all_rows: Vec<&Row> = episodes.iter().flat_map(|ep| ep.rows.iter()).collect();
@@ -431,11 +432,14 @@ pub fn write(
         Some(KeyValue::new("pandas".into(), pandas.to_string())),
     )?;
 
-    let dataset_stats: serde_json::Map<String, Value> =
+    let mut dataset_stats: serde_json::Map<String, Value> =
         numeric_features(&all_rows, &scalars(0..all_rows.len()))
             .into_iter()
             .map(|(name, v)| (name, json!(stats(&v))))
             .collect();
+    for (cam, p) in e.cameras.iter().zip(&pixel_stats) {
+        dataset_stats.insert(video_key(cam), p.json());
+    }
     write_json(&out.join("meta/stats.json"), &Value::Object(dataset_stats))?;
     write_json(
         &out.join("meta/info.json"),
@@ -525,13 +529,84 @@ fn info(
     })
 }
 
-/// One MP4 per camera, every row a frame, cameras encoded in parallel; returns the frame size.
+/// Per-channel pixel statistics of the frames of one camera.
+#[derive(Debug, Clone)]
+struct PixelStats {
+    frames: u64,
+    pixels: u64,
+    sum: [u64; 3],
+    sq: [u64; 3],
+    min: [u8; 3],
+    max: [u8; 3],
+}
+
+impl PixelStats {
+    fn new() -> Self {
+        PixelStats {
+            frames: 0,
+            pixels: 0,
+            sum: [0; 3],
+            sq: [0; 3],
+            min: [u8::MAX; 3],
+            max: [0; 3],
+        }
+    }
+
+    /// One frame's statistics.
+    fn of(rgb: &[u8]) -> Self {
+        let mut s = PixelStats::new();
+        for px in rgb.chunks_exact(3) {
+            for (c, &v) in px.iter().enumerate() {
+                s.sum[c] += u64::from(v);
+                s.sq[c] += u64::from(v) * u64::from(v);
+                s.min[c] = s.min[c].min(v);
+                s.max[c] = s.max[c].max(v);
+            }
+        }
+        s.frames = 1;
+        s.pixels = (rgb.len() / 3) as u64;
+        s
+    }
+
+    fn add(&mut self, o: &PixelStats) {
+        self.frames += o.frames;
+        self.pixels += o.pixels;
+        for c in 0..3 {
+            self.sum[c] += o.sum[c];
+            self.sq[c] += o.sq[c];
+            self.min[c] = self.min[c].min(o.min[c]);
+            self.max[c] = self.max[c].max(o.max[c]);
+        }
+    }
+
+    /// LeRobot's image statistics: per channel, scaled to 0..1, shape [3, 1, 1].
+    fn json(&self) -> Value {
+        let n = self.pixels.max(1) as f64;
+        let per = |f: &dyn Fn(usize) -> f64| -> Value {
+            json!((0..3).map(|c| vec![vec![f(c)]]).collect::<Vec<_>>())
+        };
+        let mean = |c: usize| self.sum[c] as f64 / n / 255.0;
+        json!({
+            "min": per(&|c| f64::from(self.min[c]) / 255.0),
+            "max": per(&|c| f64::from(self.max[c]) / 255.0),
+            "mean": per(&mean),
+            "std": per(&|c| {
+                let m = self.sum[c] as f64 / n;
+                (self.sq[c] as f64 / n - m * m).max(0.0).sqrt() / 255.0
+            }),
+            "count": [self.frames],
+        })
+    }
+}
+
+/// One MP4 per camera, every row a frame, cameras encoded in parallel; returns the frame size
+/// and each camera's pixel statistics.
 fn write_videos(
     episodes: &[Episode],
     e: &Embodiment,
     fps: u32,
     out: &Path,
-) -> Result<(usize, usize), FormatError> {
+) -> Result<(usize, usize, Vec<PixelStats>), FormatError> {
     let first = episodes
         .iter()
         .flat_map(|ep| ep.rows.iter())
@@ -541,27 +616,26 @@ fn write_videos(
             FormatError::field(&episodes[0].source, "cameras", "no camera frame at all")
         })?;
     let (width, height, _) = jpeg_to_rgb(&episodes[0].source, "camera frame", &first.jpeg)?;
-    let results: Vec<Result<(), FormatError>> = std::thread::scope(|s| {
+    let results: Vec<Result<PixelStats, FormatError>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..e.cameras.len())
             .map(|c| {
                 let key = video_key(&e.cameras[c]);
                 let path = out.join(format!("videos/{key}/chunk-000/file-000.mp4"));
-                s.spawn(move || camera_video(episodes, c, &path, width, height, fps))
+                let handle = s.spawn(move || camera_video(episodes, c, &path, width, height, fps));
+                (key, handle)
             })
             .collect();
         handles
             .into_iter()
-            .map(|h| {
+            .map(|(key, h)| {
                 h.join().unwrap_or_else(|_| {
-                    Err(FormatError::NoEpisodes("a video thread panicked".into()))
+                    Err(FormatError::field(out, key, "the encoder thread panicked"))
                 })
             })
             .collect()
     });
-    for r in results {
-        r?;
-    }
-    Ok((width, height))
+    let stats = results.into_iter().collect::<Result<Vec<_>, _>>()?;
+    Ok((width, height, stats))
 }
 
 fn camera_video(
@@ -571,20 +645,28 @@ fn camera_video(
     width: usize,
     height: usize,
     fps: u32,
-) -> Result<(), FormatError> {
+) -> Result<PixelStats, FormatError> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
     let mut writer = VideoWriter::create(path, width, height, fps)?;
     let grey = vec![NO_FRAME_GREY; width * height * 3];
-    let mut last: Option<(Arc<[u8]>, Vec<u8>)> = None;
+    let grey_stats = PixelStats::of(&grey);
+    let mut total = PixelStats::new();
+    let mut last: Option<(Arc<[u8]>, Vec<u8>, PixelStats)> = None;
     for ep in episodes {
         for row in &ep.rows {
             match row.frames.get(c).and_then(Option::as_ref) {
-                None => writer.push_rgb(&grey)?,
+                None => {
+                    writer.push_rgb(&grey)?;
+                    total.add(&grey_stats);
+                }
                 Some(f) => {
                     // Consecutive rows often hold the same frame: decode it once.
-                    if !last.as_ref().is_some_and(|(j, _)| Arc::ptr_eq(j, &f.jpeg)) {
+                    if !last
+                        .as_ref()
+                        .is_some_and(|(j, _, _)| Arc::ptr_eq(j, &f.jpeg))
+                    {
                         let (w, h, rgb) = jpeg_to_rgb(&ep.source, "camera frame", &f.jpeg)?;
                         if (w, h) != (width, height) {
                             return Err(FormatError::field(
@@ -593,17 +675,19 @@ fn camera_video(
                                 format!("{w}x{h}, the video is {width}x{height}"),
                             ));
                         }
-                        last = Some((f.jpeg.clone(), rgb));
+                        let stats = PixelStats::of(&rgb);
+                        last = Some((f.jpeg.clone(), rgb, stats));
                     }
-                    if let Some((_, rgb)) = &last {
+                    if let Some((_, rgb, stats)) = &last {
                         writer.push_rgb(rgb)?;
+                        total.add(stats);
                     }
                 }
             }
         }
     }
     writer.finish()?;
-    Ok(())
+    Ok(total)
 }
 
 /// A parquet file read into columns of record fields.

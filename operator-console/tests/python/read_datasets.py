@@ -88,6 +88,9 @@ def lerobot(root: pathlib.Path) -> dict:
         d = np.diff(np.array(times))
         check(np.all(np.abs(d - 1.0 / fps) <= TOLERANCE_S), f"{key}: frame times not 1/{fps} apart")
         check(abs(times[0]) <= TOLERANCE_S, f"{key}: first frame at {times[0]}")
+        img = stats[key]
+        check(np.array(img["mean"]).shape == (3, 1, 1) and img["count"] == [frames], f"{key}: stats.json")
+        check(abs(np.array(img["mean"]).mean() * 255 - np.mean(means)) < 3.0, f"{key}: stats mean vs decoded")
         videos[key] = {"frames": frames, "codec": s.codec_context.name, "mean_pixel": float(np.mean(means))}
     return {"fps": fps, "frames": n, "episodes": lengths, "tasks": tasks.column("task").to_pylist(), "videos": videos}
 
