@@ -86,11 +86,23 @@ pub fn write(
     out: &Path,
 ) -> Result<u64, FormatError> {
     let datasets = camera_datasets(e)?;
-    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    // Instruction -> (folder, episodes so far); two instructions never share a folder.
+    let mut folders: BTreeMap<String, (PathBuf, usize)> = BTreeMap::new();
     for ep in episodes {
-        let folder = out.join(task_folder(&ep.instruction));
-        std::fs::create_dir_all(&folder).map_err(io(&folder))?;
-        let n = counts.entry(ep.instruction.clone()).or_default();
+        if !folders.contains_key(&ep.instruction) {
+            let base = task_folder(&ep.instruction);
+            let mut name = base.clone();
+            let mut k = 1;
+            while folders.values().any(|(f, _)| f.ends_with(&name)) {
+                k += 1;
+                name = format!("{base}_{k}");
+            }
+            folders.insert(ep.instruction.clone(), (out.join(name), 0));
+        }
+        let Some((folder, n)) = folders.get_mut(&ep.instruction) else {
+            continue;
+        };
+        std::fs::create_dir_all(&*folder).map_err(io(folder))?;
         if *n == 0 {
             let text = serde_json::json!({
                 "instruction": ep.instruction,
