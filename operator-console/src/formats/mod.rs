@@ -96,7 +96,9 @@ pub struct ExportReport {
     pub frames: usize,
     /// Camera frames written (rows x cameras).
     pub camera_frames: usize,
+    /// Size of everything written under `out`.
     pub bytes: u64,
+    /// Wall time of the whole export, reading the sessions included.
     pub seconds: f64,
     /// Seconds of robot time the rows cover (frames / fps).
     pub recorded_s: f64,
