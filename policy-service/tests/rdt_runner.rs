@@ -7,8 +7,8 @@ use std::process::Command;
 
 use candle_core::{DType, Device, Tensor};
 use policy_service::rdt::{
-    Conditions, Frame, FrameId, ImageInput, InitialNoise, InputError, RdtError, RdtRunner,
-    RunnerConfig,
+    Conditions, Frame, FrameId, Guidance, ImageInput, InitialNoise, InputError, PrefixTarget,
+    RdtError, RdtRunner, RunnerConfig,
 };
 
 /// A tiny model with the official layout: 2 x 3 frames of 8 patches, real token widths.
@@ -381,4 +381,65 @@ fn bad_inputs_are_typed_errors() {
         input_err(runner.predict(&c)),
         InputError::Shape { what: "noise", .. }
     ));
+}
+
+/// Mean |a - b| over steps `steps` and the 14 used slots of batch item `item`.
+fn mean_err(a: &[Vec<Vec<f32>>], b: &[f32], item: usize, steps: std::ops::Range<usize>) -> f32 {
+    let n = steps.len() * 14;
+    steps
+        .flat_map(|i| (0..14).map(move |s| (i, s)))
+        .map(|(i, s)| (a[item][i][s] - b[i * 128 + s]).abs())
+        .sum::<f32>()
+        / n as f32
+}
+
+#[test]
+fn guidance_makes_the_chunk_continue_the_committed_prefix() {
+    let cfg = tiny();
+    let runner = RdtRunner::random(cfg.clone(), 5, &Device::Cpu, DType::F32).unwrap();
+    let c = inputs(&cfg, &[3, 2], 40);
+    // A smooth trajectory the random model knows nothing about: 40 steps, the first 8 committed.
+    let (steps, committed) = (40, 8);
+    let target: Vec<f32> = (0..steps * 128)
+        .map(|k| {
+            let (i, s) = (k / 128, k % 128);
+            if s < 14 {
+                0.5 * (0.1 * i as f32 + s as f32).sin()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let prefix = PrefixTarget {
+        values: &target,
+        steps,
+        committed,
+    };
+    let g = Guidance::new(&[Some(prefix), None], 64, 128, &Device::Cpu).unwrap();
+    let guided = runner
+        .predict_guided(&c, &g)
+        .unwrap()
+        .to_vec3::<f32>()
+        .unwrap();
+    let plain = runner.predict(&c).unwrap().to_vec3::<f32>().unwrap();
+
+    let committed_guided = mean_err(&guided, &target, 0, 0..committed);
+    let committed_plain = mean_err(&plain, &target, 0, 0..committed);
+    assert!(
+        committed_plain > 0.1,
+        "the model alone is far from it: {committed_plain}"
+    );
+    assert!(
+        committed_guided < 1e-5,
+        "committed steps are the prefix: {committed_guided}"
+    );
+    // The first steps after the committed ones (where the reply starts) follow it closely.
+    let next_guided = mean_err(&guided, &target, 0, committed..committed + 4);
+    let next_plain = mean_err(&plain, &target, 0, committed..committed + 4);
+    assert!(
+        next_guided < 0.3 * next_plain,
+        "the seam: {next_guided} guided vs {next_plain}"
+    );
+    // Past the prefix the chunk is the model's own; the unguided item is untouched.
+    assert_eq!(guided[1], plain[1]);
 }

@@ -189,6 +189,36 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
             ErrorKind::Decode,
             "control_hz",
         ),
+        (
+            "prefix values",
+            Box::new(|r| {
+                r.prefix = vec![0.0; 3 * 128 - 1];
+                r.prefix_steps = 3;
+            }),
+            ErrorKind::BadPrefix,
+            "prefix",
+        ),
+        (
+            "prefix committed",
+            Box::new(|r| {
+                r.prefix = vec![0.0; 3 * 128];
+                r.prefix_steps = 3;
+                r.committed_steps = 4;
+            }),
+            ErrorKind::BadPrefix,
+            "committed",
+        ),
+        (
+            // The small model's horizon is 64 steps.
+            "prefix past the horizon",
+            Box::new(|r| {
+                r.prefix = vec![0.0; 65 * 128];
+                r.prefix_steps = 65;
+                r.committed_steps = 2;
+            }),
+            ErrorKind::BadPrefix,
+            "64-step horizon",
+        ),
     ];
     for (what, edit, kind, mention) in cases {
         let mut r = good.clone();
@@ -227,6 +257,7 @@ fn each_bad_input_gets_its_error_reply_and_the_service_keeps_serving() {
     assert_eq!(by_name.get("bad_image"), Some(&4));
     assert_eq!(by_name.get("too_large"), Some(&4));
     assert_eq!(by_name.get("bad_state"), Some(&3));
+    assert_eq!(by_name.get("bad_prefix"), Some(&3));
     service.stop();
 }
 

@@ -85,6 +85,7 @@ fn reference_chunk(cfg: &ServeConfig, req: &InferenceRequest) -> Vec<f32> {
         episode_id: 0,
         state_stamp_ns: 0,
         noise_seed: req.noise_seed,
+        prefix: None,
         frames,
         decode_ns: 0,
         preprocess_ns: 0,

@@ -8,7 +8,7 @@ use crate::camera::{CameraThread, FrameStore};
 use crate::clock::{AgentClocks, Clock};
 use crate::config::{AgentConfig, BackendConfig, ConfigError, Validated};
 use crate::control::{ControlLoop, LoopLinks, LoopReport, LoopSettings};
-use crate::executor::ChunkExecutor;
+use crate::executor::{Blend, ChunkExecutor};
 use crate::inbound::{self, Admission, InboundTx, Undelivered};
 use crate::publish::{EventSink, LoopEvents, Outbox, Publisher, StatusShare, MAX_JOINTS};
 use crate::requester::{self, RequestContext, RequestStats, RequesterLinks, RequesterSettings};
@@ -221,6 +221,7 @@ impl Agent {
             max_in_flight: r.max_in_flight,
             retry_backoff: v.retry_backoff,
             noise_seed: r.noise_seed,
+            prefix: (v.executor.blend == Blend::Rtc).then(|| Arc::new(v.embodiment.clone())),
         };
         let links = RequesterLinks {
             context: context.clone(),

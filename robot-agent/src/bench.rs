@@ -366,6 +366,7 @@ pub fn declare_hold_responder(
                 episode_id: req.episode_id,
                 timings: Some(StageTimings::default()),
                 batch_size: 1,
+                ..Default::default()
             };
             let _ = query
                 .reply(query.key_expr().clone(), codec::encode(&chunk))

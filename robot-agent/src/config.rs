@@ -52,7 +52,9 @@ pub const REFERENCE: &str = r#"CONFIG FILE (TOML; unknown keys are errors; paths
                                   never delay the control thread (0 = leave as is)
 
   [executor]
-  blend = "crossfade"             replace | crossfade | ensemble (ACT temporal ensembling)
+  blend = "crossfade"             replace | crossfade | ensemble (ACT temporal ensembling) |
+                                  rtc (real-time chunking: requests carry the queue as a
+                                  committed prefix the policy continues; no blend)
   blend_steps = 8                 crossfade length in steps
   ensemble_m = 0.01               ACT weight decay m: the i-th prediction gets exp(-m*i)
   max_chunk_age_ms = 1500         reject replies whose observation is older than this
@@ -405,6 +407,7 @@ impl AgentConfig {
         let e = &self.executor;
         let blend = match e.blend {
             BlendKind::Replace => Blend::Replace,
+            BlendKind::Rtc => Blend::Rtc,
             BlendKind::Crossfade => {
                 if !(1..=1000).contains(&e.blend_steps) {
                     return Err(self.field(

@@ -9,7 +9,7 @@
 //! instead of bursting to catch up.
 
 use crate::clock::{AgentClocks, WallJumps};
-use crate::executor::{ChunkExecutor, HoldReason, Tick};
+use crate::executor::{Blend, ChunkExecutor, HoldReason, Tick};
 use crate::inbound::{InboundRx, Taken};
 use crate::mode::{self, Effect, Mode};
 use crate::publish::{LoopEvents, Outbox, Outgoing, TickRecord};
@@ -865,6 +865,11 @@ impl ControlLoop {
         if let Some(r) = &self.joints.last_reading {
             ctx.state.clone_from(&r.positions);
             ctx.state_stamp_ns = r.stamp_ns;
+        }
+        if self.executor.config().blend == Blend::Rtc {
+            ctx.prefix_steps = self
+                .executor
+                .prefix_into(ctx.state_stamp_ns, &mut ctx.prefix);
         }
         ctx.instruction_id = self.episode.instruction_id;
         ctx.instruction.clone_from(&self.episode.instruction);

@@ -28,6 +28,10 @@ pub enum Blend {
     /// ACT temporal ensembling: every step is the weighted mean of all chunks that predicted it,
     /// with weight `exp(-m * i)` for the `i`-th prediction (0 = the oldest). ACT uses m = 0.01.
     Ensemble { m: f32 },
+    /// Real-time chunking: requests carry the queue as a committed prefix
+    /// ([`ChunkExecutor::prefix_into`]); the reply starts after the committed steps, which play
+    /// from the queue untouched, and the new chunk takes over from its first step, unblended.
+    Rtc,
 }
 
 /// `blend = "..."` in the config.
@@ -37,6 +41,7 @@ pub enum BlendKind {
     Replace,
     Crossfade,
     Ensemble,
+    Rtc,
 }
 
 /// Executor settings.
@@ -233,6 +238,30 @@ impl ChunkExecutor {
             .map_or(0, |q| q.due_ns.saturating_sub(now_ns))
     }
 
+    /// The queued trajectory sampled at `stamp_ns + j * period` for j = 0, 1, ... up to the
+    /// last queued action, into `out` (`steps x dims`, command units; reused, so the control
+    /// loop does not allocate once it has grown); returns the steps. The prefix an `rtc`
+    /// request carries, on the request's own tick grid.
+    pub fn prefix_into(&mut self, stamp_ns: u64, out: &mut Vec<f32>) -> usize {
+        out.clear();
+        let Some(end) = self.queue.back().map(|q| q.due_ns) else {
+            return 0;
+        };
+        let period = self.cfg.period_ns();
+        // In place, without allocating (and nothing to do when it already is contiguous).
+        let contiguous: &[Queued] = self.queue.make_contiguous();
+        let hold = &contiguous[contiguous.len() - 1].values;
+        let mut steps = 0;
+        let mut t = stamp_ns;
+        while t <= end.saturating_add(period / 2) {
+            trajectory_at(contiguous, t, hold, &mut self.base);
+            out.extend_from_slice(&self.base);
+            steps += 1;
+            t = t.saturating_add(period);
+        }
+        steps
+    }
+
     /// Checks a reply's context and aligns, blends and queues it. `current` is the last command
     /// sent (command units), the trajectory's continuation when the queue is empty.
     pub fn accept(
@@ -295,10 +324,13 @@ impl ChunkExecutor {
         }
         let period = self.cfg.period_ns();
         let half = period / 2;
+        // Step k is for tick first_tick + k of the observation (first_tick > 0: it continues
+        // a committed prefix, whose ticks play from the queue).
+        let tick0 = chunk.first_tick as usize;
         let due = |k: usize| {
             chunk
                 .state_stamp_ns
-                .saturating_add((k as f64 * 1e9 / hz).round() as u64)
+                .saturating_add(((tick0 + k) as f64 * 1e9 / hz).round() as u64)
         };
         let steps = chunk.steps as usize;
         // A step whose slot [due - half, due + half) ended before now has passed.
@@ -309,6 +341,12 @@ impl ChunkExecutor {
         let mut old = std::mem::take(&mut self.old);
         old.clear();
         old.extend(self.queue.drain(..));
+        if self.cfg.blend == Blend::Rtc {
+            // The committed prefix: what is queued before the new chunk's first step stays.
+            let start = due(first);
+            let keep = old.partition_point(|q| q.due_ns.saturating_add(half) <= start);
+            self.queue.extend(old.drain(..keep));
+        }
         let mut base = std::mem::take(&mut self.base);
         let old_end = old.last().map(|q| q.due_ns);
         let mut blended = 0;
@@ -320,7 +358,7 @@ impl ChunkExecutor {
             let mut values = self.spare.pop().unwrap_or_default();
             values.clear();
             let (weight, count) = match self.cfg.blend {
-                Blend::Replace => {
+                Blend::Replace | Blend::Rtc => {
                     values.extend_from_slice(new);
                     (1.0, 1)
                 }

@@ -13,6 +13,7 @@ use crate::camera::FrameStore;
 use crate::publish::EventSink;
 use crate::stats::{Counters, Window};
 use schemas::codec;
+use schemas::embodiment::Embodiment;
 use schemas::messages::{
     ActionChunk, CameraImage, ErrorKind, ErrorReply, EventKind, HeaderSource, InferenceRequest,
     Severity,
@@ -42,6 +43,10 @@ pub struct RequestContext {
     pub episode_id: u64,
     /// Replies the control loop has taken off its inbound queue (accepted or rejected).
     pub chunks_handled: u64,
+    /// `rtc` only: the queue sampled on the observation's tick grid (step `j` due at
+    /// `state_stamp_ns + j / control_hz`), `prefix_steps x dims` command units.
+    pub prefix: Vec<f32>,
+    pub prefix_steps: usize,
 }
 
 /// Request statistics, read by the control loop for AgentStatus.
@@ -99,6 +104,9 @@ pub struct RequesterSettings {
     /// Longest chunk accepted, in steps: a reply longer than this is refused before it is
     /// handed to the control loop.
     pub max_chunk_steps: u32,
+    /// Real-time chunking (`blend = "rtc"`): requests carry the queue as a committed prefix,
+    /// mapped to the unified space with this embodiment.
+    pub prefix: Option<Arc<Embodiment>>,
 }
 
 /// Shared handles the requester thread works with.
@@ -147,6 +155,8 @@ struct InFlight {
     episode_id: u64,
     /// The request's observation stamp, which the reply must echo exactly.
     state_stamp_ns: u64,
+    /// The prefix steps the request committed: the reply's first tick.
+    committed_steps: u32,
 }
 
 /// How many abandoned request ids are remembered to recognise late replies.
@@ -475,6 +485,15 @@ impl Requester {
                 ),
             ));
         }
+        if chunk.first_tick != f.committed_steps {
+            return Some((
+                "first_tick",
+                format!(
+                    "first_tick {} but the request committed {} steps",
+                    chunk.first_tick, f.committed_steps
+                ),
+            ));
+        }
         if chunk.steps > self.settings.max_chunk_steps {
             return Some((
                 "too_long",
@@ -568,9 +587,31 @@ impl Requester {
         images
     }
 
+    /// The committed prefix of an `rtc` request: the queue in the unified space, and how many of
+    /// its steps run before the reply can arrive (the planned round trip plus the tick the
+    /// observation may be old, in ticks). Empty without `rtc` or with an empty queue.
+    fn prefix(&self, ctx: &RequestContext) -> (Vec<f32>, u32, u32) {
+        let Some(embodiment) = &self.settings.prefix else {
+            return (Vec::new(), 0, 0);
+        };
+        let steps = ctx.prefix_steps;
+        let dims = embodiment.dims();
+        if steps == 0 || ctx.prefix.len() != steps * dims {
+            return (Vec::new(), 0, 0);
+        }
+        let Ok(unified) = embodiment.native_to_unified_chunk(&ctx.prefix) else {
+            self.links.counters.incr("prefix_unmappable");
+            return (Vec::new(), 0, 0);
+        };
+        let ticks = self.planned_rtt().as_secs_f64() * f64::from(self.settings.control_hz);
+        let committed = (ticks.ceil() as usize + 1).min(steps);
+        (unified, steps as u32, committed as u32)
+    }
+
     fn send(&mut self, ctx: &RequestContext, instruction: String, now: Instant) {
         let id = self.next_id;
         self.next_id += 1;
+        let (prefix, prefix_steps, committed_steps) = self.prefix(ctx);
         let request = InferenceRequest {
             header: Some(self.headers.next()),
             request_id: id,
@@ -583,6 +624,9 @@ impl Requester {
             episode_id: ctx.episode_id,
             images: self.images(),
             noise_seed: self.settings.noise_seed,
+            prefix,
+            prefix_steps,
+            committed_steps,
         };
         let tx = self.reply_tx.clone();
         let guard = DoneGuard {
@@ -630,6 +674,7 @@ impl Requester {
                         instruction_id: ctx.instruction_id,
                         episode_id: ctx.episode_id,
                         state_stamp_ns: ctx.state_stamp_ns,
+                        committed_steps,
                     },
                 );
             }

@@ -355,3 +355,98 @@ fn the_watchdog_holds_and_trips_once_until_a_chunk_arrives() {
     .unwrap();
     assert_eq!(act(ex.tick(clock.now_ns())).0[0], 3.0);
 }
+
+#[test]
+fn rtc_plays_the_committed_prefix_untouched_then_the_new_chunk_unblended() {
+    let clock = FakeClock::new(T0);
+    let mut ex = ChunkExecutor::new(config(Blend::Rtc));
+    ex.start_episode(0, clock.now_ns());
+    // The old chunk: step k is 100 + k.
+    ex.accept(&chunk(1, T0, 64, |k| 100.0 + k as f32), T0, &[0.0; 14])
+        .unwrap();
+    for _ in 0..10 {
+        act(ex.tick(clock.now_ns()));
+        clock.advance(TICK);
+    }
+    // A request observed now (tick 10 of the old chunk) carries the queue as its prefix, on its
+    // own tick grid: prefix step j is old step 10 + j.
+    let stamp = clock.now_ns();
+    let mut prefix = Vec::new();
+    let steps = ex.prefix_into(stamp, &mut prefix);
+    assert_eq!(steps, 54);
+    assert_eq!(prefix.len(), 54 * 14);
+    assert_eq!((prefix[0], prefix[14 * 53]), (110.0, 163.0));
+    // The reply commits 5 ticks and arrives after 3: its step 0 is for tick 5 (value -k marks
+    // the new chunk's steps).
+    let reply = ActionChunk {
+        first_tick: 5,
+        ..chunk(2, stamp, 59, |k| -(k as f32))
+    };
+    clock.advance(TICK * 3);
+    let a = ex.accept(&reply, clock.now_ns(), &[0.0; 14]).unwrap();
+    assert_eq!((a.dropped_past, a.blended), (0, 0));
+    let mut played = Vec::new();
+    for _ in 0..6 {
+        let (v, request_id, _) = act(ex.tick(clock.now_ns()));
+        played.push((v[0], request_id));
+        clock.advance(TICK);
+    }
+    // Ticks 3 and 4 of the request are the old queue (old steps 13, 14), exactly; then the new
+    // chunk from its own first step, exactly (no blend).
+    assert_eq!(
+        played,
+        vec![
+            (113.0, 1),
+            (114.0, 1),
+            (0.0, 2),
+            (-1.0, 2),
+            (-2.0, 2),
+            (-3.0, 2)
+        ]
+    );
+}
+
+#[test]
+fn rtc_replies_that_arrive_late_switch_at_now_and_stale_ones_are_still_rejected() {
+    let clock = FakeClock::new(T0);
+    let mut ex = ChunkExecutor::new(config(Blend::Rtc));
+    ex.start_episode(0, clock.now_ns());
+    ex.set_instruction(2);
+    let ok = |c: ActionChunk| ActionChunk {
+        instruction_id: 2,
+        ..c
+    };
+    ex.accept(&ok(chunk(1, T0, 64, |k| 100.0 + k as f32)), T0, &[0.0; 14])
+        .unwrap();
+    // Committed 2 ticks, but the reply comes 6 ticks later: its steps 0..3 (ticks 2..5) have
+    // passed and are dropped; tick 6 is its step 4.
+    let reply = ActionChunk {
+        first_tick: 2,
+        ..ok(chunk(2, T0, 62, |k| -(k as f32)))
+    };
+    clock.advance(TICK * 6);
+    let a = ex.accept(&reply, clock.now_ns(), &[0.0; 14]).unwrap();
+    assert_eq!(a.dropped_past, 4);
+    assert_eq!(act(ex.tick(clock.now_ns())).0[0], -4.0);
+    let stale = ActionChunk {
+        first_tick: 2,
+        instruction_id: 1,
+        ..chunk(3, clock.now_ns(), 62, |_| 0.0)
+    };
+    assert_eq!(
+        ex.accept(&stale, clock.now_ns(), &[0.0; 14])
+            .unwrap_err()
+            .reason(),
+        "stale_instruction"
+    );
+    let misaligned = ActionChunk {
+        control_hz: 50.0,
+        ..ok(chunk(4, clock.now_ns(), 62, |_| 0.0))
+    };
+    assert_eq!(
+        ex.accept(&misaligned, clock.now_ns(), &[0.0; 14])
+            .unwrap_err()
+            .reason(),
+        "rate_mismatch"
+    );
+}

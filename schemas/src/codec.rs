@@ -231,6 +231,23 @@ wire_message!(
                 message: format!("{} is not a positive rate", m.control_hz),
             });
         }
+        check_len(
+            T,
+            "prefix",
+            m.prefix_steps as usize * crate::action_space::UNIFIED_DIM,
+            m.prefix.len(),
+        )?;
+        check_finite(T, "prefix", &m.prefix)?;
+        if m.committed_steps > m.prefix_steps {
+            return Err(DecodeError::Invalid {
+                type_name: T,
+                field: "prefix.committed_steps",
+                message: format!(
+                    "{} committed steps of a {}-step prefix",
+                    m.committed_steps, m.prefix_steps
+                ),
+            });
+        }
         if let Some(img) = m.images.iter().find(|i| i.history_index > 1) {
             return Err(DecodeError::Invalid {
                 type_name: T,

@@ -30,6 +30,7 @@ fn chunk() -> ActionChunk {
             ..Default::default()
         }),
         batch_size: 1,
+        ..Default::default()
     }
 }
 
@@ -53,6 +54,7 @@ fn request() -> InferenceRequest {
             data: vec![0xff, 0xd8, 0xff, 0xd9],
         }],
         noise_seed: 0,
+        ..Default::default()
     }
 }
 
@@ -145,6 +147,67 @@ fn every_message_round_trips() {
         data: vec![1u8, 2, 3].into(),
         format: "jpeg".into(),
     });
+}
+
+/// A request carrying a real-time-chunking prefix: 3 steps, 1 committed.
+fn request_with_prefix() -> InferenceRequest {
+    InferenceRequest {
+        prefix: (0..3 * 128).map(|i| i as f32 * 1e-3).collect(),
+        prefix_steps: 3,
+        committed_steps: 1,
+        ..request()
+    }
+}
+
+#[test]
+fn a_prefix_round_trips_and_a_request_without_one_decodes_as_before() {
+    round_trip(request_with_prefix());
+    round_trip(ActionChunk {
+        first_tick: 3,
+        guided_steps: 40,
+        ..chunk()
+    });
+    // A request as encoded before the prefix fields existed has none.
+    let plain = decode_bytes::<InferenceRequest>(&encode(&request())).unwrap();
+    assert_eq!((plain.prefix_steps, plain.committed_steps), (0, 0));
+    assert!(plain.prefix.is_empty());
+    // A chunk without the new fields starts at tick 0, unguided.
+    let back = decode_bytes::<ActionChunk>(&encode(&chunk())).unwrap();
+    assert_eq!((back.first_tick, back.guided_steps), (0, 0));
+}
+
+#[test]
+fn mis_sized_prefixes_are_typed_errors() {
+    let mut r = request_with_prefix();
+    r.prefix.pop();
+    assert!(matches!(
+        decode_bytes::<InferenceRequest>(&encode(&r)),
+        Err(DecodeError::WrongDims {
+            field: "prefix",
+            expected: 384,
+            got: 383,
+            ..
+        })
+    ));
+    let mut r = request_with_prefix();
+    r.committed_steps = 4;
+    assert!(matches!(
+        decode_bytes::<InferenceRequest>(&encode(&r)),
+        Err(DecodeError::Invalid {
+            field: "prefix.committed_steps",
+            ..
+        })
+    ));
+    let mut r = request_with_prefix();
+    r.prefix[5] = f32::NAN;
+    assert!(matches!(
+        decode_bytes::<InferenceRequest>(&encode(&r)),
+        Err(DecodeError::NonFinite {
+            field: "prefix",
+            index: 5,
+            ..
+        })
+    ));
 }
 
 #[test]

@@ -119,6 +119,7 @@ fn flood(session: zenoh::Session, stop: Arc<AtomicBool>, sent: Arc<Sent>) -> Res
             episode_id: 1,
             images: vec![],
             noise_seed: 0,
+            ..Default::default()
         })
     };
     let nan_state = request(vec![f32::NAN; 14], 25.0);

@@ -122,6 +122,7 @@ pub fn session_messages(rounds: u64) -> Vec<WireSample> {
                     ..Default::default()
                 }),
                 batch_size: 1,
+                ..Default::default()
             },
             &header,
         ));

@@ -18,6 +18,7 @@ use super::attention::CondKv;
 use super::config::RunnerConfig;
 use super::error::{check_dims, check_finite, InputError, Result};
 use super::frame_cache::{FrameCacheStats, FrameId, FrameKvCache};
+use super::guidance::Guidance;
 use super::model::{CondKind, PreparedConditions, Rdt};
 use super::scheduler::{DpmSolver, NoiseSchedule};
 use super::trace::{record, Trace};
@@ -304,10 +305,30 @@ impl RdtRunner {
 
     /// [`RdtRunner::predict`], recording `lang_cond`, `img_cond`, `state_traj`, `timesteps`,
     /// `sigmas` and `step{i}.{sample,model_input,model_output,prev_sample}`.
-    pub fn predict_traced(&self, c: &Conditions, mut trace: Option<&mut Trace>) -> Result<Tensor> {
+    pub fn predict_traced(&self, c: &Conditions, trace: Option<&mut Trace>) -> Result<Tensor> {
+        self.sample(c, None, trace)
+    }
+
+    /// [`RdtRunner::predict`] with real-time-chunking guidance: each step's x0 prediction is
+    /// pulled towards the prefix the robot executes ([`Guidance`], shaped for this batch).
+    pub fn predict_guided(&self, c: &Conditions, guidance: &Guidance) -> Result<Tensor> {
+        self.sample(c, Some(guidance), None)
+    }
+
+    fn sample(
+        &self,
+        c: &Conditions,
+        guidance: Option<&Guidance>,
+        mut trace: Option<&mut Trace>,
+    ) -> Result<Tensor> {
         let b = self.validate(c)?;
         let dt = self.dtype;
         let h = self.cfg.model.horizon;
+        if let Some(g) = guidance {
+            let d = self.cfg.model.output_dim;
+            check_dims(&g.target, "guidance target", &[Some(b), Some(h), Some(d)])?;
+            check_dims(&g.weights, "guidance weights", &[Some(b), Some(h), Some(1)])?;
+        }
         let lang = c.lang_tokens.to_dtype(dt)?;
         let lang_cond = self.lang_adaptor.forward(&lang)?;
         record(&mut trace, || "lang_cond".into(), &lang_cond);
@@ -360,6 +381,10 @@ impl RdtRunner {
             let t = Tensor::new(&[t as f32], &self.device)?;
             let out = self.model.forward_prepared(&x, &freqs, &t, &cond, None)?;
             record(&mut trace, || format!("step{i}.model_output"), &out);
+            let out = match guidance {
+                Some(g) => g.identity(&out)?,
+                None => out,
+            };
             sample = sampler.step(&out, &sample)?.to_dtype(dt)?;
             record(&mut trace, || format!("step{i}.prev_sample"), &sample);
         }

@@ -157,6 +157,7 @@ impl SimulatedRobot {
             episode_id: 1,
             images,
             noise_seed,
+            ..Default::default()
         })
     }
 }

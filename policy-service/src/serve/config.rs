@@ -186,6 +186,9 @@ pub struct BatchingSection {
     /// refused as overloaded, so one client cannot take the batch queue that all robots share
     /// (an agent has one request out, two while a chunk overlaps).
     pub max_in_flight_per_robot: usize,
+    /// Holds every batch's replies this long after the forward pass, as a slower model or link
+    /// would (latency experiments: `operator-console eval --added-latency-ms`); 0 in service.
+    pub added_latency_ms: f64,
 }
 
 impl Default for BatchingSection {
@@ -196,6 +199,7 @@ impl Default for BatchingSection {
             queue_capacity: 64,
             preprocess_workers: 2,
             max_in_flight_per_robot: 4,
+            added_latency_ms: 0.0,
         }
     }
 }
@@ -390,6 +394,12 @@ impl ServeConfig {
             return Err(field(
                 "batching.max_batch",
                 format!("{} is not in 1..=256", b.max_batch),
+            ));
+        }
+        if !(b.added_latency_ms.is_finite() && (0.0..=10_000.0).contains(&b.added_latency_ms)) {
+            return Err(field(
+                "batching.added_latency_ms",
+                format!("{} is not in [0, 10000]", b.added_latency_ms),
             ));
         }
         if !(b.max_wait_ms.is_finite() && (0.0..=10_000.0).contains(&b.max_wait_ms)) {

@@ -16,8 +16,8 @@ use crate::encoders::{
     T5Tokenizer,
 };
 use crate::rdt::{
-    self, Conditions, FrameId, ImageInput, InitialNoise, RdtError, RdtRunner, RunnerConfig,
-    RunnerOptions,
+    self, Conditions, FrameId, Guidance, ImageInput, InitialNoise, PrefixTarget, RdtError,
+    RdtRunner, RunnerConfig, RunnerOptions,
 };
 use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
@@ -350,7 +350,10 @@ impl ModelStack {
             image_encode_ns = t1.elapsed().as_nanos() as u64;
             let t2 = Instant::now();
             let conditions = self.conditions(&live, &lang, frames)?;
-            let out = self.runner.predict(&conditions)?;
+            let out = match self.guidance(&live)? {
+                Some(g) => self.runner.predict_guided(&conditions, &g)?,
+                None => self.runner.predict(&conditions)?,
+            };
             let out = out
                 .to_dtype(DType::F32)
                 .and_then(|t| t.to_vec3::<f32>())
@@ -372,6 +375,31 @@ impl ModelStack {
             language_encode_ns,
             sample_ns,
         })
+    }
+
+    /// Real-time-chunking guidance for the requests that carry a prefix (`None` when none does).
+    fn guidance(&self, requests: &[&PreparedRequest]) -> Result<Option<Guidance>, ModelError> {
+        if requests.iter().all(|r| r.prefix.is_none()) {
+            return Ok(None);
+        }
+        let cfg = self.runner.config();
+        let items: Vec<Option<PrefixTarget<'_>>> = requests
+            .iter()
+            .map(|r| {
+                r.prefix.as_ref().map(|p| PrefixTarget {
+                    values: &p.unified,
+                    steps: p.steps,
+                    committed: p.committed,
+                })
+            })
+            .collect();
+        let g = Guidance::new(
+            &items,
+            cfg.model.horizon,
+            cfg.model.output_dim,
+            &self.device,
+        )?;
+        Ok(Some(g))
     }
 
     /// The runner's batched inputs.

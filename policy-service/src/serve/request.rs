@@ -60,6 +60,13 @@ fn decode_error_kind(e: &DecodeError) -> ErrorKind {
         {
             ErrorKind::BadState
         }
+        DecodeError::NonFinite { field, .. }
+        | DecodeError::WrongDims { field, .. }
+        | DecodeError::Invalid { field, .. }
+            if field.starts_with("prefix") =>
+        {
+            ErrorKind::BadPrefix
+        }
         DecodeError::Invalid { field, .. } if field.starts_with("images") => ErrorKind::BadImage,
         _ => ErrorKind::Decode,
     }
@@ -150,12 +157,50 @@ pub struct PreparedRequest {
     pub state_stamp_ns: u64,
     /// Seed of the initial diffusion noise (never 0 here: 0 on the wire is replaced).
     pub noise_seed: u64,
+    /// Real-time chunking: the queue the robot will still execute, which the chunk continues.
+    pub prefix: Option<Prefix>,
     /// Six frames in RDT's order `[ext, right, left]` of t-1, then of t; `None` = missing camera.
     pub frames: Vec<Option<PreparedFrame>>,
     /// Protobuf decode and message checks.
     pub decode_ns: u64,
     /// Embodiment mapping and JPEG decoding.
     pub preprocess_ns: u64,
+}
+
+/// A request's committed prefix (real-time chunking), in the unified space.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prefix {
+    /// `steps x 128` row-major; step `j` is the action due at tick `j`.
+    pub unified: Vec<f32>,
+    pub steps: usize,
+    /// Leading steps that execute before the reply arrives; the reply starts after them.
+    pub committed: usize,
+}
+
+impl Prefix {
+    /// The prefix of a decoded request (the codec checked its shape), or `None` without one.
+    fn of(req: &mut InferenceRequest) -> Option<Prefix> {
+        (req.prefix_steps > 0).then(|| Prefix {
+            unified: std::mem::take(&mut req.prefix),
+            steps: req.prefix_steps as usize,
+            committed: req.committed_steps as usize,
+        })
+    }
+
+    /// Refuses a prefix the model cannot continue: longer than its horizon, or committing
+    /// every step (the reply would be empty).
+    pub fn check(&self, horizon: usize) -> Result<(), RequestError> {
+        if self.steps > horizon || self.committed >= horizon {
+            return Err(RequestError::new(
+                ErrorKind::BadPrefix,
+                format!(
+                    "prefix of {} steps ({} committed) for a model with a {horizon}-step horizon",
+                    self.steps, self.committed
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Decodes the protobuf and checks what the message can check about itself.
@@ -255,6 +300,7 @@ impl Preparer {
             ));
         }
         let frames = self.prepare_frames(&mut req, &embodiment)?;
+        let prefix = Prefix::of(&mut req);
         let header = req.header.unwrap_or_default();
         Ok(PreparedRequest {
             request_id: req.request_id,
@@ -272,6 +318,7 @@ impl Preparer {
             } else {
                 req.noise_seed
             },
+            prefix,
             frames,
             decode_ns,
             preprocess_ns: started.elapsed().as_nanos() as u64,

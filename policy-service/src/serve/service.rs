@@ -19,6 +19,7 @@ use super::request::{
     self, EmbodimentFileError, Embodiments, PreparedRequest, Preparer, RequestError,
 };
 use super::status::{policy_status, CacheCounts, ServiceInfo, ServiceStats, StatsSnapshot};
+use schemas::action_space::UNIFIED_DIM;
 use schemas::codec;
 use schemas::config_file::ConfigFileError;
 use schemas::messages::HeaderSource;
@@ -319,7 +320,11 @@ impl Shared {
             decoded.and_then(|req| {
                 request_id = req.request_id;
                 let seed = splitmix(self.seeds.fetch_add(1, Ordering::Relaxed));
-                self.preparer.prepare(req, seed, decode_ns)
+                let prepared = self.preparer.prepare(req, seed, decode_ns)?;
+                if let Some(p) = &prepared.prefix {
+                    p.check(self.model.runner_config().model.horizon)?;
+                }
+                Ok(prepared)
             })
         });
         let admitted = prepared.and_then(|request| {
@@ -383,6 +388,10 @@ impl Shared {
             }
         };
         let batch_size = batch.len() as u32;
+        let added = self.config.batching.added_latency_ms;
+        if added > 0.0 {
+            std::thread::sleep(Duration::from_secs_f64(added / 1e3));
+        }
         for (
             Queued {
                 item: job,
@@ -392,9 +401,13 @@ impl Shared {
         ) in batch.into_iter().zip(output.actions)
         {
             let r = &job.request;
+            // A chunk continuing a prefix starts after its committed steps, which the robot
+            // executes from its queue meanwhile.
+            let first = r.prefix.as_ref().map_or(0, |p| p.committed);
+            let steps = output.horizon - first;
             let native = unified.map_err(|e| model_error(&e)).and_then(|u| {
                 r.embodiment
-                    .unified_to_native_chunk(&u, output.horizon)
+                    .unified_to_native_chunk(&u[first * UNIFIED_DIM..], steps)
                     .map_err(|e| {
                         RequestError::new(
                             ErrorKind::Internal,
@@ -416,7 +429,7 @@ impl Shared {
                 model_id: self.info.model_id.clone(),
                 service_id: self.info.service_id.clone(),
                 trained: self.info.trained,
-                steps: output.horizon as u32,
+                steps: steps as u32,
                 dims: r.embodiment.dims() as u32,
                 values: native,
                 state_stamp_ns: r.state_stamp_ns,
@@ -433,6 +446,8 @@ impl Shared {
                     queue_ns: queue.as_nanos() as u64,
                 }),
                 batch_size,
+                first_tick: first as u32,
+                guided_steps: r.prefix.as_ref().map_or(0, |p| p.steps as u32),
             };
             let total_ns = job.arrived.elapsed().as_nanos() as u64;
             if let Some(t) = chunk.timings.as_mut() {

@@ -213,6 +213,7 @@ fn main() -> anyhow::Result<()> {
                         episode_id: req.episode_id,
                         timings: None,
                         batch_size: 1,
+                        ..Default::default()
                     };
                     let r = query
                         .reply(query.key_expr().clone(), codec::encode(&chunk))
