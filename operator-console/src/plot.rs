@@ -309,12 +309,31 @@ fn axes(
 
 /// A line chart with a legend in the top-right corner.
 pub fn line_chart(c: &mut Canvas, area: Rect, title: &str, x_label: &str, series: &[Series<'_>]) {
+    marked_line_chart(c, area, title, x_label, series, &[]);
+}
+
+/// [`line_chart`] with a vertical red line at each x in `marks` (events such as chunk
+/// switches), drawn under the data.
+pub fn marked_line_chart(
+    c: &mut Canvas,
+    area: Rect,
+    title: &str,
+    x_label: &str,
+    series: &[Series<'_>],
+    marks: &[f64],
+) {
     let Some(b) = bounds(series) else {
         c.text(area.x + 4, area.y + 2, title, BLACK);
         c.text(area.x + 4, area.y + 4 + GLYPH_H, "NO DATA", RED);
         return;
     };
     let map = axes(c, area, title, x_label, b);
+    let (x0, x1, y0, y1) = b;
+    for &m in marks.iter().filter(|m| (x0..=x1).contains(*m)) {
+        let (px, top) = map(m, y1);
+        let (_, bottom) = map(m, y0);
+        c.line(px, top, px, bottom, RED);
+    }
     for s in series {
         let mut prev: Option<(i32, i32)> = None;
         for &(x, y) in s.points {

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use operator_console::plot;
 use operator_console::record::{metadata_names, ChunkPolicy, SessionWriter};
-use operator_console::review::{review, JOINTS_PNG, QUEUE_DEPTH_PNG, ROUND_TRIP_PNG};
+use operator_console::review::{review, JOINTS_PNG, QUEUE_DEPTH_PNG, ROUND_TRIP_PNG, SEAMS_PNG};
 use schemas::codec::{self, WireMessage};
 use schemas::keys;
 use schemas::messages::*;
@@ -257,7 +257,7 @@ fn review_of_a_known_file() {
     assert_eq!(json["chunks"]["round_trip_ms"]["p95"], 500.0);
 
     // Plots: valid PNGs whose pixels hold the series.
-    assert_eq!(r.plots.len(), 3);
+    assert_eq!(r.plots.len(), 4);
     let joints = decode_png(&plots.join(JOINTS_PNG));
     assert!(
         joints.has(plot::BLUE) && joints.has(plot::ORANGE),
@@ -266,6 +266,84 @@ fn review_of_a_known_file() {
     assert_eq!(joints.width, 1120, "two joints side by side");
     assert!(decode_png(&plots.join(ROUND_TRIP_PNG)).has(plot::BLUE));
     assert!(decode_png(&plots.join(QUEUE_DEPTH_PNG)).has(plot::GREEN));
+}
+
+/// 4 s of 25 Hz commands on the AgileX arms from chunks that switch every 25 ticks; at the
+/// second switch `left_joint1` jumps 0.05 rad (and a gripper 0.5, which is not a revolute joint
+/// and must not count).
+#[test]
+fn seams_of_a_known_jump_are_measured_against_inside_chunks_and_plotted() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("seams.mcap");
+    let mut k = Known {
+        w: SessionWriter::create(&file, ChunkPolicy::default()).unwrap(),
+    };
+    let e = schemas::embodiment::Embodiment::builtin("agilex_aloha").unwrap();
+    let names = e.joint_names();
+    let joint1 = names.iter().position(|n| n == "left_joint1").unwrap();
+    let gripper = names.iter().position(|n| n.contains("gripper")).unwrap();
+    let period = 40 * MS;
+    for i in 0..100u64 {
+        let t = T0 + i * period;
+        let mut position: Vec<f32> = (0..names.len())
+            .map(|j| 0.2 * ((i as f32) * 0.04 + j as f32).sin())
+            .collect();
+        if i >= 50 {
+            position[joint1] += 0.05;
+            position[gripper] += 0.5;
+        }
+        k.put(
+            &keys::command(R).unwrap(),
+            i + 1,
+            t,
+            &JointCommand {
+                header: Some(Header::new(R, i + 1, t)),
+                names: names.clone(),
+                position,
+                source: CommandSource::Chunk as i32,
+                request_id: 1 + i / 25,
+                clamped: false,
+            },
+        );
+        if i % 25 == 0 {
+            k.put(
+                &keys::status(R).unwrap(),
+                i + 1,
+                t,
+                &AgentStatus {
+                    header: Some(Header::new(R, i + 1, t)),
+                    mode: Mode::Running as i32,
+                    embodiment: "agilex_aloha".into(),
+                    rate_hz: 25.0,
+                    ..Default::default()
+                },
+            );
+        }
+    }
+    k.w.finish().unwrap();
+    let plots = dir.path().join("plots");
+    let r = review(&file, Some(&plots)).unwrap();
+    let seams = &r.seams.seams;
+    assert_eq!(seams.len(), 3, "switches at ticks 25, 50, 75");
+    let dt = 0.04f64;
+    let expected = 2.0 * 0.05 / dt.powi(3);
+    let jump = seams[1].motion;
+    assert!(
+        (jump.jerk_rad_s3 - expected).abs() < 0.05 * expected,
+        "{jump:?} vs {expected} rad/s^3"
+    );
+    assert!((jump.step_rad - 0.05).abs() < 0.01, "{jump:?}: the gripper does not count");
+    for smooth in [seams[0].motion, seams[2].motion] {
+        assert!(smooth.jerk_rad_s3 < 0.05 * expected, "{smooth:?}");
+    }
+    let summary = r.seams.summary();
+    assert!(summary.within_jerk_rad_s3.unwrap().max < 0.05 * expected);
+    assert!(summary.jerk_p99_ratio.unwrap() > 20.0, "{summary:?}");
+    let text = r.to_string();
+    assert!(text.contains("seams     3 chunk switches"), "{text}");
+    assert_eq!(r.plots.len(), 4);
+    let png = decode_png(&plots.join(SEAMS_PNG));
+    assert!(png.has(plot::RED) && png.has(plot::BLUE) && png.has(plot::ORANGE));
 }
 
 /// Chunks republished with the policy service's header (robot id empty, the service's clock):

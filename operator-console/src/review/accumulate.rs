@@ -10,6 +10,7 @@ use schemas::messages::{
 };
 
 use super::report::Timed;
+use super::seams::Command;
 
 /// Something seen at a log time, before it is placed relative to the session's start.
 pub struct Stamped {
@@ -171,6 +172,10 @@ pub struct Accumulator {
     pub agent: AgentCounters,
     pub safety: Safety,
     pub joints: Joints,
+    /// Every command that reached the joints, in arrival order, for the seam metrics.
+    pub commands: Vec<Command>,
+    /// The joint names of the first command (their order in `commands`).
+    pub command_names: Vec<String>,
 }
 
 fn short_name(full: &str, prefix: &str) -> String {
@@ -272,6 +277,15 @@ impl Accumulator {
                 .map(|jc| {
                     self.safety.clamped += u64::from(jc.clamped);
                     let stamp = jc.header.as_ref().map(|h| h.stamp_ns).unwrap_or(0);
+                    if self.command_names.is_empty() {
+                        self.command_names.clone_from(&jc.names);
+                    }
+                    let from_chunk = jc.source == CommandSource::Chunk as i32;
+                    self.commands.push(Command {
+                        t_ns: if stamp > 0 { stamp } else { t },
+                        chunk: if from_chunk { jc.request_id } else { 0 },
+                        positions: jc.position.iter().map(|&p| f64::from(p)).collect(),
+                    });
                     if jc.source == CommandSource::Chunk as i32 && jc.request_id != 0 && stamp > 0 {
                         let first = self
                             .chunks

@@ -19,6 +19,7 @@
 mod accumulate;
 mod plots;
 mod report;
+pub mod seams;
 mod text;
 
 use std::path::{Path, PathBuf};
@@ -28,7 +29,9 @@ use crate::record::metadata_names;
 use crate::record::reader::{End, FileRecord, ReadError, SessionReader};
 
 use accumulate::{seconds_since, Accumulator, RoundTrips};
-pub use plots::{JOINTS_PNG, QUEUE_DEPTH_PNG, ROUND_TRIP_PNG};
+use schemas::embodiment::{Embodiment, JointKind};
+use seams::SeamReport;
+pub use plots::{JOINTS_PNG, QUEUE_DEPTH_PNG, ROUND_TRIP_PNG, SEAMS_PNG};
 pub use report::{ChunkReview, DropReview, Review, SafetyReview, Spread, Timed, TopicStats};
 
 /// A review that could not be produced.
@@ -59,16 +62,60 @@ pub fn review(path: &Path, plot_dir: Option<&Path>) -> Result<Review, ReviewErro
     }
     let trips = acc.chunks.round_trips();
     let mut out = report(path, reader.end(), &acc, &trips);
+    let (commands, period_s) = seam_commands(&acc);
+    out.seams = SeamReport::of(&commands, period_s);
     if let Some(dir) = plot_dir {
         out.plots = plots::write(
             &acc.joints.series,
             &acc.agent.queue_depth,
             &trips.rtt_ms,
+            (&commands, &out.seams),
             out.start_ns,
             dir,
         )?;
     }
     Ok(out)
+}
+
+/// The commands of the revolute joints (all joints when the embodiment is not a built-in one)
+/// and the control period, for the seam metrics.
+fn seam_commands(acc: &Accumulator) -> (Vec<seams::Command>, f64) {
+    let status = acc.agent.last_status.as_ref();
+    let embodiment = status.and_then(|s| Embodiment::builtin(&s.embodiment).ok());
+    let keep: Vec<usize> = acc
+        .command_names
+        .iter()
+        .enumerate()
+        .filter(|(_, name)| {
+            embodiment.as_ref().is_none_or(|e| {
+                e.joints
+                    .iter()
+                    .any(|j| &j.name == *name && j.kind == JointKind::Revolute)
+            })
+        })
+        .map(|(i, _)| i)
+        .collect();
+    let commands: Vec<seams::Command> = acc
+        .commands
+        .iter()
+        .filter(|c| c.positions.len() == acc.command_names.len())
+        .map(|c| seams::Command {
+            positions: keep.iter().map(|&i| c.positions[i]).collect(),
+            ..c.clone()
+        })
+        .collect();
+    let rate = status.map_or(0.0, |s| f64::from(s.rate_hz));
+    let period_s = if rate > 0.0 {
+        1.0 / rate
+    } else {
+        let gaps: Vec<u64> = commands
+            .windows(2)
+            .map(|w| w[1].t_ns.saturating_sub(w[0].t_ns))
+            .collect();
+        schemas::stats::quantiles(&gaps, &[0.5])
+            .map_or(0.0, |q| q[0] as f64 * 1e-9)
+    };
+    (commands, period_s)
 }
 
 /// The review of what `acc` gathered from `file`, which ended as `end`.
@@ -156,6 +203,7 @@ fn report(file: &Path, end: &End, acc: &Accumulator, trips: &RoundTrips) -> Revi
             interventions: agent.interventions.total,
         },
         dropped,
+        seams: SeamReport::default(),
         plots: Vec::new(),
     }
 }

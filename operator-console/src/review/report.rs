@@ -119,6 +119,8 @@ pub struct Review {
     pub starved_ticks: u64,
     pub safety: SafetyReview,
     pub dropped: DropReview,
+    /// Chunk switches against inside-chunk motion (`seams.rs`).
+    pub seams: super::seams::SeamReport,
     pub plots: Vec<PathBuf>,
 }
 

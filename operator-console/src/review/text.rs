@@ -116,6 +116,24 @@ impl fmt::Display for Review {
             "ticks     {} ({} starved)",
             self.ticks, self.starved_ticks
         )?;
+        let seams = self.seams.summary();
+        let tail = |t: Option<super::seams::Tail>, unit: &str| match t {
+            Some(t) => format!("p50 {:.3} p99 {:.3} max {:.3} {unit} (n={})", t.p50, t.p99, t.max, t.n),
+            None => "-".into(),
+        };
+        writeln!(
+            f,
+            "seams     {} chunk switches, +-{} ticks each; jerk p99 seam / inside chunks {}",
+            seams.switches,
+            self.seams.window_ticks,
+            seams
+                .jerk_p99_ratio
+                .map_or_else(|| "-".into(), |r| format!("{r:.2}"))
+        )?;
+        writeln!(f, "  seam jerk      {}", tail(seams.seam_jerk_rad_s3, "rad/s^3"))?;
+        writeln!(f, "  inside jerk    {}", tail(seams.within_jerk_rad_s3, "rad/s^3"))?;
+        writeln!(f, "  seam step      {}", tail(seams.seam_step_rad, "rad"))?;
+        writeln!(f, "  inside step    {}", tail(seams.within_step_rad, "rad"))?;
         let s = &self.safety;
         writeln!(
             f,
