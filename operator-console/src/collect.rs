@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use robot_agent::config::{AgentConfig, BackendConfig, ConfigError as AgentConfigError};
+use robot_agent::executor::BlendKind;
 use robot_agent::robot::TaskOutcome;
 use robot_agent::sim::tasks::Task;
 use robot_agent::{Agent, AgentHandle};
@@ -49,8 +50,13 @@ pub enum Driver {
     /// The simulator's scripted expert, in the agent's expert mode (demonstrations).
     Expert,
     /// A policy service listening on this loopback port, through the normal requester and
-    /// chunk executor (closed-loop evaluation); `name` is what the records say played.
-    Policy { port: u16, name: String },
+    /// chunk executor (closed-loop evaluation); `name` is what the records say played; `blend`
+    /// replaces the sim config's merge mode.
+    Policy {
+        port: u16,
+        name: String,
+        blend: Option<BlendKind>,
+    },
 }
 
 impl Driver {
@@ -255,8 +261,15 @@ fn agent_config(
             sim.expert = true;
             config.zenoh = ZenohSettings::loopback(Some(port), &[]);
         }
-        Driver::Policy { port: policy, .. } => {
+        Driver::Policy {
+            port: policy,
+            blend,
+            ..
+        } => {
             config.zenoh = ZenohSettings::loopback(Some(port), &[*policy]);
+            if let Some(blend) = blend {
+                config.executor.blend = *blend;
+            }
         }
     }
     Ok(config)

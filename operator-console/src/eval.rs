@@ -19,6 +19,9 @@ use schemas::embodiment::{Embodiment, JointKind};
 
 use crate::collect::{self, CollectError, CollectOptions, Driver, EpisodeOutcome, EpisodeRecord};
 use crate::dataset::{DatasetError, Recorded};
+use crate::review::seams::{self, SeamReport, SeamSummary};
+use crate::review::{self, ReviewError};
+use robot_agent::executor::BlendKind;
 
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
@@ -33,7 +36,20 @@ pub enum EvalError {
     Write { path: PathBuf, message: String },
     #[error("reading an episode back: {0}")]
     Episode(#[from] DatasetError),
+    #[error("reviewing an episode: {0}")]
+    Review(#[from] ReviewError),
 }
+
+/// The merge modes `--blend` takes, by their config names.
+pub const BLENDS: [(&str, BlendKind); 4] = [
+    ("replace", BlendKind::Replace),
+    ("crossfade", BlendKind::Crossfade),
+    ("ensemble", BlendKind::Ensemble),
+    ("rtc", BlendKind::Rtc),
+];
+
+/// Where the first episode's plots go (`review --plot` of it: seams.png marks the switches).
+pub const PLOTS_DIR: &str = "plots";
 
 /// One row of the table: an instruction's episodes.
 #[derive(Debug, Clone, Serialize)]
@@ -51,6 +67,8 @@ pub struct EvalRow {
     /// Of the two arms' commanded joint motion, the share of the arm the instruction names
     /// (mean over the episodes, %; lift tasks only): 50 is an instruction-blind policy.
     pub named_arm_motion_pct: Option<f64>,
+    /// Chunk switches against inside-chunk motion, pooled over the episodes.
+    pub seams: SeamSummary,
 }
 
 /// The whole evaluation.
@@ -58,6 +76,10 @@ pub struct EvalRow {
 pub struct EvalReport {
     pub model_id: String,
     pub trained: bool,
+    /// The merge mode the agents ran (`sim` config's when not given) and the latency the
+    /// service added to every reply.
+    pub blend: String,
+    pub added_latency_ms: f64,
     pub rows: Vec<EvalRow>,
     /// Every episode of every row, as listed in `index.json`.
     pub episodes: Vec<EpisodeRecord>,
@@ -68,16 +90,19 @@ pub struct EvalReport {
 pub fn run(
     mut serve: ServeConfig,
     mut episodes: CollectOptions,
+    blend: Option<BlendKind>,
     progress: impl FnMut(&EpisodeRecord),
 ) -> Result<EvalReport, EvalError> {
     let port = free_local_port().map_err(EvalError::Ports)?;
     serve.zenoh = ZenohSettings::loopback(Some(port), &[]);
     let model_id = serve.model_id();
+    let added_latency_ms = serve.batching.added_latency_ms;
     let service = Service::start(serve).map_err(|e| EvalError::Policy(e.to_string()))?;
     let trained = service.status().trained;
     episodes.driver = Driver::Policy {
         port,
         name: model_id.clone(),
+        blend,
     };
     let result = collect::run(&episodes, progress);
     service.stop();
@@ -86,14 +111,30 @@ pub fn run(
         .iter()
         .map(|r| named_arm_share(r, &episodes.out))
         .collect::<Result<Vec<_>, _>>()?;
+    let seams = records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| episode_seams(r, &episodes.out, i == 0))
+        .collect::<Result<Vec<_>, _>>()?;
     let report = EvalReport {
         model_id,
         trained,
-        rows: rows(&records, &shares),
+        blend: blend
+            .and_then(|b| BLENDS.iter().find(|(_, k)| *k == b))
+            .map_or("sim config", |(name, _)| name)
+            .to_string(),
+        added_latency_ms,
+        rows: rows(&records, &shares, &seams),
         episodes: records,
     };
     write_json(&episodes.out.join("eval.json"), &report)?;
     Ok(report)
+}
+
+/// The seam metrics of an episode (`review`'s); `plot` also writes its plots to `PLOTS_DIR`.
+fn episode_seams(record: &EpisodeRecord, dir: &Path, plot: bool) -> Result<SeamReport, EvalError> {
+    let plots = plot.then(|| dir.join(PLOTS_DIR));
+    Ok(review::review(&dir.join(&record.file), plots.as_deref())?.seams)
 }
 
 /// The named arm's share of both arms' commanded joint motion in an episode (lift tasks).
@@ -126,11 +167,11 @@ fn named_arm_share(record: &EpisodeRecord, dir: &Path) -> Result<Option<f64>, Ev
     Ok((left + right > 0.0).then(|| named / (left + right)))
 }
 
-/// An episode with its named-arm motion share.
-type Scored<'a> = (&'a EpisodeRecord, Option<f64>);
+/// An episode with its named-arm motion share and seams.
+type Scored<'a> = (&'a EpisodeRecord, Option<f64>, &'a SeamReport);
 
 /// Per instruction, in first-seen order, then an `all` row.
-fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
+fn rows(records: &[EpisodeRecord], shares: &[Option<f64>], seams: &[SeamReport]) -> Vec<EvalRow> {
     let mut by: BTreeMap<usize, (String, Vec<Scored<'_>>)> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
     for (k, r) in records.iter().enumerate() {
@@ -144,13 +185,15 @@ fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
         by.entry(i)
             .or_insert_with(|| (r.instruction.clone(), Vec::new()))
             .1
-            .push((r, shares.get(k).copied().flatten()));
+            .push((r, shares.get(k).copied().flatten(), &seams[k]));
     }
     let mut out: Vec<EvalRow> = by.into_values().map(|(i, rs)| row(i, &rs)).collect();
     if out.len() > 1 {
-        let all: Vec<_> = records
+        let all: Vec<Scored<'_>> = records
             .iter()
-            .zip(shares.iter().copied().chain(std::iter::repeat(None)))
+            .zip(shares)
+            .zip(seams)
+            .map(|((r, s), m)| (r, *s, m))
             .collect();
         out.push(row("all".into(), &all));
     }
@@ -158,8 +201,16 @@ fn rows(records: &[EpisodeRecord], shares: &[Option<f64>]) -> Vec<EvalRow> {
 }
 
 fn row(instruction: String, scored: &[Scored<'_>]) -> EvalRow {
-    let rs: Vec<&EpisodeRecord> = scored.iter().map(|(r, _)| *r).collect();
-    let shares: Vec<f64> = scored.iter().filter_map(|(_, s)| *s).collect();
+    let rs: Vec<&EpisodeRecord> = scored.iter().map(|(r, _, _)| *r).collect();
+    let shares: Vec<f64> = scored.iter().filter_map(|(_, s, _)| *s).collect();
+    let seam_list: Vec<seams::Seam> = scored
+        .iter()
+        .flat_map(|(_, _, m)| m.seams.iter().copied())
+        .collect();
+    let within: Vec<seams::Motion> = scored
+        .iter()
+        .flat_map(|(_, _, m)| m.within.iter().copied())
+        .collect();
     let n = rs.len().max(1) as f64;
     let pct = |o: EpisodeOutcome| 100.0 * rs.iter().filter(|r| r.outcome == o).count() as f64 / n;
     let mut times: Vec<f64> = rs
@@ -185,6 +236,7 @@ fn row(instruction: String, scored: &[Scored<'_>]) -> EvalRow {
         starved_ticks: rs.iter().map(|r| r.starved_ticks).sum(),
         named_arm_motion_pct: (!shares.is_empty())
             .then(|| 100.0 * shares.iter().sum::<f64>() / shares.len() as f64),
+        seams: seams::summarize(&seam_list, &within),
     }
 }
 
@@ -200,12 +252,16 @@ fn write_json(path: &Path, report: &EvalReport) -> Result<(), EvalError> {
 impl std::fmt::Display for EvalReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let weights = if self.trained { "TRAINED" } else { "RANDOM" };
-        writeln!(f, "eval of {} ({weights} weights)", self.model_id)?;
         writeln!(
             f,
-            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | starved ticks | named arm % of motion |"
+            "eval of {} ({weights} weights), blend {}, added latency {} ms",
+            self.model_id, self.blend, self.added_latency_ms
         )?;
-        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(
+            f,
+            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | starved ticks | named arm % of motion | seam jerk p50 / p99 rad/s^3 | inside-chunk jerk p99 rad/s^3 | seam p99 / inside p99 |"
+        )?;
+        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
         for r in &self.rows {
             let t = r
                 .median_time_to_success_s
@@ -213,9 +269,20 @@ impl std::fmt::Display for EvalReport {
             let arm = r
                 .named_arm_motion_pct
                 .map_or_else(|| "-".to_string(), |p| format!("{p:.0}"));
+            let s = &r.seams;
+            let seam = s.seam_jerk_rad_s3.map_or_else(
+                || "-".to_string(),
+                |t| format!("{:.1} / {:.1}", t.p50, t.p99),
+            );
+            let inside = s
+                .within_jerk_rad_s3
+                .map_or_else(|| "-".to_string(), |t| format!("{:.1}", t.p99));
+            let ratio = s
+                .jerk_p99_ratio
+                .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
             writeln!(
                 f,
-                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {} | {arm} |",
+                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {} | {arm} | {seam} | {inside} | {ratio} |",
                 r.instruction,
                 r.episodes,
                 r.success_pct,

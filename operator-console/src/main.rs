@@ -121,6 +121,13 @@ struct EvalArgs {
     /// Seconds before an episode that has not succeeded ends as timed_out.
     #[arg(long, value_name = "SECONDS", default_value_t = 20.0)]
     time_limit_s: f64,
+    /// The agents' merge mode (default: the sim config's); `rtc` sends the queue as a committed
+    /// prefix that the policy continues.
+    #[arg(long, value_parser = ["replace", "crossfade", "ensemble", "rtc"])]
+    blend: Option<String>,
+    /// Latency the policy service adds to every reply (ms), as a slower model or link would.
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    added_latency_ms: f64,
 }
 
 #[derive(Args)]
@@ -692,12 +699,19 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
 fn eval(args: EvalArgs) -> anyhow::Result<()> {
     use operator_console::collect;
     log_to_stderr();
-    let serve = match &args.policy_config {
+    let mut serve = match &args.policy_config {
         Some(path) => policy_service::serve::ServeConfig::load(path)?,
         None => {
             policy_service::serve::ServeConfig::random("eval", policy_service::serve::small::NAME)
         }
     };
+    serve.batching.added_latency_ms = args.added_latency_ms;
+    let blend = args.blend.as_deref().and_then(|b| {
+        operator_console::eval::BLENDS
+            .iter()
+            .find(|(name, _)| *name == b)
+            .map(|(_, k)| *k)
+    });
     let time_limit = Duration::try_from_secs_f64(args.time_limit_s)
         .with_context(|| format!("--time-limit-s {}", args.time_limit_s))?;
     let episodes = collect::CollectOptions {
@@ -714,7 +728,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let total = episodes.tasks.len() as u64 * episodes.episodes_per_task;
     let mut done = 0;
     let report =
-        operator_console::eval::run(serve, episodes, |r| {
+        operator_console::eval::run(serve, episodes, blend, |r| {
             done += 1;
             println!(
             "[{done}/{total}] {} seed {}: {} ({:.1} s, {} safety interventions, {} starved ticks)",

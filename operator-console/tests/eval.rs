@@ -21,8 +21,15 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
         time_limit: Duration::from_secs(6),
         hold: Duration::from_millis(500),
     };
-    let serve = ServeConfig::random("eval-test", policy_service::serve::small::NAME);
-    let report = operator_console::eval::run(serve, episodes, |_| {}).unwrap();
+    let mut serve = ServeConfig::random("eval-test", policy_service::serve::small::NAME);
+    // Real-time chunking under added latency: the agent sends its queue as a committed prefix.
+    serve.batching.added_latency_ms = 150.0;
+    let rtc = Some(robot_agent::executor::BlendKind::Rtc);
+    let report = operator_console::eval::run(serve, episodes, rtc, |_| {}).unwrap();
+    assert_eq!(
+        (report.blend.as_str(), report.added_latency_ms),
+        ("rtc", 150.0)
+    );
     assert!(!report.trained);
     assert_eq!(report.model_id, "small-random");
     assert_eq!(report.episodes.len(), 1);
@@ -43,11 +50,32 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
 
     // The policy's chunks are in the episode's recording; eval.json lists the episode.
     let bytes = std::fs::read(dir.path().join(&e.file)).unwrap();
-    let chunks = mcap::MessageStream::new(&bytes)
+    let chunks: Vec<schemas::messages::ActionChunk> = mcap::MessageStream::new(&bytes)
         .unwrap()
-        .filter(|m| m.as_ref().unwrap().channel.topic.ends_with("/chunk"))
-        .count();
-    assert!(chunks > 0, "no chunk reached the agent");
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic.ends_with("/chunk"))
+        .map(|m| schemas::codec::decode_bytes(&m.data).unwrap())
+        .collect();
+    assert!(
+        chunks.len() > 1,
+        "{} chunks reached the agent",
+        chunks.len()
+    );
+    // The first request had an empty queue; later ones continued a committed prefix, which
+    // covers at least the 150 ms the service adds (4 ticks at 25 Hz).
+    assert_eq!(chunks[0].first_tick, 0);
+    let continued: Vec<_> = chunks[1..].iter().filter(|c| c.guided_steps > 0).collect();
+    assert!(!continued.is_empty(), "{chunks:?}");
+    assert!(continued
+        .iter()
+        .all(|c| c.first_tick >= 4 && c.steps == 64 - c.first_tick));
+    // Seams were measured at the switches, and the first episode's plots marked them.
+    let seams = &report.rows[0].seams;
+    assert!(
+        seams.switches > 0 && seams.seam_jerk_rad_s3.is_some(),
+        "{seams:?}"
+    );
+    assert!(dir.path().join("plots").join("seams.png").exists());
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["episodes"].as_array().unwrap().len(), 1);

@@ -332,7 +332,10 @@ fn seams_of_a_known_jump_are_measured_against_inside_chunks_and_plotted() {
         (jump.jerk_rad_s3 - expected).abs() < 0.05 * expected,
         "{jump:?} vs {expected} rad/s^3"
     );
-    assert!((jump.step_rad - 0.05).abs() < 0.01, "{jump:?}: the gripper does not count");
+    assert!(
+        (jump.step_rad - 0.05).abs() < 0.01,
+        "{jump:?}: the gripper does not count"
+    );
     for smooth in [seams[0].motion, seams[2].motion] {
         assert!(smooth.jerk_rad_s3 < 0.05 * expected, "{smooth:?}");
     }

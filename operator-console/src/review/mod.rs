@@ -29,10 +29,10 @@ use crate::record::metadata_names;
 use crate::record::reader::{End, FileRecord, ReadError, SessionReader};
 
 use accumulate::{seconds_since, Accumulator, RoundTrips};
-use schemas::embodiment::{Embodiment, JointKind};
-use seams::SeamReport;
 pub use plots::{JOINTS_PNG, QUEUE_DEPTH_PNG, ROUND_TRIP_PNG, SEAMS_PNG};
 pub use report::{ChunkReview, DropReview, Review, SafetyReview, Spread, Timed, TopicStats};
+use schemas::embodiment::{Embodiment, JointKind};
+use seams::SeamReport;
 
 /// A review that could not be produced.
 #[derive(Debug, thiserror::Error)]
@@ -112,8 +112,7 @@ fn seam_commands(acc: &Accumulator) -> (Vec<seams::Command>, f64) {
             .windows(2)
             .map(|w| w[1].t_ns.saturating_sub(w[0].t_ns))
             .collect();
-        schemas::stats::quantiles(&gaps, &[0.5])
-            .map_or(0.0, |q| q[0] as f64 * 1e-9)
+        schemas::stats::quantiles(&gaps, &[0.5]).map_or(0.0, |q| q[0] as f64 * 1e-9)
     };
     (commands, period_s)
 }

@@ -119,7 +119,9 @@ impl SeamReport {
         let dt = self.period_s;
         let w = WINDOW_TICKS;
         let n = run.len();
-        let switches: Vec<usize> = (1..n).filter(|&i| run[i].chunk != run[i - 1].chunk).collect();
+        let switches: Vec<usize> = (1..n)
+            .filter(|&i| run[i].chunk != run[i - 1].chunk)
+            .collect();
         // The motion of the differences whose stencils touch ticks [lo, hi], optionally only
         // those that stay within one chunk.
         let window = |lo: usize, hi: usize, one_chunk: bool| -> Motion {
@@ -192,7 +194,9 @@ pub fn summarize(seams: &[Seam], within: &[Motion]) -> SeamSummary {
 
 /// Whether `b` is the tick after `a` in one run: both from chunks, no gap.
 fn continues(a: &Command, b: &Command, gap_ns: u64) -> bool {
-    a.chunk != 0 && b.chunk != 0 && b.t_ns.saturating_sub(a.t_ns) <= gap_ns
+    a.chunk != 0
+        && b.chunk != 0
+        && b.t_ns.saturating_sub(a.t_ns) <= gap_ns
         && a.positions.len() == b.positions.len()
 }
 

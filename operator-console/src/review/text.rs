@@ -118,7 +118,10 @@ impl fmt::Display for Review {
         )?;
         let seams = self.seams.summary();
         let tail = |t: Option<super::seams::Tail>, unit: &str| match t {
-            Some(t) => format!("p50 {:.3} p99 {:.3} max {:.3} {unit} (n={})", t.p50, t.p99, t.max, t.n),
+            Some(t) => format!(
+                "p50 {:.3} p99 {:.3} max {:.3} {unit} (n={})",
+                t.p50, t.p99, t.max, t.n
+            ),
             None => "-".into(),
         };
         writeln!(
@@ -130,8 +133,16 @@ impl fmt::Display for Review {
                 .jerk_p99_ratio
                 .map_or_else(|| "-".into(), |r| format!("{r:.2}"))
         )?;
-        writeln!(f, "  seam jerk      {}", tail(seams.seam_jerk_rad_s3, "rad/s^3"))?;
-        writeln!(f, "  inside jerk    {}", tail(seams.within_jerk_rad_s3, "rad/s^3"))?;
+        writeln!(
+            f,
+            "  seam jerk      {}",
+            tail(seams.seam_jerk_rad_s3, "rad/s^3")
+        )?;
+        writeln!(
+            f,
+            "  inside jerk    {}",
+            tail(seams.within_jerk_rad_s3, "rad/s^3")
+        )?;
         writeln!(f, "  seam step      {}", tail(seams.seam_step_rad, "rad"))?;
         writeln!(f, "  inside step    {}", tail(seams.within_step_rad, "rad"))?;
         let s = &self.safety;
