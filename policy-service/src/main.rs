@@ -139,6 +139,13 @@ enum Command {
         /// Timed batches per size of RDT-170M in the batch table (0 skips its rows).
         #[arg(long, default_value_t = 0)]
         rdt170m_batch_rounds: usize,
+        /// Timed rounds of the prefix table: one request at a time without and with a
+        /// real-time-chunking prefix (small model; 0 skips the table).
+        #[arg(long, default_value_t = 10)]
+        prefix_rounds: usize,
+        /// A policy.toml whose model the prefix table times instead of the small random one.
+        #[arg(long, value_name = "FILE")]
+        prefix_policy: Option<std::path::PathBuf>,
     },
 }
 
@@ -394,6 +401,8 @@ fn main() -> anyhow::Result<ExitCode> {
             batch_sizes,
             batch_rounds,
             rdt170m_batch_rounds,
+            prefix_rounds,
+            prefix_policy,
         } => {
             let opts = BenchServeOptions {
                 robots,
@@ -408,6 +417,8 @@ fn main() -> anyhow::Result<ExitCode> {
                 },
                 batch_rounds,
                 rdt170m_batch_rounds,
+                prefix_rounds,
+                prefix_policy: prefix_policy.map(|p| ServeConfig::load(&p)).transpose()?,
                 ..BenchServeOptions::default()
             };
             bench_serve::run(&opts, json, &mut std::io::stdout().lock())?;

@@ -16,7 +16,7 @@
 use super::client::{self, ClientError};
 use super::config::ServeConfig;
 use super::model::{ModelError, ModelStack};
-use super::request::{EmbodimentFileError, Embodiments, PreparedRequest, Preparer};
+use super::request::{EmbodimentFileError, Embodiments, Prefix, PreparedRequest, Preparer};
 use super::service::{ServeError, Service};
 use schemas::codec;
 use schemas::embodiment::{Embodiment, EmbodimentError};
@@ -209,6 +209,10 @@ pub struct BenchServeOptions {
     pub batch_rounds: usize,
     /// Timed batches per size for RDT-170M (0 skips its batch rows).
     pub rdt170m_batch_rounds: usize,
+    /// Timed rounds of the prefix table (0 skips it).
+    pub prefix_rounds: usize,
+    /// The model of the prefix table (default: the small one with random weights).
+    pub prefix_policy: Option<ServeConfig>,
 }
 
 impl Default for BenchServeOptions {
@@ -224,6 +228,8 @@ impl Default for BenchServeOptions {
             batch_sizes: vec![1, 2, 4, 8],
             batch_rounds: 5,
             rdt170m_batch_rounds: 0,
+            prefix_rounds: 10,
+            prefix_policy: None,
         }
     }
 }
@@ -408,7 +414,123 @@ pub fn run(
             }
         }
     }
+    if opts.prefix_rounds > 0 {
+        let cfg = opts
+            .prefix_policy
+            .clone()
+            .unwrap_or_else(|| ServeConfig::random("bench-small", super::small::NAME));
+        let row = prefix_row(&cfg, opts)?;
+        if json {
+            writeln!(out, "{}", serde_json::to_string(&row).unwrap_or_default())?;
+        } else {
+            writeln!(out, "\n{}\n{}", prefix_header(), format_prefix_row(&row))?;
+        }
+        out.flush()?;
+    }
     Ok(rows)
+}
+
+/// The prefix table's row: one request at a time through [`ModelStack::run_batch`], the same
+/// request without a prefix and with a real-time-chunking prefix (40 steps of the previous
+/// chunk, 5 committed: guided sampling), in alternating order, frames already cached (the
+/// guidance changes only the sampling loop; fresh frames would add the same image time to both).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PrefixRow {
+    pub model: String,
+    pub rounds: usize,
+    pub plain_p50_ms: f64,
+    pub guided_p50_ms: f64,
+    pub plain_sample_p50_ms: f64,
+    pub guided_sample_p50_ms: f64,
+    /// `guided_p50_ms / plain_p50_ms`.
+    pub ratio: f64,
+}
+
+fn prefix_row(cfg: &ServeConfig, opts: &BenchServeOptions) -> Result<PrefixRow, BenchServeError> {
+    let model = ModelStack::load(cfg)?;
+    let preparer = Preparer::new(
+        Embodiments::load(&cfg.embodiments)?,
+        cfg.limits.clone(),
+        model.image_preprocessor().clone(),
+        cfg.caches.frames,
+    );
+    let mut robot = SimulatedRobot::new("prefix", "agilex_aloha", opts.width, opts.height)?;
+    let horizon = model.runner_config().model.horizon;
+    let steps = 40.min(horizon - 1);
+    let mut previous: Option<Vec<f32>> = None;
+    let (mut plain, mut guided, mut plain_s, mut guided_s) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for round in 0..=opts.prefix_rounds {
+        let req = robot.next_request(INSTRUCTION, 1 + round as u64)?;
+        let p = preparer
+            .prepare(req, 1, 0)
+            .map_err(|e| BenchServeError::Request(e.message))?;
+        let mut g = p.clone();
+        g.prefix = previous.take().map(|chunk| Prefix {
+            unified: chunk[..steps * schemas::action_space::UNIFIED_DIM].to_vec(),
+            steps,
+            committed: 5,
+        });
+        // Untimed: fills the frame caches, and gives the next round its prefix.
+        let warm = model.run_batch(&[&p])?;
+        let chunk = warm.actions.into_iter().next().and_then(|a| a.ok());
+        let time = |r: &PreparedRequest| -> Result<(u64, u64), BenchServeError> {
+            let t = Instant::now();
+            let out = model.run_batch(&[r])?;
+            Ok((t.elapsed().as_nanos() as u64, out.sample_ns))
+        };
+        if round > 0 && g.prefix.is_some() {
+            let mut order = [(&p, false), (&g, true)];
+            if round % 2 == 1 {
+                order.reverse();
+            }
+            for (r, is_guided) in order {
+                let (wall, sample) = time(r)?;
+                if is_guided {
+                    guided.push(wall);
+                    guided_s.push(sample);
+                } else {
+                    plain.push(wall);
+                    plain_s.push(sample);
+                }
+            }
+        }
+        previous = chunk;
+    }
+    let p50 = |v: &mut Vec<u64>| {
+        v.sort_unstable();
+        ms_at(v, 0.5)
+    };
+    let (plain_p50_ms, guided_p50_ms) = (p50(&mut plain), p50(&mut guided));
+    Ok(PrefixRow {
+        model: cfg.model_id(),
+        rounds: plain.len(),
+        plain_p50_ms,
+        guided_p50_ms,
+        plain_sample_p50_ms: p50(&mut plain_s),
+        guided_sample_p50_ms: p50(&mut guided_s),
+        ratio: guided_p50_ms / plain_p50_ms.max(1e-9),
+    })
+}
+
+fn prefix_header() -> String {
+    format!(
+        "{:<16} {:>6} {:>12} {:>12} {:>13} {:>13} {:>8}",
+        "model", "rounds", "plain p50", "guided p50", "plain sample", "guided sample", "ratio"
+    )
+}
+
+fn format_prefix_row(r: &PrefixRow) -> String {
+    format!(
+        "{:<16} {:>6} {:>12.2} {:>12.2} {:>13.2} {:>13.2} {:>7.3}x",
+        r.model,
+        r.rounds,
+        r.plain_p50_ms,
+        r.guided_p50_ms,
+        r.plain_sample_p50_ms,
+        r.guided_sample_p50_ms,
+        r.ratio
+    )
 }
 
 /// One row of the batch table: [`ModelStack::run_batch`] on full batches of one size.
