@@ -417,7 +417,7 @@ fn guidance_makes_the_chunk_continue_the_committed_prefix() {
     };
     let g = Guidance::new(&[Some(prefix), None], 64, 128, &Device::Cpu).unwrap();
     let guided = runner
-        .predict_guided(&c, &g)
+        .predict_guided(&c, &g, None)
         .unwrap()
         .to_vec3::<f32>()
         .unwrap();
@@ -442,4 +442,59 @@ fn guidance_makes_the_chunk_continue_the_committed_prefix() {
     );
     // Past the prefix the chunk is the model's own; the unguided item is untouched.
     assert_eq!(guided[1], plain[1]);
+}
+
+/// The vector-Jacobian form's gradient is the network's: `u . J^T v` equals the central finite
+/// difference `v . (f(x + e u) - f(x - e u)) / 2e` of the same differentiable forward.
+#[test]
+fn the_guidance_vjp_matches_finite_differences() {
+    use policy_service::train::model::GradNet;
+    let cfg = tiny();
+    let file = tmp("vjp.safetensors");
+    RdtRunner::init_weights(cfg.clone(), 9, &file).unwrap();
+    let net = GradNet::from_file(&cfg, &file, &Device::Cpu).unwrap();
+    let c = inputs(&cfg, &[3], 60);
+    let ImageInput::Tokens(img) = &c.images else {
+        unreachable!()
+    };
+    let freqs = c.ctrl_freqs.to_vec1::<f32>().unwrap();
+    let cond = net
+        .conditions(
+            &c.lang_tokens,
+            c.lang_mask.as_ref().unwrap(),
+            img,
+            &c.state,
+            &c.action_mask,
+            freqs,
+        )
+        .unwrap();
+    let x = randn(&[1, 64, 128], 61);
+    let v = randn(&[1, 64, 128], 62);
+    let u = randn(&[1, 64, 128], 63);
+    let t = 400.0;
+    let (_, jt_v) = net.x0_vjp(&cond, &x, t, |_| Ok(v.clone())).unwrap();
+    let dot = |a: &Tensor, b: &Tensor| {
+        (a * b)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64
+    };
+    let analytic = dot(&u, &jt_v);
+    let e = 1e-2;
+    let at = |s: f64| {
+        let xs = (&x + (&u * s).unwrap()).unwrap();
+        net.x0_vjp(&cond, &xs, t, |x0| x0.zeros_like()).unwrap().0
+    };
+    let numeric = (dot(&v, &at(e)) - dot(&v, &at(-e))) / (2.0 * e);
+    assert!(
+        analytic.abs() > 1e-3,
+        "a gradient that says something: {analytic}"
+    );
+    assert!(
+        (analytic - numeric).abs() < 0.02 * analytic.abs().max(numeric.abs()),
+        "J^T v {analytic} vs finite differences {numeric}"
+    );
+    std::fs::remove_file(&file).ok();
 }

@@ -88,3 +88,52 @@ fn a_prefixed_request_gets_a_chunk_that_starts_after_the_committed_steps_and_con
     assert_eq!(again.values, plain.values);
     service.stop();
 }
+
+/// `rtc_guidance = "vjp"` on a checkpoint: the service loads the differentiable copy and serves
+/// prefixed requests through it, starting after the committed steps.
+#[test]
+fn the_vjp_form_serves_prefixed_requests_from_a_checkpoint() {
+    let weights =
+        std::env::temp_dir().join(format!("rdt-rtc-vjp-{}.safetensors", std::process::id()));
+    policy_service::rdt::RdtRunner::init_weights(
+        policy_service::serve::small::runner_config(),
+        3,
+        &weights,
+    )
+    .unwrap();
+    let mut cfg = small_config("rtc-vjp", PORT + 1);
+    cfg.model.random_weights = false;
+    cfg.model.weights = Some(weights.clone());
+    cfg.model.rtc_guidance = policy_service::rdt::GuidanceForm::Vjp;
+    cfg.vision.seed = Some(1);
+    cfg.language.seed = Some(2);
+    let (service, session) = start_with_client(cfg, PORT + 1);
+    let mut robot = SimulatedRobot::new("r1", "agilex_aloha", 160, 120).unwrap();
+    let plain = robot.next_request("lift the red cube", 11).unwrap();
+    let prefix = plain_prefix(&robot.embodiment, 30);
+    let req = schemas::messages::InferenceRequest {
+        prefix,
+        prefix_steps: 30,
+        committed_steps: 4,
+        ..plain
+    };
+    let c = client::infer(&session, schemas::keys::ANY_POLICY_INFER, &req, TIMEOUT)
+        .unwrap()
+        .chunk;
+    assert_eq!((c.first_tick, c.steps, c.guided_steps), (4, 60, 30));
+    assert!(c.values.iter().all(|v| v.is_finite()));
+    service.stop();
+    std::fs::remove_file(&weights).ok();
+}
+
+/// `steps` ticks of the embodiment's home command, in the unified space.
+fn plain_prefix(e: &schemas::embodiment::Embodiment, steps: usize) -> Vec<f32> {
+    let home: Vec<f32> = e
+        .joints
+        .iter()
+        .zip(e.home_state())
+        .map(|(j, h)| j.state_to_command(h))
+        .collect();
+    let native: Vec<f32> = (0..steps).flat_map(|_| home.iter().copied()).collect();
+    e.native_to_unified_chunk(&native).unwrap()
+}

@@ -529,6 +529,8 @@ listen = ["tcp/127.0.0.1:0"]
         assert_eq!(v.executor.blend, Blend::Crossfade { steps: 8 });
         assert_eq!(v.status_every_ticks, 6);
         assert_eq!(v.service, None);
+        let rtc = parse(&format!("{GOOD}[executor]\nblend = \"rtc\"\n")).unwrap();
+        assert_eq!(rtc.executor.blend, Blend::Rtc);
     }
 
     #[test]

@@ -14,8 +14,10 @@
 use schemas::stats::nearest_rank;
 use serde::Serialize;
 
-/// Ticks either side of a switch that belong to its seam window (at 25 Hz, 160 ms).
-pub const WINDOW_TICKS: usize = 4;
+/// Ticks either side of a switch that belong to its seam window (at 25 Hz, 80 ms): every
+/// difference whose stencil spans the switch touches it, and chunks that switch every 0.4 s
+/// (a 400 ms round trip) still leave inside-chunk windows between their seams.
+pub const WINDOW_TICKS: usize = 2;
 
 /// One tick's command as the metrics need it.
 #[derive(Debug, Clone, PartialEq)]

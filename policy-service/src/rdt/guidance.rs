@@ -6,8 +6,9 @@
 //! moves the network's x0 prediction towards that target with RTC's soft mask `W`: 1 on the
 //! committed steps, decaying exponentially over the rest of the overlap, 0 after it. RDT predicts
 //! x0 (`prediction_type = sample`), so the guidance acts on the prediction before the solver
-//! step; with the identity Jacobian (`J = I`) it is `x0 + W (Y - x0)`, which costs a few
-//! element-wise operations per step.
+//! step. Two forms: with the identity Jacobian (`J = I`) it is `x0 + W (Y - x0)`, a few
+//! element-wise operations per step; with the true Jacobian `J = d x0 / d x_t` it is
+//! `x0 + J^T (W (Y - x0))`, one backward pass through the network per step ([`VjpGuide`]).
 
 use candle_core::{Device, Tensor};
 
@@ -31,6 +32,25 @@ pub fn soft_mask(horizon: usize, committed: usize, overlap: usize) -> Vec<f32> {
             }
         })
         .collect()
+}
+
+/// The guidance form `[model] rtc_guidance` selects.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GuidanceForm {
+    /// `x0 + W (Y - x0)`.
+    #[default]
+    Identity,
+    /// `x0 + J^T (W (Y - x0))` through a differentiable forward.
+    Vjp,
+}
+
+/// The vector-Jacobian form's x0: the fused inference layers have no backward pass, so a
+/// differentiable forward of the same network computes the prediction and its gradient.
+pub trait VjpGuide {
+    /// `x0 + J^T (W (Y - x0))` at noisy actions `x_t` (B, horizon, action_dim) and training
+    /// timestep `t`, `J = d x0 / d x_t`.
+    fn guided_x0(&self, x_t: &Tensor, t: usize, guidance: &Guidance) -> Result<Tensor>;
 }
 
 /// What a batch's chunks should continue, per item (items without a prefix have zero weights).
@@ -83,10 +103,15 @@ impl Guidance {
 
     /// The identity-Jacobian guidance on an x0 prediction: `x0 + W (Y - x0)`.
     pub fn identity(&self, x0: &Tensor) -> Result<Tensor> {
+        Ok((x0 + self.residual(x0)?)?)
+    }
+
+    /// `W (Y - x0)`: what the guidance pulls towards, in `x0`'s dtype.
+    pub fn residual(&self, x0: &Tensor) -> candle_core::Result<Tensor> {
         let dt = x0.dtype();
         let y = self.target.to_dtype(dt)?;
         let w = self.weights.to_dtype(dt)?;
-        Ok((x0 + (y - x0)?.broadcast_mul(&w)?)?)
+        (y - x0)?.broadcast_mul(&w)
     }
 }
 

@@ -29,7 +29,7 @@ pub use crate::weights::{StateDict, WeightsError};
 pub use config::{AdaptorKind, NormKind, RdtConfig, RunnerConfig, SchedulerConfig};
 pub use error::{InputError, RdtError};
 pub use frame_cache::{FrameCacheStats, FrameId};
-pub use guidance::{Guidance, PrefixTarget};
+pub use guidance::{Guidance, GuidanceForm, PrefixTarget, VjpGuide};
 pub use model::Rdt;
 pub use runner::{Conditions, Frame, ImageInput, InitialNoise, RdtRunner, RunnerOptions};
 pub use trace::Trace;

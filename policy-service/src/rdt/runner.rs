@@ -18,7 +18,7 @@ use super::attention::CondKv;
 use super::config::RunnerConfig;
 use super::error::{check_dims, check_finite, InputError, Result};
 use super::frame_cache::{FrameCacheStats, FrameId, FrameKvCache};
-use super::guidance::Guidance;
+use super::guidance::{Guidance, VjpGuide};
 use super::model::{CondKind, PreparedConditions, Rdt};
 use super::scheduler::{DpmSolver, NoiseSchedule};
 use super::trace::{record, Trace};
@@ -310,21 +310,27 @@ impl RdtRunner {
     }
 
     /// [`RdtRunner::predict`] with real-time-chunking guidance: each step's x0 prediction is
-    /// pulled towards the prefix the robot executes ([`Guidance`], shaped for this batch).
-    pub fn predict_guided(&self, c: &Conditions, guidance: &Guidance) -> Result<Tensor> {
-        self.sample(c, Some(guidance), None)
+    /// pulled towards the prefix the robot executes ([`Guidance`], shaped for this batch), with
+    /// the identity Jacobian, or with the true one when `vjp` computes the prediction.
+    pub fn predict_guided(
+        &self,
+        c: &Conditions,
+        guidance: &Guidance,
+        vjp: Option<&dyn VjpGuide>,
+    ) -> Result<Tensor> {
+        self.sample(c, Some((guidance, vjp)), None)
     }
 
     fn sample(
         &self,
         c: &Conditions,
-        guidance: Option<&Guidance>,
+        guidance: Option<(&Guidance, Option<&dyn VjpGuide>)>,
         mut trace: Option<&mut Trace>,
     ) -> Result<Tensor> {
         let b = self.validate(c)?;
         let dt = self.dtype;
         let h = self.cfg.model.horizon;
-        if let Some(g) = guidance {
+        if let Some((g, _)) = guidance {
             let d = self.cfg.model.output_dim;
             check_dims(&g.target, "guidance target", &[Some(b), Some(h), Some(d)])?;
             check_dims(&g.weights, "guidance weights", &[Some(b), Some(h), Some(1)])?;
@@ -373,17 +379,22 @@ impl RdtRunner {
         while let Some(t) = sampler.timestep() {
             let i = sampler.step_index();
             record(&mut trace, || format!("step{i}.sample"), &sample);
-            let action_traj = self
-                .state_adaptor
-                .forward(&Tensor::cat(&[&sample, &mask], 2)?)?;
-            let x = Tensor::cat(&[&state_traj, &action_traj], 1)?;
-            record(&mut trace, || format!("step{i}.model_input"), &x);
-            let t = Tensor::new(&[t as f32], &self.device)?;
-            let out = self.model.forward_prepared(&x, &freqs, &t, &cond, None)?;
-            record(&mut trace, || format!("step{i}.model_output"), &out);
             let out = match guidance {
-                Some(g) => g.identity(&out)?,
-                None => out,
+                Some((g, Some(vjp))) => vjp.guided_x0(&sample, t, g)?.to_dtype(dt)?,
+                _ => {
+                    let action_traj = self
+                        .state_adaptor
+                        .forward(&Tensor::cat(&[&sample, &mask], 2)?)?;
+                    let x = Tensor::cat(&[&state_traj, &action_traj], 1)?;
+                    record(&mut trace, || format!("step{i}.model_input"), &x);
+                    let t = Tensor::new(&[t as f32], &self.device)?;
+                    let out = self.model.forward_prepared(&x, &freqs, &t, &cond, None)?;
+                    record(&mut trace, || format!("step{i}.model_output"), &out);
+                    match guidance {
+                        Some((g, None)) => g.identity(&out)?,
+                        _ => out,
+                    }
+                }
             };
             sample = sampler.step(&out, &sample)?.to_dtype(dt)?;
             record(&mut trace, || format!("step{i}.prev_sample"), &sample);

@@ -80,6 +80,11 @@ pub struct ModelSection {
     /// `cpu`, `cuda` or `cuda:<ordinal>` (CUDA needs the crate's `cuda` feature).
     #[serde(default = "default_device")]
     pub device: String,
+    /// How requests with a real-time-chunking prefix are guided: `identity` (RTC's inpainting
+    /// with the identity Jacobian, about free) or `vjp` (the true Jacobian: one backward pass
+    /// through a second, differentiable copy of the network per denoising step).
+    #[serde(default)]
+    pub rtc_guidance: crate::rdt::GuidanceForm,
 }
 
 /// Weight dtypes a service can run in.
@@ -354,6 +359,7 @@ impl ServeConfig {
                 model_id: None,
                 dtype: DTypeName::F32,
                 device: default_device(),
+                rtc_guidance: Default::default(),
             },
             vision: VisionSection {
                 config: stand_in.then(|| super::small::SO400M_SHAPE.to_string()),

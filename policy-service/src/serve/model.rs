@@ -16,9 +16,11 @@ use crate::encoders::{
     T5Tokenizer,
 };
 use crate::rdt::{
-    self, Conditions, FrameId, Guidance, ImageInput, InitialNoise, PrefixTarget, RdtError,
-    RdtRunner, RunnerConfig, RunnerOptions,
+    self, Conditions, FrameId, Guidance, GuidanceForm, ImageInput, InitialNoise, PrefixTarget,
+    RdtError, RdtRunner, RunnerConfig, RunnerOptions, VjpGuide,
 };
+use crate::train::model::{GradConditions, GradNet};
+use crate::train::TrainError;
 use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -99,6 +101,8 @@ pub struct BatchOutput {
 /// RDT with its encoders, ready to serve.
 pub struct ModelStack {
     runner: RdtRunner,
+    /// The differentiable copy of the network `rtc_guidance = "vjp"` guides with.
+    vjp: Option<GradNet>,
     encoders: ConditionEncoders,
     device: Device,
     device_name: String,
@@ -258,9 +262,29 @@ impl ModelStack {
                 opts,
             )?
         };
+        let vjp =
+            match m.rtc_guidance {
+                GuidanceForm::Identity => None,
+                GuidanceForm::Vjp => {
+                    let field = "model.rtc_guidance";
+                    let weights = m.weights.as_deref().filter(|_| !random).ok_or_else(|| {
+                        ModelError::Config {
+                            field,
+                            message: "\"vjp\" needs checkpoint weights".into(),
+                        }
+                    })?;
+                    let net = GradNet::from_file(&runner_cfg, &rdt_weights_file(weights)?, &device)
+                        .map_err(|e| ModelError::Config {
+                            field,
+                            message: e.to_string(),
+                        })?;
+                    Some(net)
+                }
+            };
         let encoders = ConditionEncoders::load(cfg, &runner_cfg, &device, dtype)?;
         Ok(ModelStack {
             runner,
+            vjp,
             encoders,
             device_name: m.device.clone(),
             device,
@@ -350,9 +374,13 @@ impl ModelStack {
             image_encode_ns = t1.elapsed().as_nanos() as u64;
             let t2 = Instant::now();
             let conditions = self.conditions(&live, &lang, frames)?;
-            let out = match self.guidance(&live)? {
-                Some(g) => self.runner.predict_guided(&conditions, &g)?,
-                None => self.runner.predict(&conditions)?,
+            let out = match (self.guidance(&live)?, &self.vjp) {
+                (Some(g), Some(net)) => {
+                    let vjp = BatchVjp::new(net, &conditions)?;
+                    self.runner.predict_guided(&conditions, &g, Some(&vjp))?
+                }
+                (Some(g), None) => self.runner.predict_guided(&conditions, &g, None)?,
+                (None, _) => self.runner.predict(&conditions)?,
             };
             let out = out
                 .to_dtype(DType::F32)
@@ -456,6 +484,72 @@ impl ModelStack {
                 Tensor::from_vec(noise, (b, horizon, adim), dev).map_err(tensor_err("noise"))?,
             ),
         })
+    }
+}
+
+/// The vector-Jacobian guidance of one batch: the differentiable network on the batch's
+/// conditions (adapted once, as the inference path does).
+struct BatchVjp<'a> {
+    net: &'a GradNet,
+    cond: GradConditions,
+}
+
+impl<'a> BatchVjp<'a> {
+    fn new(net: &'a GradNet, c: &Conditions) -> Result<Self, ModelError> {
+        let err = |e: TrainError| ModelError::Config {
+            field: "model.rtc_guidance",
+            message: e.to_string(),
+        };
+        let ImageInput::Frames(items) = &c.images else {
+            return Err(ModelError::Config {
+                field: "model.rtc_guidance",
+                message: "the service always passes frames".into(),
+            });
+        };
+        let rows = items
+            .iter()
+            .map(|frames| {
+                let tokens: Vec<&Tensor> = frames.iter().map(|f| &f.tokens).collect();
+                Tensor::cat(&tokens, 0)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()
+            .and_then(|rows| Tensor::stack(&rows, 0))
+            .map_err(tensor_err("image tokens for the VJP"))?;
+        let lang_mask = match &c.lang_mask {
+            Some(m) => m.clone(),
+            None => Tensor::ones(
+                c.lang_tokens.dims()[..2].to_vec(),
+                DType::F32,
+                c.lang_tokens.device(),
+            )
+            .map_err(tensor_err("language mask"))?,
+        };
+        let freqs = c
+            .ctrl_freqs
+            .to_dtype(DType::F32)
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(tensor_err("control rates"))?;
+        let cond = net
+            .conditions(
+                &c.lang_tokens,
+                &lang_mask,
+                &rows,
+                &c.state,
+                &c.action_mask,
+                freqs,
+            )
+            .map_err(err)?;
+        Ok(BatchVjp { net, cond })
+    }
+}
+
+impl VjpGuide for BatchVjp<'_> {
+    fn guided_x0(&self, x_t: &Tensor, t: usize, g: &Guidance) -> rdt::error::Result<Tensor> {
+        let (x0, jt_v) = self
+            .net
+            .x0_vjp(&self.cond, x_t, t as f32, |x0| g.residual(x0))
+            .map_err(|e| RdtError::from(candle_core::Error::Msg(e.to_string())))?;
+        Ok((x0 + jt_v)?)
     }
 }
 

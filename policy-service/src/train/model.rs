@@ -557,16 +557,7 @@ impl Net {
         let lang_c = self.lang_adaptor.forward(&batch.lang_tokens)?;
         let img_c = self.img_adaptor.forward(&batch.img_tokens)?;
         let model_input = self.state_adaptor.forward(&traj)?;
-        // 1 -> 0, 0 -> MASKED_SCORE, as (B, 1, 1, L).
-        let l = batch.lang_mask.dim(1)?;
-        let lang_bias = ((batch
-            .lang_mask
-            .to_dtype(DType::F32)?
-            .ne(0f32)?
-            .to_dtype(DType::F32)?
-            - 1.0)?
-            * (-MASKED_SCORE))?
-            .reshape((b, 1, 1, l))?;
+        let lang_bias = lang_bias(&batch.lang_mask)?;
         let t: Vec<f32> = draw.timesteps.iter().map(|&t| t as f32).collect();
         let pred = self.rdt_forward(
             &model_input,
@@ -583,6 +574,98 @@ impl Net {
             model_input,
             pred,
         })
+    }
+}
+
+/// The language key bias of a (B, L) mask: 1 -> 0, 0 -> MASKED_SCORE, as (B, 1, 1, L).
+fn lang_bias(mask: &Tensor) -> Result<Tensor> {
+    let (b, l) = mask.dims2()?;
+    let valid = mask.to_dtype(DType::F32)?.ne(0f32)?.to_dtype(DType::F32)?;
+    Ok(((valid - 1.0)? * (-MASKED_SCORE))?.reshape((b, 1, 1, l))?)
+}
+
+/// The runner's forward on plain (not trainable) weights, differentiable in its noisy actions:
+/// the vector-Jacobian product of real-time chunking's guidance (`crate::rdt::guidance`), which
+/// the fused inference layers cannot give. Only the input is tracked, so a backward pass costs
+/// the activations' gradients and none of the weights'.
+pub struct GradNet {
+    net: Net,
+}
+
+/// What [`GradNet::x0_vjp`] conditions on, adapted once per chunk.
+pub struct GradConditions {
+    lang_c: Tensor,
+    img_c: Tensor,
+    lang_bias: Tensor,
+    /// (B, 1, state_token_dim) each.
+    state_tokens: Tensor,
+    action_mask: Tensor,
+    ctrl_freqs: Vec<f32>,
+}
+
+impl GradNet {
+    /// The network of `cfg` on the weights of `path` (what the service serves), in f32.
+    pub fn from_file(cfg: &RunnerConfig, path: &Path, device: &Device) -> Result<GradNet> {
+        let weights = TrainModel::from_file(cfg, path, device)?.snapshot()?;
+        Ok(GradNet {
+            net: Net::build(cfg, &mut PlainSource(&weights))?,
+        })
+    }
+
+    /// Adapts a batch's conditions: language tokens (B, L, lang_token_dim) with their (B, L)
+    /// mask, image tokens (B, img_cond_len, img_token_dim), state and action mask
+    /// (B, 1, state_token_dim), control rates.
+    pub fn conditions(
+        &self,
+        lang_tokens: &Tensor,
+        lang_mask: &Tensor,
+        img_tokens: &Tensor,
+        state: &Tensor,
+        action_mask: &Tensor,
+        ctrl_freqs: Vec<f32>,
+    ) -> Result<GradConditions> {
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+        Ok(GradConditions {
+            lang_c: self.net.lang_adaptor.forward(&f32(lang_tokens)?)?,
+            img_c: self.net.img_adaptor.forward(&f32(img_tokens)?)?,
+            lang_bias: lang_bias(lang_mask)?,
+            state_tokens: f32(state)?,
+            action_mask: f32(action_mask)?,
+            ctrl_freqs,
+        })
+    }
+
+    /// The x0 prediction at noisy actions `x_t` (B, horizon, action_dim) and training timestep
+    /// `t`, and `J^T v` with `J = d x0 / d x_t` and `v = v_of(x0)` (computed from the detached
+    /// prediction): one forward and one backward pass.
+    pub fn x0_vjp(
+        &self,
+        c: &GradConditions,
+        x_t: &Tensor,
+        t: f32,
+        v_of: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
+        let m = &self.net.cfg.model;
+        let x = Var::from_tensor(&x_t.to_dtype(DType::F32)?.detach())?;
+        let b = x.dim(0)?;
+        let traj = Tensor::cat(&[&c.state_tokens, x.as_tensor()], 1)?;
+        let mask = c
+            .action_mask
+            .broadcast_as((b, m.horizon + 1, self.net.cfg.state_token_dim))?;
+        let traj = Tensor::cat(&[&traj, &mask], 2)?;
+        let input = self.net.state_adaptor.forward(&traj)?;
+        let t = vec![t; b];
+        let pred =
+            self.net
+                .rdt_forward(&input, &c.ctrl_freqs, &t, &c.lang_c, &c.img_c, &c.lang_bias)?;
+        let x0 = pred.detach();
+        let v = v_of(&x0)?.detach();
+        let grads = (pred * v)?.sum_all()?.backward()?;
+        let g = grads
+            .get(x.as_tensor())
+            .cloned()
+            .ok_or_else(|| TrainError::NoGradient("noisy actions".into()))?;
+        Ok((x0, g))
     }
 }
 
