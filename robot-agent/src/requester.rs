@@ -485,7 +485,9 @@ impl Requester {
                 ),
             ));
         }
-        if chunk.first_tick != f.committed_steps {
+        // A service that ignores prefixes answers from tick 0 (the executor then takes it as
+        // `replace` would); any other tick than the committed one is misaligned.
+        if chunk.first_tick != 0 && chunk.first_tick != f.committed_steps {
             return Some((
                 "first_tick",
                 format!(

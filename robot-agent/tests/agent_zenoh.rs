@@ -989,3 +989,70 @@ fn pause_resume_stop_and_home_run_through_the_control_loop() {
     }
     agent.stop();
 }
+
+/// `blend = "rtc"`: requests carry the queue as a committed prefix (the queued sine, resampled
+/// on the request's own tick grid, in the unified space); a service that ignores prefixes
+/// answers from tick 0 and is still executed.
+#[test]
+fn rtc_requests_carry_the_queue_as_a_committed_prefix() {
+    let robot = "zt_rtc";
+    let port = free_local_port().unwrap();
+    let t0 = schemas::time::now_ns();
+    let agent = start_agent(robot, port, "[executor]\nblend = \"rtc\"");
+    let far = far_side(robot, port, t0, |_| Behaviour::Answer);
+    let instruction = Instruction {
+        header: Some(HeaderSource::new("console").next()),
+        instruction_id: 1,
+        text: "lift the red cube with the left arm".into(),
+    };
+    publish(&far, keys::instruction(robot).unwrap(), &instruction);
+    std::thread::sleep(Duration::from_millis(100));
+    control(&far, robot, ControlCommand::Start);
+    wait_for("three requests", Duration::from_secs(15), || {
+        far.seen.lock().unwrap().requests.len() >= 3
+    });
+    let requests = far.seen.lock().unwrap().requests.clone();
+    assert_eq!(
+        requests[0].prefix_steps, 0,
+        "the first request finds the queue empty"
+    );
+    let e = aloha();
+    let home: Vec<f32> = e
+        .joints
+        .iter()
+        .map(|j| j.state_to_command(j.home))
+        .collect();
+    let r = &requests[2];
+    let steps = r.prefix_steps as usize;
+    assert!(
+        steps >= 4,
+        "the queue left when the request went out: {steps}"
+    );
+    assert_eq!(r.prefix.len(), steps * 128);
+    // The planned round trip (plus a tick) is committed, at most the whole prefix.
+    assert!(
+        (1..=steps as u32).contains(&r.committed_steps),
+        "{}",
+        r.committed_steps
+    );
+    // Step 0 may precede the queue (the tick just took that action) and the last step may be
+    // past its end: the steps between are the queue itself.
+    for j in [0usize, 3, 8] {
+        let slot = e.joints[j].slot;
+        for k in [1, steps / 2, steps - 2] {
+            let due = r.state_stamp_ns + (k as f64 * 1e9 / 25.0) as u64;
+            let want = sine(&home, t0, due, j) / e.joints[j].action_scale;
+            let got = r.prefix[k * 128 + slot];
+            assert!(
+                (got - want).abs() < 2e-3,
+                "joint {j} step {k}: {got} vs {want}"
+            );
+        }
+    }
+    wait_for(
+        "replies from tick 0 accepted",
+        Duration::from_secs(5),
+        || agent.counter("chunk_accepted") >= 3,
+    );
+    assert_eq!(agent.counter("reply_mismatch.first_tick"), 0);
+}
