@@ -98,7 +98,7 @@ impl SeamReport {
             window_ticks: WINDOW_TICKS,
             ..SeamReport::default()
         };
-        if !(period_s > 0.0) {
+        if period_s.is_nan() || period_s <= 0.0 {
             return out;
         }
         let gap = (1.5 * period_s * 1e9) as u64;
