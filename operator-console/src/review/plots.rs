@@ -170,7 +170,7 @@ pub fn seams_plot(commands: &[Command], report: &SeamReport, start_ns: u64) -> C
             h: 260,
         },
         &format!(
-            "MAX |JERK| RAD/S^3 ({} SWITCHES IN RED, SEAM P99 / INSIDE P99 {ratio})",
+            "LARGEST ABS JERK RAD PER S CUBED ({} SWITCHES IN RED, SEAM P99 / INSIDE P99 {ratio})",
             summary.switches
         ),
         "TIME S",
@@ -189,7 +189,7 @@ pub fn seams_plot(commands: &[Command], report: &SeamReport, start_ns: u64) -> C
             w: 900,
             h: 260,
         },
-        "MAX |STEP| RAD PER TICK",
+        "LARGEST ABS STEP RAD PER TICK",
         "TIME S",
         &[Series {
             label: "STEP",
