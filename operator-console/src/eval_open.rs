@@ -1,8 +1,8 @@
 //! `operator-console eval-open`: a policy scored open loop on recorded sessions.
 //!
 //! Each chosen tick of a session becomes the request the agent would have sent then (the same
-//! [`Recorded::ticks`] the training samples come from: state, the two newest frames per camera,
-//! instruction), sent to a policy service over Zenoh through the client the agent's path uses,
+//! [`Recorded::ticks`] the training samples come from: state, each camera's frame at the tick
+//! and at the tick before, instruction), sent to a policy service over Zenoh through the client the agent's path uses,
 //! with a fixed noise seed per tick so a rerun scores the same. The returned chunk is compared
 //! with the commands the session actually executed after that tick: MSE and max error per
 //! joint (command units), MSE per horizon step, and gripper open/close agreement. This is the

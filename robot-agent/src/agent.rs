@@ -214,6 +214,7 @@ impl Agent {
             control_hz: v.rate_hz as f32,
             selector,
             timeout: v.request_timeout,
+            max_chunk_age: std::time::Duration::from_nanos(v.executor.max_chunk_age_ns),
             margin: v.request_margin,
             initial_rtt: v.initial_rtt,
             cold_start_replies: r.cold_start_replies,

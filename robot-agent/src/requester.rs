@@ -95,6 +95,9 @@ pub struct RequesterSettings {
     /// `rdt/policy/<service>/infer` or `rdt/policy/*/infer`.
     pub selector: String,
     pub timeout: Duration,
+    /// How old an observation may be when its chunk arrives (the executor's
+    /// `max_chunk_age`): a later reply is rejected, so the service is told to give up then.
+    pub max_chunk_age: Duration,
     pub margin: Duration,
     pub initial_rtt: Duration,
     pub cold_start_replies: u32,
@@ -631,7 +634,14 @@ impl Requester {
                 (ctx.queue_remaining.as_nanos() as u64)
                     .saturating_sub(crate::clock::now_ns().saturating_sub(ctx.state_stamp_ns)),
             ),
-            give_up_in_ns: self.settings.timeout.as_nanos() as u64,
+            // The reply is useless once the request times out or its observation is too old
+            // for the executor, whichever comes first (at least 1 ns: 0 means no limit).
+            give_up_in_ns: (self.settings.timeout.as_nanos() as u64)
+                .min(
+                    (self.settings.max_chunk_age.as_nanos() as u64)
+                        .saturating_sub(crate::clock::now_ns().saturating_sub(ctx.state_stamp_ns)),
+                )
+                .max(1),
             prefix,
             prefix_steps,
             committed_steps,
