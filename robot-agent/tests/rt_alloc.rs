@@ -120,13 +120,21 @@ fn control_thread_tid() -> Option<i64> {
     None
 }
 
+/// Both the default merge mode and `rtc` (the sim config's default, whose requests carry the
+/// queued trajectory as a prefix), one after the other: the count is per control thread.
 #[test]
 fn the_control_thread_allocates_only_when_a_chunk_arrives() {
+    for blend in ["crossfade", "rtc"] {
+        allocations_with(blend);
+    }
+}
+
+fn allocations_with(blend: &str) {
     let robot = "alloc_bot";
     let port = free_local_port().unwrap();
     let text = format!(
         "robot_id = \"{robot}\"\nautostart = true\ninstruction = \"hold still\"\n[backend]\nkind = \"sim\"\nwidth = 64\n\
-         height = 48\n[cameras]\nrate_hz = 5.0\n[requester]\nservice = \"alloc\"\n"
+         height = 48\n[cameras]\nrate_hz = 5.0\n[executor]\nblend = \"{blend}\"\n[requester]\nservice = \"alloc\"\n"
     );
     let mut config = AgentConfig::from_toml(&text, Path::new("test.toml")).unwrap();
     config.zenoh = ZenohSettings::loopback(Some(port), &[]);
@@ -159,7 +167,7 @@ fn the_control_thread_allocates_only_when_a_chunk_arrives() {
     let ticks = status.ticks - ticks0;
     let per_tick = allocations as f64 / ticks as f64;
     eprintln!(
-        "rt_alloc: {allocations} allocations on the control thread in {ticks} ticks \
+        "rt_alloc ({blend}): {allocations} allocations on the control thread in {ticks} ticks \
          ({per_tick:.2} per tick; {} chunks accepted meanwhile)",
         status.chunks_accepted - accepted0
     );
@@ -171,7 +179,7 @@ fn the_control_thread_allocates_only_when_a_chunk_arrives() {
     let chunks = status.chunks_accepted - accepted0;
     assert!(
         allocations <= MAX_ALLOCATIONS_PER_CHUNK * (chunks + 1),
-        "{allocations} allocations on the control thread in {ticks} ticks with {chunks} chunks"
+        "{blend}: {allocations} allocations on the control thread in {ticks} ticks with {chunks} chunks"
     );
     agent.stop();
 }

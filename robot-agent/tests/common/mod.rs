@@ -103,7 +103,8 @@ pub fn mean_rgb(pixels: &[u8], width: usize, x: usize, y: usize, r: usize) -> [f
 }
 
 /// A policy on `session` as service `service` that answers every request with 64 steps of the
-/// embodiment's home pose (command units), for the observation the request carried.
+/// embodiment's home pose (command units), for the observation the request carried, starting
+/// after the request's committed prefix (real-time chunking).
 pub fn hold_policy(
     session: &zenoh::Session,
     service: &str,
@@ -134,6 +135,8 @@ pub fn hold_policy(
                 control_hz: req.control_hz,
                 instruction_id: req.instruction_id,
                 episode_id: req.episode_id,
+                // An rtc request's reply starts after the committed prefix, as the service's.
+                first_tick: req.committed_steps,
                 ..Default::default()
             };
             let _ = query
