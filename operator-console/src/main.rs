@@ -545,6 +545,14 @@ fn print_report<T: serde::Serialize + std::fmt::Display>(
     Ok(())
 }
 
+/// Prints one benchmark row as it is measured; the row callback cannot fail, so a row that
+/// does not serialise is reported on stderr.
+fn print_row<T: serde::Serialize + std::fmt::Display>(row: &T, json: bool) {
+    if let Err(e) = print_report(row, json) {
+        eprintln!("serialising a row: {e}");
+    }
+}
+
 /// How often `record` prints its progress line.
 const STATS_PERIOD: Duration = Duration::from_secs(1);
 
@@ -631,14 +639,7 @@ fn bench_record(args: BenchRecordArgs) -> anyhow::Result<()> {
         println!("{}", bench_record::table_header());
     }
     bench_record::run(&options, |row| {
-        if args.json {
-            match serde_json::to_string(row) {
-                Ok(line) => println!("{line}"),
-                Err(e) => eprintln!("serialising a row: {e}"),
-            }
-        } else {
-            println!("{row}");
-        }
+        print_row(row, args.json);
     })?;
     Ok(())
 }
@@ -726,14 +727,7 @@ fn bench_export(args: BenchExportArgs) -> anyhow::Result<()> {
     }
     let dir = args.dir.unwrap_or_else(std::env::temp_dir);
     bench::run(&files, &embodiments, &dir, |row| {
-        if args.json {
-            match serde_json::to_string(row) {
-                Ok(line) => println!("{line}"),
-                Err(e) => eprintln!("serialising a row: {e}"),
-            }
-        } else {
-            println!("{row}");
-        }
+        print_row(row, args.json);
     })?;
     Ok(())
 }

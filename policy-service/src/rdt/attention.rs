@@ -246,6 +246,18 @@ impl CrossAttention {
         })
     }
 
+    /// The query rows `q` (width `c`) RMS-normed per head of `hd` with the norm's `weight`, as
+    /// both fused cross-attention paths take it.
+    fn normed_q(&self, q: &[f32], weight: &[f32], c: usize, hd: usize) -> Vec<f32> {
+        let seg = [Segment {
+            start: 0,
+            end: c,
+            chunk: hd,
+            weight,
+        }];
+        cpu::norm_segments(q, c, &seg, self.q_norm.kernel_form(), None)
+    }
+
     /// The `kv` projection (H -> 2H, output `[k | v]`), for callers that cache parts of it.
     pub fn kv_linear(&self) -> &Linear {
         &self.kv
@@ -477,13 +489,7 @@ impl CrossAttention {
                 let mut ts = vec![&q, self.q_norm.weight()];
                 ts.extend(cond.bias.as_ref());
                 let y = cpu::with_f32(&ts, |s| {
-                    let seg = [Segment {
-                        start: 0,
-                        end: c,
-                        chunk: hd,
-                        weight: s[1],
-                    }];
-                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kernel_form(), None);
+                    let qn = self.normed_q(s[0], s[1], c, hd);
                     let bias = cond.bias.as_ref().map(|_| s[2]);
                     cpu::attention_packed(
                         Heads {
@@ -509,13 +515,7 @@ impl CrossAttention {
                 let mut ts = vec![&q, self.q_norm.weight(), kv];
                 ts.extend(cond.bias.as_ref());
                 let fast = cpu::with_f32(&ts, |s| {
-                    let seg = [Segment {
-                        start: 0,
-                        end: c,
-                        chunk: hd,
-                        weight: s[1],
-                    }];
-                    let qn = cpu::norm_segments(s[0], c, &seg, self.q_norm.kernel_form(), None);
+                    let qn = self.normed_q(s[0], s[1], c, hd);
                     let kv_at = |col| Heads {
                         data: s[2],
                         row_stride: 2 * c,
