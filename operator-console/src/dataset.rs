@@ -28,8 +28,8 @@ use schemas::codec::{decode_bytes, DecodeError};
 use schemas::embodiment::Embodiment;
 use schemas::keys::Key;
 use schemas::messages::{
-    AgentStatus, CameraImage, CommandSource, Header, InferenceRequest, JointCommand, JointState,
-    Mode,
+    ActionChunk, AgentStatus, CameraImage, CommandSource, Header, InferenceRequest, JointCommand,
+    JointState, Mode,
 };
 
 use crate::formats::{self, FormatError};
@@ -203,6 +203,11 @@ pub struct Recorded {
     states: Vec<(u64, Vec<f32>)>,
     commands: Vec<(u64, JointCommand)>,
     statuses: Vec<(u64, AgentStatus)>,
+    /// Each frame's bytes by (camera, capture stamp): how a recorded request names its frames.
+    captured: BTreeMap<(String, u64), Arc<[u8]>>,
+    /// The requests the agent sent (image bytes left out) and the chunks it accepted.
+    requests: Vec<InferenceRequest>,
+    chunks: Vec<ActionChunk>,
     /// The file's metadata records, by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Whether the file was closed properly (a cut file is read up to the cut).
@@ -245,10 +250,23 @@ impl Recorded {
                     let img = decode_bytes::<foxglove::messages::CompressedImage>(&m.data)
                         .map_err(err)?;
                     out.robot = robot;
-                    out.cameras.entry(camera).or_default().push(Frame {
-                        stamp_ns: t,
-                        jpeg: Arc::from(&img.data[..]),
-                    });
+                    let jpeg: Arc<[u8]> = Arc::from(&img.data[..]);
+                    if let Some(captured) = img.timestamp {
+                        out.captured
+                            .insert((camera.clone(), captured.total_nanos()), jpeg.clone());
+                    }
+                    out.cameras
+                        .entry(camera)
+                        .or_default()
+                        .push(Frame { stamp_ns: t, jpeg });
+                }
+                Key::Request { .. } => {
+                    out.requests
+                        .push(decode_bytes::<InferenceRequest>(&m.data).map_err(err)?);
+                }
+                Key::Chunk { .. } => {
+                    out.chunks
+                        .push(decode_bytes::<ActionChunk>(&m.data).map_err(err)?);
                 }
                 Key::JointState { robot } => {
                     let js = decode_bytes::<JointState>(&m.data).map_err(err)?;
@@ -408,6 +426,46 @@ impl Recorded {
             .iter()
             .flat_map(|e| e.ticks(stride, &mut kept, report))
             .collect()
+    }
+
+    /// Each request the agent sent and accepted a chunk for, rebuilt as it went out (its frames'
+    /// bytes found on the camera keys by capture stamp) with the seed the service sampled it
+    /// with, beside the chunk the agent accepted. Requests that cannot be rebuilt exactly are
+    /// counted in `skipped` by reason, never replayed approximately.
+    pub fn answered_requests(
+        &self,
+        skipped: &mut BTreeMap<String, usize>,
+    ) -> Vec<(InferenceRequest, ActionChunk)> {
+        let mut skip = |reason: &str| *skipped.entry(reason.to_string()).or_default() += 1;
+        let chunks: BTreeMap<u64, &ActionChunk> =
+            self.chunks.iter().map(|c| (c.request_id, c)).collect();
+        let mut out = Vec::new();
+        'requests: for request in &self.requests {
+            let Some(chunk) = chunks.get(&request.request_id) else {
+                skip("no_accepted_chunk");
+                continue;
+            };
+            if chunk.noise_seed == 0 {
+                skip("seed_not_recorded");
+                continue;
+            }
+            let mut request = request.clone();
+            for image in request.images.iter_mut().filter(|i| !i.missing) {
+                match self.captured.get(&(image.camera.clone(), image.stamp_ns)) {
+                    Some(jpeg) => image.data = jpeg.to_vec(),
+                    None => {
+                        skip("frame_not_recorded");
+                        continue 'requests;
+                    }
+                }
+            }
+            request.noise_seed = chunk.noise_seed;
+            // Replayed now, the recorded deadlines mean nothing: the service must answer.
+            request.queue_dry_in_ns = None;
+            request.give_up_in_ns = 0;
+            out.push((request, (*chunk).clone()));
+        }
+        out
     }
 
     /// The newest entry of `series` stamped at or before `t`.

@@ -7,6 +7,12 @@
 //! with the commands the session actually executed after that tick: MSE and max error per
 //! joint (command units), MSE per horizon step, and gripper open/close agreement. This is the
 //! number RDT's own training loop watches (sampled chunks against the demonstrated ones).
+//!
+//! The self-check (`--self-check`) asks the service again for every chunk the session's agent
+//! accepted: the request as the agent recorded it (`rdt/<robot>/request`, its frames from the
+//! camera keys by capture stamp, the seed the service echoed). Against the checkpoint that
+//! played the session the new chunks equal the recorded ones to numerical noise, which shows
+//! that the replay path rebuilds observations exactly; against any other weights they do not.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -16,6 +22,7 @@ use policy_service::serve::client::{self, ClientError};
 use policy_service::serve::request::{EmbodimentFileError, Embodiments};
 use policy_service::serve::{ServeConfig, Service};
 use schemas::embodiment::{Embodiment, JointKind};
+use schemas::messages::{ActionChunk, InferenceRequest};
 use schemas::transport::{free_local_port, ZenohSettings};
 use serde::Serialize;
 use zenoh::Wait;
@@ -71,6 +78,53 @@ pub struct OpenLoopOptions {
     pub timeout: Duration,
     /// Writes `eval_open.json`, `horizon.png` and `joints.png` here (when given).
     pub out: Option<PathBuf>,
+    /// Also replay every accepted chunk's own request ([`SelfCheck`]).
+    pub self_check: bool,
+}
+
+/// A self-check passes when no value of a replayed chunk is further than this from the
+/// recorded one (command units: rad, m, gripper units). The same weights, request and seed
+/// give the same chunk; what is left is float summation order (batch composition, threads).
+pub const SELF_CHECK_TOLERANCE: f64 = 1e-3;
+
+/// The policy's chunks for the session's own recorded requests against the chunks the agent
+/// accepted for them.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SelfCheck {
+    /// The model that produced the recorded chunks (the first one's id).
+    pub recorded_model_id: String,
+    /// Recorded requests asked again and compared.
+    pub chunks: usize,
+    /// Recorded requests that could not be rebuilt exactly, by reason (not asked).
+    pub skipped: BTreeMap<String, usize>,
+    /// Requests that got no chunk now, by reason.
+    pub failed: BTreeMap<String, usize>,
+    /// Replies whose steps, dims or first tick differ from the recorded chunk's.
+    pub shape_mismatch: usize,
+    /// Largest |replayed - recorded| over every value, command units.
+    pub max_abs: f64,
+    pub mse: f64,
+    pub tolerance: f64,
+    pub passed: bool,
+}
+
+impl SelfCheck {
+    fn add(&mut self, recorded: &ActionChunk, replayed: &ActionChunk, sq: &mut f64, n: &mut u64) {
+        let same_shape = (recorded.steps, recorded.dims, recorded.first_tick)
+            == (replayed.steps, replayed.dims, replayed.first_tick)
+            && recorded.values.len() == replayed.values.len();
+        if !same_shape {
+            self.shape_mismatch += 1;
+            return;
+        }
+        for (a, b) in recorded.values.iter().zip(&replayed.values) {
+            let d = f64::from(a - b);
+            *sq += d * d;
+            self.max_abs = self.max_abs.max(d.abs());
+        }
+        *n += recorded.values.len() as u64;
+        self.chunks += 1;
+    }
 }
 
 /// One joint's error over every scored step.
@@ -102,6 +156,8 @@ pub struct OpenLoopReport {
     /// Fraction of gripper steps where the chunk and the executed command agree on open vs
     /// closed (split at the middle of the gripper's range); `None` without grippers.
     pub gripper_agreement: Option<f64>,
+    /// With [`OpenLoopOptions::self_check`].
+    pub self_check: Option<SelfCheck>,
 }
 
 /// Running sums for the scores.
@@ -164,6 +220,11 @@ pub fn run(
 ) -> Result<OpenLoopReport, EvalOpenError> {
     let mut embodiment: Option<std::sync::Arc<Embodiment>> = None;
     let mut work = Vec::new();
+    let mut check = SelfCheck {
+        tolerance: SELF_CHECK_TOLERANCE,
+        ..SelfCheck::default()
+    };
+    let mut replays = Vec::new();
     for file in files {
         let rec = Recorded::read(file)?;
         let name = rec.embodiment_name().unwrap_or_default().to_string();
@@ -191,34 +252,64 @@ pub fn run(
             return Err(EvalOpenError::NothingToScore { file: file.clone() });
         }
         work.extend(ticks);
+        if options.self_check {
+            replays.extend(rec.answered_requests(&mut check.skipped));
+        }
         embodiment = Some(e);
     }
     let Some(e) = embodiment else {
         return Err(EvalOpenError::NoAnswers("no sessions given".into()));
     };
     wait_for_service(session, options.timeout)?;
-    let total = work.len();
+    let total = work.len() + replays.len();
     let mut scores = Scores::new(e.joints.len());
     let mut failed: BTreeMap<String, usize> = BTreeMap::new();
     let (mut model_id, mut trained, mut chunks) = (String::new(), false, 0usize);
-    for (done, mut tick) in work.into_iter().enumerate() {
+    let ask = |request: &InferenceRequest, failed: &mut BTreeMap<String, usize>| match client::infer(
+        session,
+        &options.key,
+        request,
+        options.timeout,
+    ) {
+        Ok(answer) if answer.chunk.dims as usize != e.joints.len() => {
+            *failed.entry("wrong_dims".into()).or_default() += 1;
+            None
+        }
+        Ok(answer) => Some(answer.chunk),
+        Err(err) => {
+            *failed.entry(failure_name(&err)).or_default() += 1;
+            None
+        }
+    };
+    let mut done = 0;
+    for mut tick in work {
         // A fixed seed per tick: the score of a checkpoint is reproducible.
         tick.request.noise_seed = tick.index as u64 + 1;
-        match client::infer(session, &options.key, &tick.request, options.timeout) {
-            Ok(answer) if answer.chunk.dims as usize != e.joints.len() => {
-                *failed.entry("wrong_dims".into()).or_default() += 1;
-            }
-            Ok(answer) => {
-                let c = answer.chunk;
-                scores.add(&e, &c.values, &tick.executed);
-                model_id = c.model_id;
-                trained = c.trained;
-                chunks += 1;
-            }
-            Err(err) => *failed.entry(failure_name(&err)).or_default() += 1,
+        if let Some(c) = ask(&tick.request, &mut failed) {
+            scores.add(&e, &c.values, &tick.executed);
+            model_id = c.model_id;
+            trained = c.trained;
+            chunks += 1;
         }
-        progress(done + 1, total);
+        done += 1;
+        progress(done, total);
     }
+    let (mut sq, mut n) = (0.0, 0u64);
+    for (request, recorded) in &replays {
+        if check.recorded_model_id.is_empty() {
+            check.recorded_model_id.clone_from(&recorded.model_id);
+        }
+        if let Some(c) = ask(request, &mut check.failed) {
+            check.add(recorded, &c, &mut sq, &mut n);
+        }
+        done += 1;
+        progress(done, total);
+    }
+    check.mse = sq / n.max(1) as f64;
+    check.passed = check.chunks > 0
+        && check.failed.is_empty()
+        && check.shape_mismatch == 0
+        && check.max_abs <= check.tolerance;
     if chunks == 0 {
         return Err(EvalOpenError::NoAnswers(format!("{failed:?}")));
     }
@@ -252,6 +343,7 @@ pub fn run(
         mse,
         gripper_agreement: (scores.gripper_n > 0)
             .then(|| scores.gripper_agree as f64 / scores.gripper_n as f64),
+        self_check: options.self_check.then_some(check),
     };
     if let Some(dir) = &options.out {
         write_outputs(&report, dir)?;
@@ -401,8 +493,30 @@ impl std::fmt::Display for OpenLoopReport {
             at(63)
         )?;
         match self.gripper_agreement {
-            Some(a) => write!(f, "gripper open/close agreement {:.1}%", 100.0 * a),
-            None => write!(f, "no grippers"),
+            Some(a) => write!(f, "gripper open/close agreement {:.1}%", 100.0 * a)?,
+            None => write!(f, "no grippers")?,
         }
+        if let Some(c) = &self.self_check {
+            write!(
+                f,
+                "\nself-check {}: {} recorded chunks of {} asked again, max |replayed - recorded| {:.2e} \
+                 (tolerance {:.0e}), MSE {:.2e}",
+                if c.passed { "PASSED" } else { "FAILED" },
+                c.chunks,
+                c.recorded_model_id,
+                c.max_abs,
+                c.tolerance,
+                c.mse
+            )?;
+            for (what, map) in [("not rebuilt", &c.skipped), ("failed", &c.failed)] {
+                if !map.is_empty() {
+                    write!(f, "; {what} {map:?}")?;
+                }
+            }
+            if c.shape_mismatch > 0 {
+                write!(f, "; {} of another shape", c.shape_mismatch)?;
+            }
+        }
+        Ok(())
     }
 }

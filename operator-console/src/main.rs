@@ -66,7 +66,10 @@ enum Command {
     /// state, instruction) is sent to a policy service over Zenoh as the agent would send it,
     /// and the chunk is compared with the commands the session executed next (MSE and max
     /// error per joint, MSE per horizon step, gripper agreement); prints a table, writes
-    /// OUT/eval_open.json, horizon.png and joints.png. Needs the `demo` cargo feature.
+    /// OUT/eval_open.json, horizon.png and joints.png. With --self-check it also asks again for
+    /// every chunk the session's agent accepted and compares the answers with the recorded
+    /// chunks: against the checkpoint that recorded the session they agree (exit status 1 when
+    /// they do not). Needs the `demo` cargo feature.
     EvalOpen(EvalOpenArgs),
     /// Export recorded sessions as a dataset: `lerobot` writes a LeRobotDataset v3.0 folder
     /// (parquet tables, one H.264 MP4 per camera), `hdf5` the RDT / ALOHA layout (one file per
@@ -139,6 +142,11 @@ struct EvalOpenArgs {
     /// Output directory: eval_open.json, horizon.png, joints.png.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
+    /// Replay every recorded request the agent got a chunk for (rdt/<robot>/request, the seed
+    /// the service echoed) and compare the new chunks with the recorded ones: near zero when
+    /// the policy is the checkpoint that recorded the session. Fails (exit status 1) otherwise.
+    #[arg(long)]
+    self_check: bool,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -762,6 +770,7 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
         every: args.every.max(1),
         timeout,
         out: Some(args.out.clone()),
+        self_check: args.self_check,
     };
     let progress = |done: usize, total: usize| {
         if done.is_multiple_of(10) || done == total {
@@ -787,6 +796,9 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
         "wrote {}/eval_open.json, horizon.png, joints.png",
         args.out.display()
     );
+    if report.self_check.as_ref().is_some_and(|c| !c.passed) {
+        anyhow::bail!("the self-check failed: the replayed chunks differ from the recorded ones");
+    }
     Ok(())
 }
 

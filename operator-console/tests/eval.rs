@@ -69,6 +69,40 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     assert!(continued
         .iter()
         .all(|c| c.first_tick >= 4 && c.steps == 64 - c.first_tick));
+
+    // eval-open's self-check: every accepted chunk's recorded request, asked again of the same
+    // weights with the echoed seed, gives the recorded chunk (prefix guidance included); other
+    // weights do not.
+    let self_check = |weights_seed: u64| {
+        use operator_console::eval_open::{self, OpenLoopOptions};
+        let mut serve = ServeConfig::random("self-check", policy_service::serve::small::NAME);
+        serve.model.seed = weights_seed;
+        let options = OpenLoopOptions {
+            key: String::new(),
+            every: 1000,
+            timeout: Duration::from_secs(20),
+            out: None,
+            self_check: true,
+        };
+        let file = dir.path().join(&e.file);
+        let report = eval_open::run_local(serve, &[file], &options, |_, _| {}).unwrap();
+        report.self_check.unwrap()
+    };
+    let same = self_check(0);
+    eprintln!("self-check against the recording weights: {same:?}");
+    assert!(same.passed, "{same:?}");
+    assert!(same.max_abs <= 1e-5, "the same computation: {same:?}");
+    // Every accepted chunk was asked again, but the first request's older frame may predate the
+    // recorder's subscription.
+    let unrecorded = same.skipped.get("frame_not_recorded").copied().unwrap_or(0);
+    assert!(unrecorded <= 1, "{same:?}");
+    assert_eq!(same.chunks + unrecorded, chunks.len(), "{same:?}");
+    assert!(
+        (same.skipped.keys()).all(|k| k == "no_accepted_chunk" || k == "frame_not_recorded"),
+        "{same:?}"
+    );
+    let other = self_check(1);
+    assert!(!other.passed && other.max_abs > 0.01, "{other:?}");
     // Seams were measured at the switches, and the first episode's plots marked them.
     let seams = &report.rows[0].seams;
     assert!(
@@ -117,6 +151,7 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
         every: 16,
         timeout: Duration::from_secs(20),
         out: Some(out.clone()),
+        self_check: false,
     };
     let serve = || ServeConfig::random("open-test", policy_service::serve::small::NAME);
     let files = [file.clone()];

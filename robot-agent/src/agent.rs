@@ -231,6 +231,7 @@ impl Agent {
             deliver: chunk_tx,
             counters: counters.clone(),
             events: events.clone(),
+            outbox: outbox.clone(),
             stop: stop.clone(),
         };
         // Expert mode never asks a policy: its commands come from the robot itself.

@@ -7,8 +7,8 @@ use crate::stats::Counters;
 use schemas::codec;
 use schemas::keys;
 use schemas::messages::{
-    ActionChunk, AgentStatus, CommandSource, Event, EventKind, HeaderSource, JointCommand,
-    JointState, Severity,
+    ActionChunk, AgentStatus, CommandSource, Event, EventKind, HeaderSource, InferenceRequest,
+    JointCommand, JointState, Severity,
 };
 use std::collections::hash_map::Entry;
 use std::collections::HashMap;
@@ -74,6 +74,8 @@ pub enum Outgoing {
     Status(AgentStatus),
     Event(Event),
     Chunk(ActionChunk),
+    /// A request as sent, its image bytes left out (they are on the camera keys).
+    Request(InferenceRequest),
 }
 
 impl Outgoing {
@@ -83,6 +85,7 @@ impl Outgoing {
             Outgoing::Status(_) => Topic::Status,
             Outgoing::Event(_) => Topic::Events,
             Outgoing::Chunk(_) => Topic::Chunk,
+            Outgoing::Request(_) => Topic::Request,
         }
     }
 }
@@ -94,15 +97,17 @@ enum Topic {
     Status,
     Events,
     Chunk,
+    Request,
 }
 
 impl Topic {
-    const ALL: [Topic; 5] = [
+    const ALL: [Topic; 6] = [
         Topic::JointState,
         Topic::Command,
         Topic::Status,
         Topic::Events,
         Topic::Chunk,
+        Topic::Request,
     ];
 
     fn name(self) -> &'static str {
@@ -112,6 +117,7 @@ impl Topic {
             Topic::Status => "status",
             Topic::Events => "events",
             Topic::Chunk => "chunk",
+            Topic::Request => "request",
         }
     }
 
@@ -122,6 +128,7 @@ impl Topic {
             Topic::Status => "publish_dropped.status",
             Topic::Events => "publish_dropped.events",
             Topic::Chunk => "publish_dropped.chunk",
+            Topic::Request => "publish_dropped.request",
         }
     }
 
@@ -132,6 +139,7 @@ impl Topic {
             Topic::Status => keys::status(robot),
             Topic::Events => keys::events(robot),
             Topic::Chunk => keys::chunk(robot),
+            Topic::Request => keys::request(robot),
         }
     }
 
@@ -142,6 +150,7 @@ impl Topic {
             Topic::Status => codec::encoding::<AgentStatus>(),
             Topic::Events => codec::encoding::<Event>(),
             Topic::Chunk => codec::encoding::<ActionChunk>(),
+            Topic::Request => codec::encoding::<InferenceRequest>(),
         }
     }
 }
@@ -199,8 +208,8 @@ impl Publisher {
         let mut publishers = Vec::new();
         for topic in Topic::ALL {
             let key = topic.key(robot)?;
-            // Events, chunks and status are rare and matter to recorders: block rather than
-            // drop. Per-tick state and commands favour freshness. This thread absorbs either.
+            // Events, chunks, requests and status are rare and matter to recorders: block
+            // rather than drop. Per-tick state and commands favour freshness. This thread absorbs either.
             let congestion = match topic {
                 Topic::JointState | Topic::Command => CongestionControl::Drop,
                 _ => CongestionControl::Block,
@@ -268,6 +277,7 @@ impl Publisher {
                     }
                     Outgoing::Event(m) => send(Topic::Events, codec::encode(&m)),
                     Outgoing::Chunk(m) => send(Topic::Chunk, codec::encode(&m)),
+                    Outgoing::Request(m) => send(Topic::Request, codec::encode(&m)),
                 };
                 loop {
                     match rx.recv_timeout(Duration::from_millis(50)) {

@@ -10,7 +10,7 @@
 //! counted and dropped here, so it can never reach the executor.
 
 use crate::camera::FrameStore;
-use crate::publish::EventSink;
+use crate::publish::{EventSink, Outbox, Outgoing};
 use crate::stats::{Counters, Window};
 use schemas::codec;
 use schemas::embodiment::Embodiment;
@@ -120,6 +120,8 @@ pub struct RequesterLinks {
     pub deliver: SyncSender<Delivered>,
     pub counters: Arc<Counters>,
     pub events: Arc<EventSink>,
+    /// Each request goes here too, for recorders (`rdt/<robot>/request`).
+    pub outbox: Outbox,
     pub stop: Arc<AtomicBool>,
 }
 
@@ -617,7 +619,7 @@ impl Requester {
         let id = self.next_id;
         self.next_id += 1;
         let (prefix, prefix_steps, committed_steps) = self.prefix(ctx);
-        let request = InferenceRequest {
+        let mut request = InferenceRequest {
             header: Some(self.headers.next()),
             request_id: id,
             embodiment: self.settings.embodiment.clone(),
@@ -646,6 +648,13 @@ impl Requester {
             prefix_steps,
             committed_steps,
         };
+        let payload = codec::encode(&request);
+        // The recorded copy: what the chunk was asked for, so a session can be replayed against
+        // its own policy. The frames are on the camera keys already, found by capture stamp.
+        for image in &mut request.images {
+            image.data = Vec::new();
+        }
+        self.links.outbox.send(Outgoing::Request(request));
         let tx = self.reply_tx.clone();
         let guard = DoneGuard {
             tx: self.reply_tx.clone(),
@@ -654,7 +663,7 @@ impl Requester {
         let result = self
             .session
             .get(&self.settings.selector)
-            .payload(codec::encode(&request))
+            .payload(payload)
             .encoding(codec::encoding::<InferenceRequest>())
             .consolidation(ConsolidationMode::None)
             .timeout(self.settings.timeout)

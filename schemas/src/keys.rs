@@ -28,6 +28,7 @@ pub enum Key {
     JointState { robot: String },
     Command { robot: String },
     Chunk { robot: String },
+    Request { robot: String },
     Status { robot: String },
     Events { robot: String },
     Instruction { robot: String },
@@ -81,6 +82,12 @@ pub fn command(robot: &str) -> Result<String, KeyError> {
 /// `rdt/<robot>/chunk`: ActionChunk as accepted by the agent.
 pub fn chunk(robot: &str) -> Result<String, KeyError> {
     robot_key(robot, "chunk")
+}
+/// `rdt/<robot>/request`: each InferenceRequest the agent sent, with the image bytes left out
+/// (the frames are on the camera keys, found by camera and capture stamp), so a recording
+/// holds what every chunk was asked for.
+pub fn request(robot: &str) -> Result<String, KeyError> {
+    robot_key(robot, "request")
 }
 /// `rdt/<robot>/status`: AgentStatus.
 pub fn status(robot: &str) -> Result<String, KeyError> {
@@ -167,6 +174,7 @@ impl Key {
                     "joint_state" => Key::JointState { robot },
                     "command" => Key::Command { robot },
                     "chunk" => Key::Chunk { robot },
+                    "request" => Key::Request { robot },
                     "status" => Key::Status { robot },
                     "events" => Key::Events { robot },
                     "instruction" => Key::Instruction { robot },
@@ -187,6 +195,7 @@ impl Key {
             | Key::JointState { robot }
             | Key::Command { robot }
             | Key::Chunk { robot }
+            | Key::Request { robot }
             | Key::Status { robot }
             | Key::Events { robot }
             | Key::Instruction { robot }
@@ -203,6 +212,7 @@ impl Key {
             Key::JointState { .. } => "rdt.JointState",
             Key::Command { .. } => "rdt.JointCommand",
             Key::Chunk { .. } => "rdt.ActionChunk",
+            Key::Request { .. } => "rdt.InferenceRequest",
             Key::Status { .. } => "rdt.AgentStatus",
             Key::Events { .. } => "rdt.Event",
             Key::Instruction { .. } => "rdt.Instruction",
@@ -221,6 +231,7 @@ impl fmt::Display for Key {
             Key::JointState { robot } => write!(f, "{ROOT}/{robot}/joint_state"),
             Key::Command { robot } => write!(f, "{ROOT}/{robot}/command"),
             Key::Chunk { robot } => write!(f, "{ROOT}/{robot}/chunk"),
+            Key::Request { robot } => write!(f, "{ROOT}/{robot}/request"),
             Key::Status { robot } => write!(f, "{ROOT}/{robot}/status"),
             Key::Events { robot } => write!(f, "{ROOT}/{robot}/events"),
             Key::Instruction { robot } => write!(f, "{ROOT}/{robot}/instruction"),
@@ -253,6 +264,7 @@ mod tests {
             ),
             (command("r1").unwrap(), Key::Command { robot: "r1".into() }),
             (chunk("r1").unwrap(), Key::Chunk { robot: "r1".into() }),
+            (request("r1").unwrap(), Key::Request { robot: "r1".into() }),
             (status("r1").unwrap(), Key::Status { robot: "r1".into() }),
             (events("r1").unwrap(), Key::Events { robot: "r1".into() }),
             (

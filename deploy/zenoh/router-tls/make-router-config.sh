@@ -125,7 +125,7 @@ for id in "$@"; do
         messages: ["put", "delete"],
         flows: ["ingress"],
         permission: "allow",
-        key_exprs: ["rdt/$id/cam/*", "rdt/$id/joint_state", "rdt/$id/command", "rdt/$id/chunk", "rdt/$id/status", "rdt/$id/events"],
+        key_exprs: ["rdt/$id/cam/*", "rdt/$id/joint_state", "rdt/$id/command", "rdt/$id/chunk", "rdt/$id/request", "rdt/$id/status", "rdt/$id/events"],
       },
       {
         id: "robot_${id}_presence_in",

@@ -517,6 +517,7 @@ impl Shared {
                 batch_size,
                 first_tick: first as u32,
                 guided_steps: r.prefix.as_ref().map_or(0, |p| p.steps as u32),
+                noise_seed: r.noise_seed,
             };
             let total_ns = job.arrived.elapsed().as_nanos() as u64;
             if let Some(t) = chunk.timings.as_mut() {
