@@ -466,6 +466,16 @@ impl AgentHandle {
             .clone()
     }
 
+    /// The longest hold of the robot while running (a run of held ticks) since the last call,
+    /// or the one still going if longer; see [`crate::stats::HoldRuns`].
+    pub fn take_longest_hold(&self) -> Option<crate::stats::HoldRun> {
+        self.report
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .holds
+            .take_longest()
+    }
+
     /// Why the agent stopped by itself, if it did: the control thread panicked. The agent is
     /// then no longer alive on the network and the process should exit non-zero.
     pub fn failure(&self) -> Option<String> {

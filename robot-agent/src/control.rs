@@ -16,7 +16,7 @@ use crate::publish::{LoopEvents, Outbox, Outgoing, TickRecord};
 use crate::requester::{Delivered, RequestContext, RequestStats};
 use crate::robot::{JointReading, Robot, TaskOutcome};
 use crate::safety::{Intervention, SafetyFilter};
-use crate::stats::{Counters, LatenessHistogram};
+use crate::stats::{Counters, HoldRuns, LatenessHistogram};
 use crate::status::{LoopSnapshot, StatusBuilder};
 use schemas::embodiment::Embodiment;
 use schemas::messages::{
@@ -39,6 +39,9 @@ pub struct LoopReport {
     pub work_us: LatenessHistogram,
     /// Ticks run but not in the histograms (a reader held the report for 256 ticks).
     pub unrecorded: u64,
+    /// Runs of held ticks while running, for readers to take per window
+    /// ([`HoldRuns::take_longest`]).
+    pub holds: HoldRuns,
 }
 
 /// Tick timings not yet merged into the shared [`LoopReport`] because a reader held its lock.
@@ -188,6 +191,8 @@ pub struct ControlLoop {
     /// Reused every tick: what the publisher turns into joint_state and command.
     tick_record: TickRecord,
     status: StatusBuilder,
+    /// Hold runs not yet merged into the shared [`LoopReport`].
+    holds: HoldRuns,
 }
 
 impl ControlLoop {
@@ -243,6 +248,7 @@ impl ControlLoop {
             },
             tick_record: TickRecord::new(joints),
             status: StatusBuilder::new(id),
+            holds: HoldRuns::default(),
             settings,
         }
     }
@@ -415,6 +421,7 @@ impl ControlLoop {
             if let Ok(mut report) = self.links.report.try_lock() {
                 report.overruns = overruns;
                 pending.merge_into(&mut report);
+                self.holds.merge_into(&mut report.holds);
             }
             k += 1;
         }
@@ -486,6 +493,11 @@ impl ControlLoop {
         } else {
             source
         };
+        self.holds.record(
+            self.mode == Mode::Running && source == CommandSource::Hold,
+            slot_ns,
+            self.period.as_nanos() as u64,
+        );
         let clamped = !self.filtered.interventions.is_empty();
         self.report_interventions();
         if let Err(e) = self.robot.command(&self.filtered.command) {

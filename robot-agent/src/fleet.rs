@@ -12,13 +12,14 @@ use crate::agent::{Agent, AgentError, AgentHandle};
 use crate::config::{AgentConfig, ConfigError};
 use crate::robot::{CameraFrame, JointReading, Robot, RobotError};
 use crate::sim::{SimConfig, SimError, SimRobot};
+use crate::stats::HoldRun;
 use schemas::embodiment::Embodiment;
 use schemas::messages::AgentStatus;
 use serde::Serialize;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 /// Why a fleet could not run.
 #[derive(Debug, thiserror::Error)]
@@ -173,9 +174,14 @@ pub struct FleetOptions {
     pub robots: usize,
     /// Zenoh endpoints of the services (or routers) every robot connects to.
     pub connect: Vec<String>,
-    /// Endpoints assigned round-robin instead: robot i connects to `spread[i % len]` (robots
-    /// attached to different routers of a mesh).
+    /// Endpoints spread over the robots instead: robot i lists all of them, starting at
+    /// `spread[i % len]`. A client (see `zenoh_config`) attaches to the first it reaches and
+    /// fails over to the next when its router dies: robots attached to different routers of
+    /// a mesh, each able to move to the others.
     pub spread: Vec<String>,
+    /// A Zenoh JSON5 config for every robot (e.g. deploy/zenoh/mesh/robot.json5 for clients
+    /// of a router mesh); the endpoints above replace its own. Default: peers.
+    pub zenoh_config: Option<PathBuf>,
     pub seconds: f64,
     /// Excluded from the rates and the starved count: cold caches and first round trips.
     pub warmup_s: f64,
@@ -199,6 +205,7 @@ impl Default for FleetOptions {
             robots: 8,
             connect: Vec::new(),
             spread: Vec::new(),
+            zenoh_config: None,
             seconds: 30.0,
             warmup_s: 8.0,
             width: 320,
@@ -226,6 +233,29 @@ pub struct RobotRow {
     pub timed_out: u64,
     /// Replies the executor rejected (stale, misaligned): never executed.
     pub chunks_rejected: u64,
+    /// The longest run of held ticks (running, but no action due: starved or the watchdog)
+    /// in the window, ms, measured by the agent's control loop on its own tick slots. A hold
+    /// already going when the window opens counts with its full length.
+    pub longest_hold_ms: f64,
+    /// One point per [`SAMPLE`] of the window, to place holds in time (after a fault).
+    pub timeline: Vec<Sample>,
+}
+
+/// How often the fleet samples each robot for its timeline.
+pub const SAMPLE: Duration = Duration::from_secs(1);
+
+/// A robot at one sample of the window.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Sample {
+    /// Seconds since the window opened.
+    pub t_s: f64,
+    /// Chunks accepted since the window opened (as of the robot's last AgentStatus).
+    pub chunks: u64,
+    /// Requests refused, failed or timed out since the window opened (same source).
+    pub failed: u64,
+    /// The longest hold that ended since the previous sample, or the one going on now if
+    /// longer (its length so far), ms; 0 when the robot did not hold.
+    pub hold_ms: f64,
 }
 
 /// A whole run.
@@ -233,7 +263,30 @@ pub struct RobotRow {
 pub struct FleetReport {
     pub robots: usize,
     pub window_s: f64,
+    /// Wall-clock time the window opened, ms since the Unix epoch: where the timelines'
+    /// `t_s = 0` is, for matching them with faults made by another process.
+    pub window_start_unix_ms: u64,
     pub rows: Vec<RobotRow>,
+}
+
+/// A robot's longest hold and timeline, built sample by sample.
+#[derive(Debug, Clone, Default)]
+struct Track {
+    longest_hold_ms: f64,
+    timeline: Vec<Sample>,
+}
+
+impl Track {
+    fn sample(&mut self, t_s: f64, since_warm: (u64, u64), hold: Option<HoldRun>) {
+        let hold_ms = hold.map_or(0.0, |h| h.duration_ms());
+        self.longest_hold_ms = self.longest_hold_ms.max(hold_ms);
+        self.timeline.push(Sample {
+            t_s,
+            chunks: since_warm.0,
+            failed: since_warm.1,
+            hold_ms,
+        });
+    }
 }
 
 impl FleetReport {
@@ -278,15 +331,22 @@ impl FleetReport {
     pub fn robots_starved(&self) -> usize {
         self.rows.iter().filter(|r| r.starved_ticks > 0).count()
     }
+
+    /// The worst robot's longest hold, ms.
+    pub fn longest_hold_ms(&self) -> f64 {
+        self.values(|r| r.longest_hold_ms)
+            .into_iter()
+            .fold(0.0, f64::max)
+    }
 }
 
 /// The table `robot-agent fleet` prints: one row per fleet size, the p95 ratio against the
 /// first size of the same run; with `per_robot`, every robot's row under its size.
 pub fn print_table(reports: &[FleetReport], per_robot: bool) {
     println!(
-        "| robots | rtt p50 ms (median) | rtt p95 ms (worst) | p95 / first | chunks/s (all) | chunk rate max/min | starved ticks (robots) | refused | timed out | rejected |"
+        "| robots | rtt p50 ms (median) | rtt p95 ms (worst) | p95 / first | chunks/s (all) | chunk rate max/min | starved ticks (robots) | longest hold ms (worst) | refused | timed out | rejected |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let base = reports.first().map(FleetReport::rtt_p95_max_ms);
     for r in reports {
         let ratio = base
@@ -294,7 +354,7 @@ pub fn print_table(reports: &[FleetReport], per_robot: bool) {
             .map_or("-".into(), |b| format!("{:.2}x", r.rtt_p95_max_ms() / b));
         let sum = |f: fn(&RobotRow) -> u64| r.rows.iter().map(f).sum::<u64>();
         println!(
-            "| {} | {:.0} | {:.0} | {ratio} | {:.2} | {:.2} | {} ({}) | {} | {} | {} |",
+            "| {} | {:.0} | {:.0} | {ratio} | {:.2} | {:.2} | {} ({}) | {:.0} | {} | {} | {} |",
             r.robots,
             r.rtt_p50_ms(),
             r.rtt_p95_max_ms(),
@@ -302,6 +362,7 @@ pub fn print_table(reports: &[FleetReport], per_robot: bool) {
             r.chunk_rate_spread(),
             r.starved_ticks(),
             r.robots_starved(),
+            r.longest_hold_ms(),
             sum(|x| x.refused),
             sum(|x| x.timed_out),
             sum(|x| x.chunks_rejected),
@@ -309,12 +370,13 @@ pub fn print_table(reports: &[FleetReport], per_robot: bool) {
         if per_robot {
             for x in &r.rows {
                 println!(
-                    "|   {} | {:.0} | {:.0} | | {:.2} | | {} | {} | {} | {} |",
+                    "|   {} | {:.0} | {:.0} | | {:.2} | | {} | {:.0} | {} | {} | {} |",
                     x.robot_id,
                     x.rtt_p50_ms,
                     x.rtt_p95_ms,
                     x.chunk_rate,
                     x.starved_ticks,
+                    x.longest_hold_ms,
                     x.refused,
                     x.timed_out,
                     x.chunks_rejected
@@ -331,11 +393,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// The agent config of fleet robot `i`.
 fn agent_config(opts: &FleetOptions, i: usize) -> Result<AgentConfig, FleetError> {
-    let endpoints: Vec<&String> = if opts.spread.is_empty() {
+    let n = opts.spread.len();
+    let endpoints: Vec<&String> = if n == 0 {
         opts.connect.iter().collect()
     } else {
-        vec![&opts.spread[i % opts.spread.len()]]
+        (0..n).map(|k| &opts.spread[(i + k) % n]).collect()
     };
+    let config_file = opts.zenoh_config.as_ref().map_or(String::new(), |p| {
+        format!("config_file = {:?}\n", p.display().to_string())
+    });
     let connect = endpoints
         .iter()
         .map(|e| format!("{e:?}"))
@@ -358,7 +424,7 @@ nice = 0
 [requester]
 {requester}
 [zenoh]
-connect = [{connect}]
+{config_file}connect = [{connect}]
 "#,
         prefix = opts.prefix,
         instruction = opts.instruction,
@@ -428,20 +494,46 @@ pub fn run(opts: &FleetOptions, progress: impl Fn(&str)) -> Result<FleetReport, 
     let started = Instant::now();
     std::thread::sleep(Duration::from_secs_f64(opts.warmup_s));
     let at_warm: Vec<AgentStatus> = agents.iter().map(AgentHandle::status).collect();
+    // Holds during the warm-up are not the window's (one still going is).
+    for a in &agents {
+        a.take_longest_hold();
+    }
     let warm = Instant::now();
+    let window_start_unix_ms = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     progress(&format!(
-        "measuring {} s",
+        "measuring {} s from unix ms {window_start_unix_ms}",
         (opts.seconds - opts.warmup_s).round()
     ));
     let end = started + Duration::from_secs_f64(opts.seconds);
-    std::thread::sleep(end.saturating_duration_since(Instant::now()));
+    let mut tracks = vec![Track::default(); agents.len()];
+    for k in 1.. {
+        let due = (warm + SAMPLE * k).min(end);
+        std::thread::sleep(due.saturating_duration_since(Instant::now()));
+        let t_s = warm.elapsed().as_secs_f64();
+        for ((agent, track), a) in agents.iter().zip(&mut tracks).zip(&at_warm) {
+            let s = agent.status();
+            let since_warm = (
+                s.chunks_accepted - a.chunks_accepted,
+                s.requests_failed + s.requests_timed_out
+                    - a.requests_failed
+                    - a.requests_timed_out,
+            );
+            track.sample(t_s, since_warm, agent.take_longest_hold());
+        }
+        if due >= end {
+            break;
+        }
+    }
     let at_end: Vec<AgentStatus> = agents.iter().map(AgentHandle::status).collect();
     let window_s = warm.elapsed().as_secs_f64();
     stop_all(agents);
     let rows = at_warm
         .iter()
         .zip(&at_end)
-        .map(|(a, b)| RobotRow {
+        .zip(tracks)
+        .map(|((a, b), track)| RobotRow {
             robot_id: b
                 .header
                 .as_ref()
@@ -455,11 +547,14 @@ pub fn run(opts: &FleetOptions, progress: impl Fn(&str)) -> Result<FleetReport, 
             refused: b.requests_failed - a.requests_failed,
             timed_out: b.requests_timed_out - a.requests_timed_out,
             chunks_rejected: counter(b, "chunk_rejected.") - counter(a, "chunk_rejected."),
+            longest_hold_ms: track.longest_hold_ms,
+            timeline: track.timeline,
         })
         .collect();
     Ok(FleetReport {
         robots: opts.robots,
         window_s,
+        window_start_unix_ms,
         rows,
     })
 }
@@ -486,6 +581,56 @@ mod tests {
         assert_eq!((wa, ha), (*w, *h));
         assert_eq!(pa, decode(&b).0);
         assert_eq!(pa, decode(jpeg).0);
+    }
+
+    /// A real agent with no service to ask holds from its start: its longest hold covers the
+    /// whole window (it began before), and every sample sees the hold grow.
+    #[test]
+    fn a_robot_without_a_service_holds_through_the_window() {
+        let opts = FleetOptions {
+            robots: 1,
+            // Nothing listens on the discard port: requests find no service.
+            connect: vec!["tcp/127.0.0.1:9".into()],
+            seconds: 3.5,
+            warmup_s: 1.0,
+            width: 64,
+            height: 48,
+            camera_hz: 5.0,
+            ..FleetOptions::default()
+        };
+        let report = run(&opts, |_| {}).unwrap();
+        let row = &report.rows[0];
+        let window_ms = report.window_s * 1e3;
+        assert_eq!(row.chunk_rate, 0.0);
+        assert!(row.starved_ticks > 0);
+        assert!(
+            row.longest_hold_ms >= window_ms && row.longest_hold_ms <= opts.seconds * 1e3,
+            "longest hold {} ms in a {window_ms:.0} ms window of a {} s run",
+            row.longest_hold_ms,
+            opts.seconds
+        );
+        let holds: Vec<f64> = row.timeline.iter().map(|s| s.hold_ms).collect();
+        assert!(holds.len() >= 2, "{holds:?}");
+        assert!(holds.windows(2).all(|w| w[1] > w[0]), "{holds:?}");
+        assert_eq!(holds.last().copied(), Some(row.longest_hold_ms));
+    }
+
+    #[test]
+    fn spread_endpoints_start_at_each_robots_own() {
+        let opts = FleetOptions {
+            spread: vec!["tcp/a:1".into(), "tcp/b:1".into()],
+            zenoh_config: Some("mesh/robot.json5".into()),
+            ..FleetOptions::default()
+        };
+        let endpoints = |i| agent_config(&opts, i).unwrap().zenoh.connect;
+        assert_eq!(endpoints(0), ["tcp/a:1", "tcp/b:1"]);
+        assert_eq!(endpoints(1), ["tcp/b:1", "tcp/a:1"]);
+        assert_eq!(endpoints(2), ["tcp/a:1", "tcp/b:1"]);
+        let config = agent_config(&opts, 0).unwrap();
+        assert_eq!(
+            config.zenoh.config_file.as_deref(),
+            Some(Path::new("mesh/robot.json5"))
+        );
     }
 
     #[test]

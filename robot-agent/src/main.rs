@@ -60,10 +60,15 @@ enum Command {
         /// Endpoints every robot connects to (services or routers), e.g. tcp/127.0.0.1:7447.
         #[arg(long, value_delimiter = ',')]
         connect: Vec<String>,
-        /// Endpoints assigned round-robin instead (robot i to the (i mod n)-th): robots
-        /// attached to different routers.
+        /// Endpoints spread over the robots instead: robot i lists them all starting at the
+        /// (i mod n)-th, so with a client config (--zenoh-config) each robot attaches to its
+        /// own router and fails over to the others when it dies.
         #[arg(long, value_delimiter = ',')]
         spread: Vec<String>,
+        /// Zenoh JSON5 config for every robot, e.g. deploy/zenoh/mesh/robot.json5 (its
+        /// endpoints are replaced by --connect or --spread). Default: peers.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
         /// Seconds per fleet size, warm-up included.
         #[arg(long, default_value_t = 30.0)]
         seconds: f64,
@@ -84,7 +89,7 @@ enum Command {
         /// the fleet's default, margin_ms = 500).
         #[arg(long)]
         requester: Vec<String>,
-        /// Also print every robot's row.
+        /// Also print every robot's row (with its longest hold: running, no action due).
         #[arg(long)]
         per_robot: bool,
         /// One JSON report per size instead of the table.
@@ -137,6 +142,7 @@ fn main() -> anyhow::Result<()> {
             robots,
             connect,
             spread,
+            zenoh_config,
             seconds,
             warmup,
             width,
@@ -153,6 +159,7 @@ fn main() -> anyhow::Result<()> {
                     robots: n,
                     connect: connect.clone(),
                     spread: spread.clone(),
+                    zenoh_config: zenoh_config.clone(),
                     seconds,
                     warmup_s: warmup,
                     width,

@@ -1,5 +1,5 @@
-//! Counters, rolling percentiles and the run-long lateness histogram: what the agent's threads
-//! measure and AgentStatus and `robot-agent bench` report.
+//! Counters, rolling percentiles, the run-long lateness histogram and hold runs: what the
+//! agent's threads measure and AgentStatus, `robot-agent bench` and `robot-agent fleet` report.
 
 use schemas::messages::Counter;
 use std::cell::RefCell;
@@ -259,9 +259,121 @@ impl LatenessHistogram {
     }
 }
 
+/// One run of consecutive held ticks: from the first held tick's slot to the end of the last
+/// one's (its slot plus a period), on the agent's timeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HoldRun {
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
+impl HoldRun {
+    pub fn duration_ms(&self) -> f64 {
+        self.end_ns.saturating_sub(self.start_ns) as f64 / 1e6
+    }
+
+    /// The longer of two runs (the earlier one on a tie).
+    fn longest(a: Option<HoldRun>, b: Option<HoldRun>) -> Option<HoldRun> {
+        match (a, b) {
+            (Some(a), Some(b)) => Some(if b.duration_ms() > a.duration_ms() {
+                b
+            } else {
+                a
+            }),
+            (a, b) => a.or(b),
+        }
+    }
+}
+
+/// Runs of held ticks while the robot runs a policy: how long it stood still for want of a
+/// due action (a starved queue or the watchdog), the cost a robot pays when its service or
+/// router goes away. The control loop keeps one and merges it into the shared [`LoopReport`]
+/// copy each tick; a reader takes the longest run per window from that copy. Fixed size, so
+/// the loop never allocates for it.
+///
+/// [`LoopReport`]: crate::control::LoopReport
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct HoldRuns {
+    /// The run going on now; `None` while the loop acts.
+    pub current: Option<HoldRun>,
+    /// The longest run that ended since the last merge (loop side) or take (shared side).
+    pub longest_ended: Option<HoldRun>,
+}
+
+impl HoldRuns {
+    /// One tick at `slot_ns`, `held` or not; `period_ns` is the loop's period.
+    pub fn record(&mut self, held: bool, slot_ns: u64, period_ns: u64) {
+        let end_ns = slot_ns.saturating_add(period_ns);
+        if held {
+            match &mut self.current {
+                Some(run) => run.end_ns = end_ns,
+                None => self.current = Some(HoldRun { start_ns: slot_ns, end_ns }),
+            }
+        } else if let Some(run) = self.current.take() {
+            self.longest_ended = HoldRun::longest(self.longest_ended, Some(run));
+        }
+    }
+
+    /// Moves what the loop saw since the last merge into the shared copy.
+    pub fn merge_into(&mut self, shared: &mut HoldRuns) {
+        shared.current = self.current;
+        shared.longest_ended = HoldRun::longest(shared.longest_ended, self.longest_ended.take());
+    }
+
+    /// The longest run that ended since the last take, or the one still going if longer
+    /// (with its length so far), and starts the next window. A run that spans windows counts
+    /// in each, up to each window's end.
+    pub fn take_longest(&mut self) -> Option<HoldRun> {
+        HoldRun::longest(self.longest_ended.take(), self.current)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn hold_runs_measure_the_longest_run_per_window() {
+        const P: u64 = 40_000_000; // 25 Hz
+        let mut lp = HoldRuns::default();
+        let mut shared = HoldRuns::default();
+        // act, hold x3, act, hold x10 (the reader merges every tick), act
+        let ticks = [false, true, true, true, false]
+            .into_iter()
+            .chain(std::iter::repeat_n(true, 10))
+            .chain([false]);
+        for (k, held) in ticks.enumerate() {
+            lp.record(held, k as u64 * P, P);
+            lp.merge_into(&mut shared);
+        }
+        let run = shared.take_longest().unwrap();
+        assert_eq!((run.start_ns, run.end_ns), (5 * P, 15 * P));
+        assert_eq!(run.duration_ms(), 400.0);
+        // A new window: nothing held since the take.
+        assert_eq!(shared.take_longest(), None);
+
+        // A run still going counts with its length so far, in every window it spans.
+        for k in 16..21 {
+            lp.record(true, k * P, P);
+        }
+        // Unmerged ticks are not seen yet; merged, the going run is.
+        assert_eq!(shared.take_longest(), None);
+        lp.merge_into(&mut shared);
+        assert_eq!(shared.take_longest().unwrap().duration_ms(), 200.0);
+        lp.record(true, 21 * P, P);
+        lp.record(false, 22 * P, P);
+        lp.merge_into(&mut shared);
+        assert_eq!(shared.current, None);
+        assert_eq!(shared.take_longest().unwrap().duration_ms(), 240.0);
+        // Ticks the reader did not merge in between still count once merged.
+        lp.record(true, 23 * P, P);
+        lp.record(false, 24 * P, P);
+        lp.record(true, 25 * P, P);
+        lp.record(true, 26 * P, P);
+        lp.record(false, 27 * P, P);
+        lp.merge_into(&mut shared);
+        assert_eq!(shared.take_longest().unwrap().duration_ms(), 80.0);
+    }
 
     #[test]
     fn window_percentiles_use_the_last_samples() {

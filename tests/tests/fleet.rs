@@ -104,8 +104,8 @@ fn six_robots_two_replicas() -> TestResult {
             let id = r["robot_id"].as_str().unwrap_or("?");
             let (on_time, late, refused) = served.get(id).copied().unwrap_or_default();
             format!(
-                "{id}: rtt p50/p95 {:.0}/{:.0} ms, {:.2} chunks/s, starved {}, service on-time/late/refused {on_time}/{late}/{refused}",
-                num(&r["rtt_p50_ms"]), num(&r["rtt_p95_ms"]), num(&r["chunk_rate"]), r["starved_ticks"]
+                "{id}: rtt p50/p95 {:.0}/{:.0} ms, {:.2} chunks/s, starved {}, longest hold {:.0} ms, service on-time/late/refused {on_time}/{late}/{refused}",
+                num(&r["rtt_p50_ms"]), num(&r["rtt_p95_ms"]), num(&r["chunk_rate"]), r["starved_ticks"], num(&r["longest_hold_ms"])
             )
         })
         .collect();

@@ -1239,8 +1239,10 @@ fn deploy_configs_bound_the_message_size() {
             if path.extension().is_none_or(|e| e != "json5") {
                 continue;
             }
-            let role = path.file_stem().unwrap().to_string_lossy().into_owned();
-            let largest = match role.as_str() {
+            // `router-1.json5` is a router: the role is the name before any `-<n>`.
+            let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
+            let role = stem.split('-').next().unwrap_or_default();
+            let largest = match role {
                 "gpu" | "router" => InferenceRequest::MAX_BYTES,
                 // The CompressedImage limit in schemas::codec.
                 "console" => 8 * MIB,
