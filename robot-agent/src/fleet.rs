@@ -516,9 +516,7 @@ pub fn run(opts: &FleetOptions, progress: impl Fn(&str)) -> Result<FleetReport, 
             let s = agent.status();
             let since_warm = (
                 s.chunks_accepted - a.chunks_accepted,
-                s.requests_failed + s.requests_timed_out
-                    - a.requests_failed
-                    - a.requests_timed_out,
+                s.requests_failed + s.requests_timed_out - a.requests_failed - a.requests_timed_out,
             );
             track.sample(t_s, since_warm, agent.take_longest_hold());
         }
@@ -598,16 +596,18 @@ mod tests {
             camera_hz: 5.0,
             ..FleetOptions::default()
         };
+        let began = Instant::now();
         let report = run(&opts, |_| {}).unwrap();
+        // The hold began after the agent started, inside `run`.
+        let run_ms = began.elapsed().as_secs_f64() * 1e3;
         let row = &report.rows[0];
         let window_ms = report.window_s * 1e3;
         assert_eq!(row.chunk_rate, 0.0);
         assert!(row.starved_ticks > 0);
         assert!(
-            row.longest_hold_ms >= window_ms && row.longest_hold_ms <= opts.seconds * 1e3,
-            "longest hold {} ms in a {window_ms:.0} ms window of a {} s run",
+            row.longest_hold_ms >= window_ms && row.longest_hold_ms <= run_ms,
+            "longest hold {} ms in a {window_ms:.0} ms window of a {run_ms:.0} ms run",
             row.longest_hold_ms,
-            opts.seconds
         );
         let holds: Vec<f64> = row.timeline.iter().map(|s| s.hold_ms).collect();
         assert!(holds.len() >= 2, "{holds:?}");

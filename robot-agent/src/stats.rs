@@ -307,7 +307,12 @@ impl HoldRuns {
         if held {
             match &mut self.current {
                 Some(run) => run.end_ns = end_ns,
-                None => self.current = Some(HoldRun { start_ns: slot_ns, end_ns }),
+                None => {
+                    self.current = Some(HoldRun {
+                        start_ns: slot_ns,
+                        end_ns,
+                    })
+                }
             }
         } else if let Some(run) = self.current.take() {
             self.longest_ended = HoldRun::longest(self.longest_ended, Some(run));

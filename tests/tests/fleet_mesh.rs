@@ -11,9 +11,10 @@
 //! The routers, replicas and robots run the shipped `deploy/zenoh/mesh/` configs (only the
 //! endpoints are the test's): the routers dial each other, each replica is a client of the
 //! router beside it and lists the other, each robot lists both routers starting with its own.
-//! The robots ask again as soon as a reply is in (`margin_ms = 2500`, longer than a chunk), so
-//! each kill meets requests in flight. After the warm-up the test SIGKILLs router 1, then
-//! later replica mesh-b, and checks:
+//! The robots ask often (`margin_ms = 1500`: about two requests a second each, one in flight
+//! about half the time, still below this machine's capacity), so a kill likely meets requests
+//! in flight. After the warm-up the test SIGKILLs router 1, then later replica mesh-b, and
+//! checks:
 //!
 //! - before the kill, half the robots hold a session with each router; after it, every robot
 //!   and replica mesh-a have moved to router 2 (established TCP connections in the
@@ -249,10 +250,10 @@ fn two_routers_two_replicas() -> TestResult {
             "72",
             "--camera-hz",
             "10",
-            // Ask again as soon as a reply is in: a request is nearly always in flight, so
-            // each kill meets requests it can lose (the default asks every ~1.5 s).
+            // About two requests a second per robot (the default: one per ~1.5 s), so kills
+            // meet requests in flight; asking continuously (2500) overloads two cores.
             "--requester",
-            "margin_ms=2500",
+            "margin_ms=1500",
             "--json",
         ]);
     let mut fleet = Proc::spawn("fleet", cmd, &dir)?;
@@ -326,10 +327,7 @@ fn two_routers_two_replicas() -> TestResult {
         let after_router = r.hold_ms(k1, k2);
         let after_replica = r.hold_ms(k2, window_s);
         assert_eq!(r.rejected, 0, "{}: replies rejected by its executor", r.id);
-        for (what, from, to) in [
-            ("router 1's loss", k1, k2),
-            ("mesh-b's loss", k2, window_s),
-        ] {
+        for (what, from, to) in [("router 1's loss", k1, k2), ("mesh-b's loss", k2, window_s)] {
             let (n, _) = r.between(from, to);
             assert!(
                 n >= 2.0,
