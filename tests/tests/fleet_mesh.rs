@@ -19,9 +19,15 @@
 //! - before the kill, half the robots hold a session with each router; after it, every robot
 //!   and replica mesh-a have moved to router 2 (established TCP connections in the
 //!   namespaces), without anyone restarting them;
-//! - every robot accepts chunks again after each kill and in the last seconds of the run, and
-//!   no executor ever rejects a reply (no stale or misaligned chunk arrives, none is run);
+//! - a client started while router 1 (its first endpoint) is down opens on router 2 and sees
+//!   the fleet's status; the control, the same file with `connect.timeout_ms: -1`, never opens
+//!   (Zenoh retries the first endpoint forever), which is why the mesh files say 0;
+//! - every robot accepts chunks again after each kill and in the last seconds of the run;
 //! - every robot's holds stay bounded.
+//!
+//! Replies the executors reject are printed, not asserted: on a loaded machine a reply held up
+//! by a kill can arrive too old, and the executor refusing it (never running it) is the
+//! guarantee at work, tested for itself in faults_network (`slow_policy_no_stale_action`).
 //!
 //! Printed, not asserted tightly (a shared 2-core machine): per-robot round trips, chunk rates,
 //! starved ticks, and each robot's longest hold after each kill against the issue's target
@@ -188,6 +194,7 @@ fn two_routers_two_replicas() -> TestResult {
     let bins = Bins::get()?;
     let relay = PathBuf::from(env!("CARGO_BIN_EXE_delay-relay"));
     let router_bin = PathBuf::from(env!("CARGO_BIN_EXE_zenoh-router"));
+    let probe = PathBuf::from(env!("CARGO_BIN_EXE_netprobe"));
     let dir = stack::work_dir("fleet_mesh", "two_routers_two_replicas");
     let Some(topo) = topology(&relay, &dir)? else {
         return Ok(());
@@ -291,6 +298,34 @@ fn two_routers_two_replicas() -> TestResult {
     )
     .map_err(|e| fleet.with_log(e))?;
 
+    // A client starting now, with router 1 (listed first) down: the mesh file (connect
+    // timeout 0) tries router 2 next and sees the fleet there; with timeout -1 (as in
+    // router-tls/) Zenoh retries the first endpoint forever and the session never opens.
+    let join = |label: &str, file: &Path| {
+        let mut cmd = topo.command("site", &probe);
+        cmd.arg("--zenoh-config")
+            .arg(file)
+            .args(["--connect", &r1, "--connect", &r2, "watch", "--robot"])
+            .arg("fleet-0");
+        Proc::spawn(label, cmd, &dir)
+    };
+    let joined = join("join-mesh", &mesh_config("robot.json5"))?;
+    let forever = dir.join("robot-timeout-forever.json5");
+    std::fs::write(
+        &forever,
+        std::fs::read_to_string(mesh_config("robot.json5"))?
+            .replace("timeout_ms: 0,", "timeout_ms: -1,"),
+    )?;
+    let stuck = join("join-timeout-forever", &forever)?;
+    joined.wait_for_lines(|l| l.starts_with("status "), 1, Duration::from_secs(10))?;
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        !stuck.lines().iter().any(|l| l.starts_with("open ")),
+        "a client with connect timeout -1 opened a session although its first router is down \
+         (then deploy/README.md is wrong about it)"
+    );
+    drop((joined, stuck));
+
     std::thread::sleep(at(REPLICA_KILL_S).saturating_duration_since(Instant::now()));
     sigkill(&mut replica_b)?;
     let replica_killed_ms = unix_ms();
@@ -326,7 +361,6 @@ fn two_routers_two_replicas() -> TestResult {
         let home = if i % 2 == 0 { 1 } else { 2 };
         let after_router = r.hold_ms(k1, k2);
         let after_replica = r.hold_ms(k2, window_s);
-        assert_eq!(r.rejected, 0, "{}: replies rejected by its executor", r.id);
         for (what, from, to) in [("router 1's loss", k1, k2), ("mesh-b's loss", k2, window_s)] {
             let (n, _) = r.between(from, to);
             assert!(
@@ -360,9 +394,9 @@ fn two_routers_two_replicas() -> TestResult {
         hit_router += usize::from(lost_router > 0.0 || after_router > AFFECTED_MS);
         hit_replica += usize::from(lost_replica > 0.0 || after_replica > AFFECTED_MS);
         lines.push(format!(
-            "{} (router {home}): rtt p50/p95 {:.0}/{:.0} ms, {:.2} chunks/s, starved {}, longest hold {:.0} ms; \
+            "{} (router {home}): rtt p50/p95 {:.0}/{:.0} ms, {:.2} chunks/s, starved {}, rejected {}, longest hold {:.0} ms; \
              router kill: {lost_router} requests lost, hold {after_router:.0} ms; replica kill: {lost_replica} lost, hold {after_replica:.0} ms",
-            r.id, r.rtt_p50_ms, r.rtt_p95_ms, r.chunk_rate, r.starved, r.longest_hold_ms
+            r.id, r.rtt_p50_ms, r.rtt_p95_ms, r.chunk_rate, r.starved, r.rejected, r.longest_hold_ms
         ));
     }
     let rates: Vec<f64> = rows.iter().map(|r| r.chunk_rate).collect();
