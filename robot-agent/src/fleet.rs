@@ -228,7 +228,7 @@ pub struct RobotRow {
     pub chunk_rate: f64,
     pub starved_ticks: u64,
     pub requests: u64,
-    /// Requests refused by a service (any error reply), failed or timed out.
+    /// Requests refused by a service (any error reply) or failed to send; timeouts are `timed_out`.
     pub refused: u64,
     pub timed_out: u64,
     /// Replies the executor rejected (stale, misaligned): never executed.
