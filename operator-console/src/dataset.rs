@@ -431,7 +431,9 @@ impl Recorded {
     /// Each request the agent sent and accepted a chunk for, rebuilt as it went out (its frames'
     /// bytes found on the camera keys by capture stamp) with the seed the service sampled it
     /// with, beside the chunk the agent accepted. Requests that cannot be rebuilt exactly are
-    /// counted in `skipped` by reason, never replayed approximately.
+    /// counted in `skipped` by reason, never replayed approximately: `no_accepted_chunk`,
+    /// `seed_not_recorded` (a service that does not echo its seed), `frame_before_recording`
+    /// (the request's frame predates the recording) and `frame_not_recorded` (a gap in it).
     pub fn answered_requests(
         &self,
         skipped: &mut BTreeMap<String, usize>,
@@ -451,13 +453,21 @@ impl Recorded {
             }
             let mut request = request.clone();
             for image in request.images.iter_mut().filter(|i| !i.missing) {
-                match self.captured.get(&(image.camera.clone(), image.stamp_ns)) {
-                    Some(jpeg) => image.data = jpeg.to_vec(),
-                    None => {
-                        skip("frame_not_recorded");
-                        continue 'requests;
-                    }
+                let key = (image.camera.clone(), image.stamp_ns);
+                if let Some(jpeg) = self.captured.get(&key) {
+                    image.data = jpeg.to_vec();
+                    continue;
                 }
+                // A frame captured before the recorder's first one of that camera is expected
+                // at the start; one missing inside the recording is a loss.
+                let first = (self.captured.range((key.0.clone(), 0)..).next())
+                    .filter(|((camera, _), _)| *camera == key.0)
+                    .map(|((_, stamp), _)| *stamp);
+                skip(match first {
+                    Some(first) if first < key.1 => "frame_not_recorded",
+                    _ => "frame_before_recording",
+                });
+                continue 'requests;
             }
             request.noise_seed = chunk.noise_seed;
             // Replayed now, the recorded deadlines mean nothing: the service must answer.

@@ -92,13 +92,17 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     eprintln!("self-check against the recording weights: {same:?}");
     assert!(same.passed, "{same:?}");
     assert!(same.max_abs <= 1e-5, "the same computation: {same:?}");
-    // Every accepted chunk was asked again, but the first request's older frame may predate the
-    // recorder's subscription.
-    let unrecorded = same.skipped.get("frame_not_recorded").copied().unwrap_or(0);
-    assert!(unrecorded <= 1, "{same:?}");
-    assert_eq!(same.chunks + unrecorded, chunks.len(), "{same:?}");
+    // Every accepted chunk was asked again, but the first requests' frames may predate the
+    // recorder's subscription; none is missing inside the recording.
+    let before = same
+        .skipped
+        .get("frame_before_recording")
+        .copied()
+        .unwrap_or(0);
+    assert!(before <= 2, "{same:?}");
+    assert_eq!(same.chunks + before, chunks.len(), "{same:?}");
     assert!(
-        (same.skipped.keys()).all(|k| k == "no_accepted_chunk" || k == "frame_not_recorded"),
+        (same.skipped.keys()).all(|k| k == "no_accepted_chunk" || k == "frame_before_recording"),
         "{same:?}"
     );
     let other = self_check(1);
