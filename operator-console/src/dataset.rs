@@ -439,11 +439,14 @@ impl Recorded {
         skipped: &mut BTreeMap<String, usize>,
     ) -> Vec<(InferenceRequest, ActionChunk)> {
         let mut skip = |reason: &str| *skipped.entry(reason.to_string()).or_default() += 1;
-        let chunks: BTreeMap<u64, &ActionChunk> =
-            self.chunks.iter().map(|c| (c.request_id, c)).collect();
+        // Request ids start again with each agent run a recording spans; the observation
+        // stamp the chunk echoes tells the runs apart.
+        let chunks: BTreeMap<(u64, u64), &ActionChunk> = (self.chunks.iter())
+            .map(|c| ((c.request_id, c.state_stamp_ns), c))
+            .collect();
         let mut out = Vec::new();
         'requests: for request in &self.requests {
-            let Some(chunk) = chunks.get(&request.request_id) else {
+            let Some(chunk) = chunks.get(&(request.request_id, request.state_stamp_ns)) else {
                 skip("no_accepted_chunk");
                 continue;
             };
@@ -914,4 +917,58 @@ pub fn session_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, DatasetError> {
         });
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn answered_requests_pair_each_request_with_its_own_chunk_across_agent_runs() {
+        let image = |stamp_ns| CameraImage {
+            camera: "exterior".into(),
+            stamp_ns,
+            format: "jpeg".into(),
+            ..Default::default()
+        };
+        let request = |stamp_ns| InferenceRequest {
+            request_id: 1,
+            state_stamp_ns: stamp_ns,
+            images: vec![image(stamp_ns)],
+            give_up_in_ns: 500,
+            ..Default::default()
+        };
+        let chunk = |stamp_ns, value| ActionChunk {
+            request_id: 1,
+            state_stamp_ns: stamp_ns,
+            noise_seed: stamp_ns,
+            values: vec![value],
+            ..Default::default()
+        };
+        let mut rec = Recorded::default();
+        // Agent runs that each sent a request 1: two replayable, one whose frame is missing
+        // inside the recording, one whose frame predates it.
+        rec.requests = vec![request(100), request(200), request(150)];
+        rec.chunks = vec![chunk(100, 1.0), chunk(200, 2.0), chunk(150, 3.0)];
+        for stamp in [100u64, 200] {
+            rec.captured
+                .insert(("exterior".into(), stamp), Arc::from(&b"jpeg"[..]));
+        }
+        rec.requests.push(request(50));
+        rec.chunks.push(chunk(50, 4.0));
+        let mut skipped = BTreeMap::new();
+        let replays = rec.answered_requests(&mut skipped);
+        let pairs: Vec<(u64, f32, u64)> = (replays.iter())
+            .map(|(r, c)| (r.state_stamp_ns, c.values[0], r.noise_seed))
+            .collect();
+        assert_eq!(pairs, [(100, 1.0, 100), (200, 2.0, 200)]);
+        assert!(replays
+            .iter()
+            .all(|(r, _)| r.give_up_in_ns == 0 && r.images[0].data == b"jpeg"));
+        let reasons: Vec<(&str, usize)> = skipped.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        assert_eq!(
+            reasons,
+            [("frame_before_recording", 1), ("frame_not_recorded", 1)]
+        );
+    }
 }
