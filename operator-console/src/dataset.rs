@@ -945,17 +945,19 @@ mod tests {
             values: vec![value],
             ..Default::default()
         };
-        let mut rec = Recorded::default();
         // Agent runs that each sent a request 1: two replayable, one whose frame is missing
         // inside the recording, one whose frame predates it.
-        rec.requests = vec![request(100), request(200), request(150)];
-        rec.chunks = vec![chunk(100, 1.0), chunk(200, 2.0), chunk(150, 3.0)];
-        for stamp in [100u64, 200] {
-            rec.captured
-                .insert(("exterior".into(), stamp), Arc::from(&b"jpeg"[..]));
-        }
-        rec.requests.push(request(50));
-        rec.chunks.push(chunk(50, 4.0));
+        let stamps = [100, 200, 150, 50];
+        let rec = Recorded {
+            requests: stamps.map(request).to_vec(),
+            chunks: (stamps.iter().zip(1..))
+                .map(|(&s, v)| chunk(s, v as f32))
+                .collect(),
+            captured: [100u64, 200]
+                .map(|s| (("exterior".to_string(), s), Arc::from(&b"jpeg"[..])))
+                .into(),
+            ..Recorded::default()
+        };
         let mut skipped = BTreeMap::new();
         let replays = rec.answered_requests(&mut skipped);
         let pairs: Vec<(u64, f32, u64)> = (replays.iter())
