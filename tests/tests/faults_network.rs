@@ -39,6 +39,9 @@ struct Phase {
     not_hold: usize,
     drift: f32,
     accepted_during: usize,
+    /// Accepted during the cut, but for observations from before it: replies that crossed the
+    /// link before the cut and reached the executor at its next tick.
+    crossed_before: usize,
     resume_after_s: f64,
     failed: u64,
     timed_out: u64,
@@ -63,6 +66,7 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
     for name in ["sever", "stall"] {
         let before = stack.observer.last_status().ok_or("no status")?;
         let t_cut = Instant::now();
+        let cut_ns = schemas::time::now_ns();
         match name {
             "sever" => link.sever(),
             _ => link.stall(),
@@ -87,12 +91,12 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
             .position(|c| is_hold(&c.msg))
             .ok_or_else(|| format!("{name}: the robot never held during the cut"))?;
         let held = &cmds[first_hold..];
-        let accepted_during = stack
-            .observer
-            .chunks_after(t_cut)
-            .iter()
+        // A reply can cross the link just before the cut and be accepted at the executor's next
+        // tick, after it: only chunks for observations made during the cut crossed a cut link.
+        let (earlier, during): (Vec<_>, Vec<_>) = (stack.observer.chunks_after(t_cut).into_iter())
             .filter(|c| c.at < t_restore)
-            .count();
+            .partition(|c| c.msg.state_stamp_ns < cut_ns);
+        let (crossed_before, accepted_during) = (earlier.len(), during.len());
         // Let the backlog (late replies) arrive and the queue refill before the next phase.
         std::thread::sleep(Duration::from_secs(3));
         let after = stack.observer.last_status().ok_or("no status")?;
@@ -106,6 +110,7 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
                 .map(|c| max_diff(&c.msg, &held[0].msg))
                 .fold(0.0, f32::max),
             accepted_during,
+            crossed_before,
             resume_after_s: (resumed.at - t_restore).as_secs_f64(),
             failed: after.requests_failed - before.requests_failed,
             timed_out: after.requests_timed_out - before.requests_timed_out,
@@ -190,12 +195,13 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
         .iter()
         .map(|p| {
             format!(
-                "{} 5 s: HOLD after {:.2} s, {} HOLD commands, drift {:.1e}, 0 accepted; resumed {:.2} s after restore; \
+                "{} 5 s: HOLD after {:.2} s, {} HOLD commands, drift {:.1e}, 0 accepted ({} from before the cut); resumed {:.2} s after restore; \
                  requests failed +{} timed out +{}, late replies dropped +{}, chunks rejected +{}",
                 p.name,
                 p.hold_after_s,
                 p.hold_commands,
                 p.drift,
+                p.crossed_before,
                 p.resume_after_s,
                 p.failed,
                 p.timed_out,
