@@ -73,6 +73,9 @@ impl Driver {
 #[derive(Debug, Clone)]
 pub struct CollectOptions {
     pub driver: Driver,
+    /// With [`Driver::Expert`]: radius (m) of the expert's deliberate first pre-grasp error,
+    /// corrected on the way down, so demonstrations show recoveries (0: the expert aims true).
+    pub pregrasp_jitter_m: f64,
     pub tasks: Vec<Task>,
     pub episodes_per_task: u64,
     /// Episode `i` (0-based) of every task uses seed `seed_base + i`.
@@ -259,6 +262,7 @@ fn agent_config(
     match &options.driver {
         Driver::Expert => {
             sim.expert = true;
+            sim.expert_pregrasp_jitter_m = options.pregrasp_jitter_m;
             config.zenoh = ZenohSettings::loopback(Some(port), &[]);
         }
         Driver::Policy {
@@ -370,6 +374,12 @@ fn record_episode(
         meta.insert("time_to_outcome_s".into(), format!("{t:.3}"));
     }
     meta.insert("expert".into(), options.driver.name().into());
+    if options.driver == Driver::Expert {
+        meta.insert(
+            "pregrasp_jitter_m".into(),
+            options.pregrasp_jitter_m.to_string(),
+        );
+    }
     meta.insert("width".into(), options.width.to_string());
     meta.insert("height".into(), options.height.to_string());
     meta.insert(

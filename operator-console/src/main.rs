@@ -327,6 +327,11 @@ struct CollectArgs {
     /// Seconds a success keeps recording, so the held state is in the file.
     #[arg(long, value_name = "SECONDS", default_value_t = 1.0)]
     hold_s: f64,
+    /// The expert aims its first pre-grasp up to this far (m, uniform over a disc, drawn per
+    /// seed) from above the cube and corrects on the way down, so the demonstrations show the
+    /// recovery a policy needs after a misplaced approach (0: the expert aims true).
+    #[arg(long, value_name = "METRES", default_value_t = 0.0)]
+    pregrasp_jitter_m: f64,
 }
 
 #[derive(Args)]
@@ -823,6 +828,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .with_context(|| format!("--time-limit-s {}", args.time_limit_s))?;
     let episodes = collect::CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks(&args.tasks)?,
         episodes_per_task: args.episodes_per_task,
         seed_base: args.seed_base,
@@ -913,6 +919,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     };
     let options = collect::CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: args.pregrasp_jitter_m,
         tasks: collect::parse_tasks(&args.tasks)?,
         episodes_per_task: args.episodes_per_task,
         seed_base: args.seed_base,

@@ -15,6 +15,7 @@ fn collect_records_expert_episodes_that_read_back_as_sessions() {
     let dir = tempfile::tempdir().unwrap();
     let options = CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks("lift_green_right,lift_blue_left").unwrap(),
         episodes_per_task: 1,
         seed_base: 3,

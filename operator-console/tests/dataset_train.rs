@@ -20,6 +20,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     let data = dir.path().join("demos");
     let options = CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks("lift_red_left,lift_blue_right").unwrap(),
         episodes_per_task: 1,
         seed_base: 11,
@@ -123,6 +124,7 @@ fn a_failed_episode_gives_no_samples_and_is_counted() {
     let dir = tempfile::tempdir().unwrap();
     let options = CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks("lift_green_left").unwrap(),
         episodes_per_task: 1,
         seed_base: 5,

@@ -87,6 +87,7 @@ fn a_session_round_trips_through_lerobot_and_hdf5_and_python_reads_both() {
     let dir = tempfile::tempdir().unwrap();
     let options = CollectOptions {
         driver: collect::Driver::Expert,
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks("lift_red_left").unwrap(),
         episodes_per_task: 1,
         seed_base: 21,

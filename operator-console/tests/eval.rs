@@ -12,6 +12,7 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     let dir = tempfile::tempdir().unwrap();
     let episodes = CollectOptions {
         driver: Driver::Expert, // replaced by the started service
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks("lift_green_left").unwrap(),
         episodes_per_task: 1,
         seed_base: 1_000_000,
@@ -136,6 +137,7 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
     let records = collect::run(
         &CollectOptions {
             driver: Driver::Expert,
+            pregrasp_jitter_m: 0.0,
             tasks: collect::parse_tasks("lift_red_right").unwrap(),
             episodes_per_task: 1,
             seed_base: 3,

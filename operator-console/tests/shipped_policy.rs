@@ -43,6 +43,7 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
     let serve = ServeConfig::load(std::path::Path::new(SHIPPED_POLICY)).unwrap();
     let episodes = CollectOptions {
         driver: Driver::Expert, // replaced by the started service
+        pregrasp_jitter_m: 0.0,
         tasks: collect::parse_tasks(
             "lift_red_left,lift_red_right,lift_green_left,lift_green_right,lift_blue_left,lift_blue_right",
         )

@@ -31,6 +31,7 @@ pub fn robot_from_config(
                 seed: sim.seed,
                 width: sim.width,
                 height: sim.height,
+                pregrasp_jitter: sim.expert_pregrasp_jitter_m,
                 ..SimConfig::default()
             };
             Ok(Arc::new(SimRobot::new(embodiment.clone(), sim_config)?))

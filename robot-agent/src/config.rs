@@ -32,6 +32,10 @@ pub const REFERENCE: &str = r#"CONFIG FILE (TOML; unknown keys are errors; paths
                                   scripted expert for the current task instead of policy chunks
                                   (no policy requests; cameras, state, command, status, events
                                   and the safety filter run as live): recording demonstrations
+  expert_pregrasp_jitter_m = 0.0  expert mode: the expert aims its first pre-grasp up to this
+                                  far (m, uniform over a disc, drawn per seed) from above the
+                                  cube and corrects on the way down, so demonstrations show
+                                  recoveries from a misplaced approach
 
   [control]
   rate_hz = 25.0                  control loop rate (default: the embodiment's control_hz)
@@ -154,6 +158,9 @@ pub struct SimBackend {
     /// Expert mode (see [`REFERENCE`]).
     #[serde(default)]
     pub expert: bool,
+    /// Expert mode: radius (m) of the expert's deliberate first pre-grasp error.
+    #[serde(default)]
+    pub expert_pregrasp_jitter_m: f64,
 }
 
 fn default_task() -> String {
@@ -350,6 +357,13 @@ impl AgentConfig {
                 }
                 if sim.task.trim().is_empty() {
                     return Err(self.field("backend.task", "must not be empty"));
+                }
+                let jitter = sim.expert_pregrasp_jitter_m;
+                if !(0.0..=0.1).contains(&jitter) {
+                    return Err(self.field(
+                        "backend.expert_pregrasp_jitter_m",
+                        format!("{jitter} must be in 0..=0.1 m"),
+                    ));
                 }
             }
         }

@@ -190,3 +190,70 @@ fn expert_runs_are_reproducible() {
     assert_eq!(ta, tb);
     assert_eq!(a.read_state().unwrap(), b.read_state().unwrap());
 }
+
+/// With a deliberate pre-grasp error the expert first stops off-centre above the cube (by the
+/// drawn offset, within the radius, where its IK converges), then corrects on the way down and still lifts it: the
+/// recoveries `collect --pregrasp-jitter-m` records.
+#[test]
+fn a_jittered_expert_misses_its_pre_grasp_then_corrects_and_lifts() {
+    use robot_agent::sim::expert::{pregrasp_offset, Phase};
+    const RADIUS: f64 = 0.03;
+    let mut largest: f64 = 0.0;
+    // Episodes whose pre-grasp landed where the error aimed it. Where the joint-space plan's
+    // IK does not converge the expert's pre-grasp is off anyway (with or without the error) and
+    // the descent corrects it: seeds 0, 1 and 5 here.
+    let mut aimed = 0;
+    for (task, seed) in [
+        (Task::LiftRedLeft, 0),
+        (Task::LiftGreenRight, 1),
+        (Task::LiftBlueLeft, 2),
+        (Task::LiftRedRight, 3),
+        (Task::LiftGreenLeft, 4),
+        (Task::LiftBlueRight, 5),
+    ] {
+        let offset = pregrasp_offset(seed, RADIUS);
+        assert!(offset.norm() <= RADIUS && offset.z == 0.0, "{offset:?}");
+        assert_eq!(offset, pregrasp_offset(seed, RADIUS), "drawn per seed");
+        largest = largest.max(offset.norm());
+        let s = sim(task, seed);
+        let side = task.picker();
+        let cube = s.with_world(|w| w.cube(task.cube()).unwrap().pose.translation.vector);
+        let mut expert = Expert::new(task, s.embodiment()).with_pregrasp_offset(offset);
+        let mut miss = None;
+        let mut solved = false;
+        for _ in 0..tick_budget(task) {
+            let command = s.with_world(|w| expert.next_command(w));
+            s.command(&command).unwrap();
+            s.advance(TICK);
+            if miss.is_none() && expert.phase() == Phase::Descend {
+                let tool = s.with_world(|w| w.tool_pose(side).translation.vector);
+                miss = Some((tool - cube).xy() - offset.xy());
+            }
+            if s.success() {
+                solved = true;
+                break;
+            }
+        }
+        let miss = miss.expect("reached the pre-grasp");
+        eprintln!("{task} seed {seed}: aimed {offset:?} off, landed {miss:?} from the aim");
+        if miss.norm() < 0.006 {
+            aimed += 1;
+        }
+        assert!(
+            solved,
+            "{task} seed {seed}: {:?}, {}",
+            expert.phase(),
+            s.outcome()
+        );
+        assert_eq!(expert.retries(), 0, "{task} seed {seed}");
+    }
+    assert!(
+        aimed >= 3,
+        "only {aimed} of 6 pre-grasps landed at their aim"
+    );
+    assert!(
+        largest > RADIUS / 2.0,
+        "the draws should reach well into the disc: {largest}"
+    );
+    assert_eq!(pregrasp_offset(9, 0.0).norm(), 0.0);
+}

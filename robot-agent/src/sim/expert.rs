@@ -12,6 +12,8 @@ use super::kinematics::{ArmJoints, IkOptions, ARM_DOF};
 use super::scene::{Arm, Side, World, CUBE_SIZE, GRIPPER_MAX_GAP};
 use super::tasks::Task;
 use nalgebra::{Isometry3, Matrix3, Rotation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use schemas::embodiment::Embodiment;
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -34,6 +36,9 @@ const HANDOVER_POINT: [f64; 3] = [0.32, -0.02, 0.22];
 const SIDE_APPROACH: f64 = 0.10;
 /// The left fingers open only this wide for the handover, to stay clear of the right palm.
 const HANDOVER_GAP: f64 = 0.055;
+
+/// Random stream of the pre-grasp error (the scene uses 0 and 1).
+const PREGRASP_STREAM: u64 = 2;
 
 /// Stages of the scripts; lift tasks use Approach..Lift then Hold.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -80,6 +85,22 @@ pub struct Expert {
     plans: Option<[ArmPlan; 2]>,
     goals: [Goal; 2],
     retries: usize,
+    /// Added to the first pre-grasp only (horizontal, world frame); see
+    /// [`Expert::with_pregrasp_offset`].
+    pregrasp_offset: Vector3<f64>,
+}
+
+/// The deliberate pre-grasp error of episode `seed`: uniform over a horizontal disc of radius
+/// `radius` m, from its own random stream (so the scene's draws are unchanged).
+pub fn pregrasp_offset(seed: u64, radius: f64) -> Vector3<f64> {
+    if radius <= 0.0 {
+        return Vector3::zeros();
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(PREGRASP_STREAM);
+    let r = radius * rng.random_range(0.0..1.0_f64).sqrt();
+    let angle = rng.random_range(0.0..2.0 * PI);
+    Vector3::new(r * angle.cos(), r * angle.sin(), 0.0)
 }
 
 impl Expert {
@@ -98,7 +119,17 @@ impl Expert {
             plans: None,
             goals: [idle; 2],
             retries: 0,
+            pregrasp_offset: Vector3::zeros(),
         }
+    }
+
+    /// Aims the first pre-grasp `offset` away from above the cube. The descent then goes to the
+    /// cube itself, so the demonstration corrects a misplaced approach the way a policy must
+    /// correct its own (DART-style noise: the correction is what the policy learns from).
+    /// Retries aim true.
+    pub fn with_pregrasp_offset(mut self, offset: Vector3<f64>) -> Self {
+        self.pregrasp_offset = offset;
+        self
     }
 
     /// The stage the script is in (for logs and test messages).
@@ -287,12 +318,21 @@ impl Expert {
         };
         match phase {
             Phase::Approach => {
-                let pre = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT);
-                let candidates: Vec<Candidate> = top_down_grasps(&target.pose)
-                    .into_iter()
-                    .map(|r| (pre, cube, r))
-                    .collect();
-                goals[p] = joint_goal(world, picker, &plans[p], &candidates, open(picker));
+                let above = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT);
+                let goal_at = |pre: Vector3<f64>| {
+                    let candidates: Vec<Candidate> = top_down_grasps(&target.pose)
+                        .into_iter()
+                        .map(|r| (pre, cube, r))
+                        .collect();
+                    joint_goal(world, picker, &plans[p], &candidates, open(picker))
+                };
+                // The deliberate error applies to the first approach only; retries aim true.
+                let error = if self.retries == 0 {
+                    self.pregrasp_offset
+                } else {
+                    Vector3::zeros()
+                };
+                goals[p] = goal_at(above + error);
             }
             Phase::Descend => goals[p] = linear(&previous[p], cube, open(picker)),
             Phase::Close => goals[p].gripper = 0.0,

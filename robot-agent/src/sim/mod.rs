@@ -64,6 +64,10 @@ pub struct SimConfig {
     pub height: u32,
     pub jpeg_quality: u8,
     pub clock: SimClock,
+    /// Expert mode only: the radius (m) of the error the scripted expert makes, on purpose, in
+    /// its first pre-grasp, drawn per episode seed; it corrects the error on the way down, so
+    /// the demonstrations show recoveries from a misplaced approach (0: no error).
+    pub pregrasp_jitter: f64,
 }
 
 impl Default for SimConfig {
@@ -75,6 +79,7 @@ impl Default for SimConfig {
             height: 480,
             jpeg_quality: 90,
             clock: SimClock::Agent,
+            pregrasp_jitter: 0.0,
         }
     }
 }
@@ -108,6 +113,8 @@ pub struct SimRobot {
     /// The task being scored: `config.task` until an instruction names another.
     task: Mutex<Task>,
     world: Mutex<World>,
+    /// The seed of the episode now running (the scene's, and the expert's pre-grasp error).
+    seed: Mutex<u64>,
     /// The scripted expert for expert mode, made on first use and dropped whenever the episode
     /// or the task changes (it plans from the world as it finds it).
     expert: Mutex<Option<Expert>>,
@@ -159,6 +166,7 @@ impl SimRobot {
             config,
             task: Mutex::new(config.task),
             world: Mutex::new(world),
+            seed: Mutex::new(config.seed),
             expert: Mutex::new(None),
             cameras,
         })
@@ -187,6 +195,7 @@ impl SimRobot {
         let world = build_world(&self.embodiment, seed)?;
         *lock(&self.expert) = None;
         *lock(&self.world) = world;
+        *lock(&self.seed) = seed;
         Ok(())
     }
 
@@ -374,7 +383,10 @@ impl Robot for SimRobot {
     fn expert_command(&self) -> Option<Vec<f32>> {
         let task = self.task();
         let mut expert = lock(&self.expert);
-        let expert = expert.get_or_insert_with(|| Expert::new(task, &self.embodiment));
+        let expert = expert.get_or_insert_with(|| {
+            let offset = expert::pregrasp_offset(*lock(&self.seed), self.config.pregrasp_jitter);
+            Expert::new(task, &self.embodiment).with_pregrasp_offset(offset)
+        });
         Some(self.with_world(|w| expert.next_command(w)))
     }
 }
