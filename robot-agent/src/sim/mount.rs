@@ -5,9 +5,6 @@ use super::camera::CameraView;
 use super::scene::{iso_to_mat4, CameraJitter, Side, World};
 use glam::Vec3;
 
-/// Vertical field of view of the exterior camera.
-const EXTERIOR_FOV_Y_DEG: f32 = 22.0;
-
 /// What a camera is fixed to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mount {
@@ -39,18 +36,9 @@ impl Mount {
                     Vec3::Z,
                     &jitter[0],
                 );
-                // 22 degrees frames the cube region and little else, so a cube is about 60 px
-                // wide at 640 x 480 and 9 px at the policy's 96 px (at 40 degrees, with the arm
-                // bases in view, it was 5 px and the region spanned two of the encoder's
-                // 16 px patches).
-                CameraView::look_at(
-                    eye,
-                    target,
-                    Vec3::Z,
-                    EXTERIOR_FOV_Y_DEG,
-                    (width, height),
-                    0.05,
-                )
+                // 40 degrees frames the cube region with the arm bases in the bottom corners:
+                // a cube is then about 35 px wide at 640 x 480 and 5 px at the policy's 96 px.
+                CameraView::look_at(eye, target, Vec3::Z, 40.0, (width, height), 0.05)
             }
             Mount::Wrist(side) => {
                 let tool = iso_to_mat4(&world.tool_pose(side));
