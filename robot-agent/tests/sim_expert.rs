@@ -192,8 +192,8 @@ fn expert_runs_are_reproducible() {
 }
 
 /// With a deliberate pre-grasp error the expert first stops off-centre above the cube (by the
-/// drawn offset, within the radius, where its IK converges), then corrects on the way down and still lifts it: the
-/// recoveries `collect --pregrasp-jitter-m` records.
+/// drawn offset, within the radius, where its IK converges), then corrects on the way down and
+/// still lifts it: the recoveries `collect --pregrasp-jitter-m` records.
 #[test]
 fn a_jittered_expert_misses_its_pre_grasp_then_corrects_and_lifts() {
     use robot_agent::sim::expert::{pregrasp_offset, Phase};

@@ -318,21 +318,18 @@ impl Expert {
         };
         match phase {
             Phase::Approach => {
-                let above = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT);
-                let goal_at = |pre: Vector3<f64>| {
-                    let candidates: Vec<Candidate> = top_down_grasps(&target.pose)
-                        .into_iter()
-                        .map(|r| (pre, cube, r))
-                        .collect();
-                    joint_goal(world, picker, &plans[p], &candidates, open(picker))
-                };
                 // The deliberate error applies to the first approach only; retries aim true.
                 let error = if self.retries == 0 {
                     self.pregrasp_offset
                 } else {
                     Vector3::zeros()
                 };
-                goals[p] = goal_at(above + error);
+                let pre = cube + Vector3::new(0.0, 0.0, PREGRASP_HEIGHT) + error;
+                let candidates: Vec<Candidate> = top_down_grasps(&target.pose)
+                    .into_iter()
+                    .map(|r| (pre, cube, r))
+                    .collect();
+                goals[p] = joint_goal(world, picker, &plans[p], &candidates, open(picker));
             }
             Phase::Descend => goals[p] = linear(&previous[p], cube, open(picker)),
             Phase::Close => goals[p].gripper = 0.0,
