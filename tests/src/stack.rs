@@ -500,6 +500,22 @@ impl Observer {
     pub fn chunks_after(&self, t: Instant) -> Vec<Stamped<ActionChunk>> {
         self.with(|s| s.chunks.iter().filter(|c| c.at >= t).cloned().collect())
     }
+
+    /// Chunks accepted in `[from, to)`, split into those planned from observations older than
+    /// `fault_ns` and those planned from later ones. A reply already on its way when a fault
+    /// began is accepted at the executor's next tick, up to a control period after it, so only
+    /// the second list can have come through the fault.
+    pub fn chunks_split_at_fault(
+        &self,
+        from: Instant,
+        to: Instant,
+        fault_ns: u64,
+    ) -> (Vec<Stamped<ActionChunk>>, Vec<Stamped<ActionChunk>>) {
+        self.chunks_after(from)
+            .into_iter()
+            .filter(|c| c.at < to)
+            .partition(|c| c.msg.state_stamp_ns < fault_ns)
+    }
 }
 
 /// One of the status's counters (0 when absent).

@@ -66,7 +66,7 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
     for name in ["sever", "stall"] {
         let before = stack.observer.last_status().ok_or("no status")?;
         let t_cut = Instant::now();
-        let cut_ns = schemas::time::now_ns();
+        let cut_ns = now_ns();
         match name {
             "sever" => link.sever(),
             _ => link.stall(),
@@ -91,11 +91,10 @@ fn network_cut_5s_holds_then_resumes() -> TestResult {
             .position(|c| is_hold(&c.msg))
             .ok_or_else(|| format!("{name}: the robot never held during the cut"))?;
         let held = &cmds[first_hold..];
-        // A reply can cross the link just before the cut and be accepted at the executor's next
-        // tick, after it: only chunks for observations made during the cut crossed a cut link.
-        let (earlier, during): (Vec<_>, Vec<_>) = (stack.observer.chunks_after(t_cut).into_iter())
-            .filter(|c| c.at < t_restore)
-            .partition(|c| c.msg.state_stamp_ns < cut_ns);
+        // Only chunks for observations made during the cut crossed a cut link.
+        let (earlier, during) = stack
+            .observer
+            .chunks_split_at_fault(t_cut, t_restore, cut_ns);
         let (crossed_before, accepted_during) = (earlier.len(), during.len());
         // Let the backlog (late replies) arrive and the queue refill before the next phase.
         std::thread::sleep(Duration::from_secs(3));

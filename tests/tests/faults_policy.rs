@@ -77,6 +77,7 @@ fn killed_policy_robot_holds_within_limits() -> TestResult {
     let mut stack = warmed_stack("killed_policy", "fa_bot", &["fa-policy"])?;
     let before = stack.observer.last_status().ok_or("no status")?;
     let t_kill = Instant::now();
+    let kill_ns = now_ns();
     stack.kill_policy(0)?;
     // Long enough for the queue to drain (<= one horizon) and the watchdog (4 s) to fire.
     std::thread::sleep(Duration::from_secs(7));
@@ -85,7 +86,9 @@ fn killed_policy_robot_holds_within_limits() -> TestResult {
     let after = stack.observer.last_status().ok_or("no status")?;
     let h = hold_check(&stack, t_kill, end)?;
     let limits = check_limits(&stack.observer.all_commands());
-    let accepted_after = stack.observer.chunks_after(t_kill).len();
+    // Only chunks for observations made after the kill can claim to come from a dead service.
+    let (in_flight, after_kill) = stack.observer.chunks_split_at_fault(t_kill, end, kill_ns);
+    let (in_flight, accepted_after) = (in_flight.len(), after_kill.len());
 
     assert!(running(&after), "mode {} after the kill", after.mode);
     assert_eq!(accepted_after, 0, "chunks accepted with no service");
@@ -118,7 +121,7 @@ fn killed_policy_robot_holds_within_limits() -> TestResult {
         "no failed request while the service was dead"
     );
     report(&format!(
-        "faults_policy::killed_policy: SIGKILL with {:.2} s queued -> {} chunk commands played out, HOLD after {:.2} s, \
+        "faults_policy::killed_policy: SIGKILL with {:.2} s queued ({in_flight} reply in flight, accepted after it) -> {} chunk commands played out, HOLD after {:.2} s, \
          then {} HOLD commands, 0 others, drift {:.1e}; starved ticks +{}, watchdog {}, requests failed +{failed} timed out +{timed_out} \
          ({}); {} commands checked against limits ({} steps), 0 violations",
         before.queue_seconds,
