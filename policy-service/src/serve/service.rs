@@ -523,22 +523,22 @@ impl Shared {
             if let Some(t) = chunk.timings.as_mut() {
                 t.total_ns = total_ns;
             }
-            let sent = job
+            // Counted before the reply leaves (as error replies are), so a status read by a
+            // client that already holds its chunk includes it.
+            self.stats.record_served(total_ns);
+            let outcome = if job.deadlines.on_time(Instant::now()) {
+                Outcome::OnTime
+            } else {
+                Outcome::Late
+            };
+            self.ledger.record(&r.robot_id, outcome);
+            if let Err(e) = job
                 .query
                 .reply(self.reply_key(&job.query), codec::encode(&chunk))
                 .encoding(codec::encoding::<ActionChunk>())
-                .wait();
-            match sent {
-                Ok(()) => {
-                    self.stats.record_served(total_ns);
-                    let outcome = if job.deadlines.on_time(Instant::now()) {
-                        Outcome::OnTime
-                    } else {
-                        Outcome::Late
-                    };
-                    self.ledger.record(&r.robot_id, outcome);
-                }
-                Err(e) => tracing::warn!(request_id = r.request_id, "cannot send the chunk: {e}"),
+                .wait()
+            {
+                tracing::warn!(request_id = r.request_id, "cannot send the chunk: {e}");
             }
         }
     }

@@ -85,7 +85,7 @@ impl ServiceStats {
         }
     }
 
-    /// A chunk was sent, `total_ns` after its query arrived.
+    /// A chunk is sent, `total_ns` after its query arrived.
     pub fn record_served(&self, total_ns: u64) {
         self.served.fetch_add(1, Ordering::Relaxed);
         let mut lat = self.latencies_ns.lock().unwrap_or_else(|e| e.into_inner());
