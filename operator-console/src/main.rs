@@ -209,6 +209,10 @@ struct TrainArgs {
     /// Seed of the frozen stand-in encoders; the written policy.toml serves with it.
     #[arg(long, default_value_t = 7)]
     encoder_seed: u64,
+    /// A frozen vision tower file instead of the seeded random one (`policy-service
+    /// pixel-cell-tower` writes one whose features keep colour and place); policy.toml serves it.
+    #[arg(long, value_name = "FILE")]
+    vision_weights: Option<PathBuf>,
     /// Fine-tune from these weights (a checkpoint or official RDT file) instead of a random start.
     #[arg(long, value_name = "WEIGHTS")]
     init: Option<PathBuf>,
@@ -886,6 +890,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         depth: args.depth,
         heads: args.heads,
         encoder_seed: args.encoder_seed,
+        vision_weights: args.vision_weights,
         init: args.init,
         val_every_file: args.val_every_file,
         stride: args.stride,

@@ -34,6 +34,9 @@ pub struct TrainCommand {
     pub heads: Option<usize>,
     /// Seed of the frozen stand-in encoders (served with the same seed).
     pub encoder_seed: u64,
+    /// A frozen vision tower file (e.g. `policy-service pixel-cell-tower`) instead of the seeded
+    /// random one; the language encoder keeps `encoder_seed`.
+    pub vision_weights: Option<PathBuf>,
     pub init: Option<PathBuf>,
     /// Every `val_every_file`-th split unit (session file, dataset episode, HDF5 file) is held
     /// out (0 = none).
@@ -81,11 +84,15 @@ pub struct TrainSummary {
     pub loss_plot: PathBuf,
 }
 
-/// The service config whose encoders the samples are made with (and the policy is served with).
-pub fn encoder_config(model: &str, seed: u64) -> ServeConfig {
+/// The service config whose encoders the samples are made with (and the policy is served with):
+/// the seeded random tower, or the tower in `vision_weights`.
+pub fn encoder_config(model: &str, seed: u64, vision_weights: Option<&Path>) -> ServeConfig {
     let mut cfg = ServeConfig::random("train", model);
     cfg.vision.config = Some(policy_service::serve::small::NAME.into());
-    cfg.vision.seed = Some(seed);
+    match vision_weights {
+        Some(w) => cfg.vision.weights = Some(w.to_path_buf()),
+        None => cfg.vision.seed = Some(seed),
+    }
     cfg.language.kind = Some(LanguageKind::Builtin);
     cfg.language.layers = Some(LANGUAGE_LAYERS);
     cfg.language.seed = Some(seed);
@@ -117,7 +124,7 @@ pub fn model_config(cmd: &TrainCommand) -> Result<RunnerConfig, TrainingError> {
 /// Builds the dataset, trains, and writes the loss plot and the serving config.
 pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     let cfg = model_config(cmd)?;
-    let serve = encoder_config(&cmd.model, cmd.encoder_seed);
+    let serve = encoder_config(&cmd.model, cmd.encoder_seed, cmd.vision_weights.as_deref());
     let started = Instant::now();
     let mut builder = SampleBuilder::new(&serve)?;
     builder.stride = cmd.stride.max(1);
@@ -189,7 +196,12 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
         .clone()
         .ok_or_else(|| TrainingError::Model("the run wrote no checkpoint".into()))?;
     let policy_config = cmd.out.join("policy.toml");
-    write_policy_config(&policy_config, &checkpoint, cmd.encoder_seed)?;
+    write_policy_config(
+        &policy_config,
+        &checkpoint,
+        cmd.encoder_seed,
+        cmd.vision_weights.as_deref(),
+    )?;
     Ok(TrainSummary {
         sessions: reports,
         train_samples,
@@ -206,6 +218,7 @@ pub fn write_policy_config(
     path: &Path,
     checkpoint: &Path,
     encoder_seed: u64,
+    vision_weights: Option<&Path>,
 ) -> Result<(), TrainingError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let rel = checkpoint.strip_prefix(dir).unwrap_or(checkpoint);
@@ -223,7 +236,7 @@ pub fn write_policy_config(
          model_id = \"{name}\"\n\n\
          [vision]\n\
          config = \"{vision}\"\n\
-         seed = {encoder_seed}\n\n\
+         {tower}\n\n\
          [language]\n\
          kind = \"builtin\"\n\
          layers = {LANGUAGE_LAYERS}\n\
@@ -231,6 +244,16 @@ pub fn write_policy_config(
         rel = rel.display(),
         id = name.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
         vision = policy_service::serve::small::NAME,
+        tower = match vision_weights {
+            Some(w) => format!(
+                "weights = {:?}",
+                std::path::absolute(w)
+                    .unwrap_or_else(|_| w.to_path_buf())
+                    .display()
+                    .to_string()
+            ),
+            None => format!("seed = {encoder_seed}"),
+        },
     );
     std::fs::write(path, text).map_err(|source| TrainingError::Write {
         path: path.to_path_buf(),

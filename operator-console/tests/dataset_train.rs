@@ -9,9 +9,12 @@ use std::time::Duration;
 use operator_console::collect::{self, CollectOptions};
 use operator_console::dataset::{Recorded, SampleBuilder, HORIZON};
 use operator_console::training::{self, encoder_config, TrainCommand};
+use policy_service::encoders::siglip;
 use policy_service::serve::config::ServeConfig;
 use policy_service::serve::model::ModelStack;
+use policy_service::serve::small;
 use policy_service::train::TrainOptions;
+use policy_service::weights::save_safetensors;
 use schemas::embodiment::Embodiment;
 
 #[test]
@@ -34,7 +37,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     assert!(records.iter().all(|r| r.success), "{records:?}");
 
     // Samples: one per running tick, every other tick counted under a reason.
-    let builder = SampleBuilder::new(&encoder_config("small", 7)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
     let file = data.join(&records[0].file);
     let s = builder.session(&file).unwrap();
     let r = &s.report;
@@ -81,7 +84,11 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     );
     assert_eq!(r.embodiment, "agilex_aloha");
 
-    // Train a tiny DiT on both sessions (one held out) and serve the result.
+    // Train a tiny DiT on both sessions (one held out), on the features of the pixel-cell
+    // tower the shipped policy uses, and serve the result.
+    let tower = dir.path().join("tower.safetensors");
+    let cells = siglip::pixel_cell_weights(&small::vision_config(), 4).unwrap();
+    save_safetensors(&cells, &tower).unwrap();
     let out = dir.path().join("run");
     let mut opts = TrainOptions::new(&out, 30, 8);
     opts.val_every = 15;
@@ -95,6 +102,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
         depth: Some(2),
         heads: Some(4),
         encoder_seed: 7,
+        vision_weights: Some(tower.clone()),
         init: None,
         val_every_file: 2,
         stride: 2,
@@ -114,6 +122,8 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     assert!(summary.loss_plot.is_file());
 
     let serve = ServeConfig::load(&summary.policy_config).unwrap();
+    assert_eq!(serve.vision.weights.as_deref(), Some(tower.as_path()));
+    assert_eq!(serve.vision.seed, None);
     let stack = ModelStack::load(&serve).unwrap();
     assert!(stack.trained());
     assert_eq!(stack.runner_config().model.hidden_size, 64);
@@ -137,7 +147,7 @@ fn a_failed_episode_gives_no_samples_and_is_counted() {
     };
     let records = collect::run(&options, |_| {}).unwrap();
     assert!(!records[0].success, "{records:?}");
-    let builder = SampleBuilder::new(&encoder_config("small", 7)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
     let s = builder.session(&dir.path().join(&records[0].file)).unwrap();
     assert!(s.samples.is_empty());
     assert!(s.report.ticks > 10, "{:?}", s.report);

@@ -170,7 +170,7 @@ fn a_session_round_trips_through_lerobot_and_hdf5_and_python_reads_both() {
     );
 
     // The samples: exactly the session's for HDF5; state and actions exactly for LeRobot.
-    let builder = SampleBuilder::new(&encoder_config("small", 7)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
     let from_session = builder.session(&session).unwrap().samples;
     let from_h5 = builder.source(&hdf5_sources[0]).unwrap().remove(0).samples;
     let from_lr = builder

@@ -14,6 +14,9 @@ use policy_service::train::{self, optim::LrDecay, ModelInit, TrainOptions};
 use policy_service::verify;
 use schemas::shutdown::Shutdown;
 
+/// Cells per patch side of `pixel-cell-tower`: 4 px cells of the small tower's 16 px patches.
+const PIXEL_CELLS: usize = 4;
+
 #[derive(Parser)]
 #[command(name = "policy-service", about = "RDT policy service", version)]
 struct Cli {
@@ -36,6 +39,13 @@ enum Command {
         model: String,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the frozen pixel-cell vision tower of the `small` model (safetensors, HF names):
+    /// each token is the mean colour of 4 x 4 cells of its patch. Trained policies use it where
+    /// no pretrained SigLIP can be downloaded (`[vision] weights`, `train --vision-weights`).
+    PixelCellTower {
         #[arg(long)]
         out: PathBuf,
     },
@@ -308,6 +318,15 @@ fn main() -> anyhow::Result<ExitCode> {
             let cfg = RunnerConfig::from_name_or_path(&model)?;
             let n = RdtRunner::init_weights(cfg, seed, &out)?;
             println!("wrote {n} tensors to {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::PixelCellTower { out } => {
+            let tensors = policy_service::encoders::siglip::pixel_cell_weights(
+                &policy_service::serve::small::vision_config(),
+                PIXEL_CELLS,
+            )?;
+            policy_service::weights::save_safetensors(&tensors, &out)?;
+            println!("wrote {} tensors to {}", tensors.len(), out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench {

@@ -688,10 +688,10 @@ fn load_vision(
             ),
         });
     }
-    let seed = v.seed.or(cfg
-        .model
-        .random_weights
-        .then_some(cfg.model.seed ^ 0x5161_1100));
+    // Random model weights take a random tower unless a tower file is given.
+    let seed =
+        v.seed.or((cfg.model.random_weights && v.weights.is_none())
+            .then_some(cfg.model.seed ^ 0x5161_1100));
     if let Some(seed) = seed {
         return SiglipVision::random(&vcfg, seed, device, dtype).map_err(encoder_err("vision"));
     }
