@@ -228,7 +228,7 @@ pub fn write_policy_config(
         .unwrap_or_else(|| "trained".into());
     let text = format!(
         "# Written by `operator-console train`: the EMA weights of {rel}, served with the frozen\n\
-         # stand-in encoders the policy was trained on (their seed is part of the model).\n\
+         # encoders the policy was trained on (a stand-in's seed or tower file is part of the model).\n\
          service_id = \"{id}\"\n\n\
          [model]\n\
          config = \"{rel}/config.json\"\n\
