@@ -80,14 +80,17 @@ def main(pattern):
         tr, te = ~held_out, held_out
         a = linear[tr]
         w = np.linalg.solve(a.T @ a + np.eye(a.shape[1]), a.T @ y[tr])
-        lin_rms = np.sqrt(((linear[te] @ w - y[te]) ** 2).mean(0))
+        lin_err = np.abs(linear[te] @ w - y[te])
         w = np.linalg.lstsq(cubic[tr], y[tr], rcond=None)[0]
-        cen_rms = np.sqrt(((cubic[te] @ w - y[te]) ** 2).mean(0))
+        cen_err = np.abs(cubic[te] @ w - y[te])
         fmt = lambda x: " ".join(f"{v:.3f}" for v in x)
-        print(f"{side} arm, {te.sum()} held out; joint 1-3 RMS error (rad)")
+        # A few episodes whose first close is not the final grasp dominate the RMS; the median
+        # and 90th percentile say what most episodes allow.
+        stats = lambda e: f"{fmt(np.sqrt((e**2).mean(0)))} | joint 1 median {np.median(e[:, 0]):.3f} p90 {np.percentile(e[:, 0], 90):.3f}"
+        print(f"{side} arm, {te.sum()} held out; joint 1-3 RMS error (rad) | joint 1 abs error")
         print(f"  spread of the targets     {fmt(y[te].std(0))}")
-        print(f"  linear on pixel cells     {fmt(lin_rms)}")
-        print(f"  colour centroid, cubic    {fmt(cen_rms)}")
+        print(f"  linear on pixel cells     {stats(lin_err)}")
+        print(f"  colour centroid, cubic    {stats(cen_err)}")
 
 
 if __name__ == "__main__":
