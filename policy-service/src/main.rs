@@ -14,9 +14,6 @@ use policy_service::train::{self, optim::LrDecay, ModelInit, TrainOptions};
 use policy_service::verify;
 use schemas::shutdown::Shutdown;
 
-/// Cells per patch side of `pixel-cell-tower`: 4 px cells of the small tower's 16 px patches.
-const PIXEL_CELLS: usize = 4;
-
 #[derive(Parser)]
 #[command(name = "policy-service", about = "RDT policy service", version)]
 struct Cli {
@@ -323,7 +320,7 @@ fn main() -> anyhow::Result<ExitCode> {
         Command::PixelCellTower { out } => {
             let tensors = policy_service::encoders::siglip::pixel_cell_weights(
                 &policy_service::serve::small::vision_config(),
-                PIXEL_CELLS,
+                policy_service::serve::small::PIXEL_CELLS,
             )?;
             policy_service::weights::save_safetensors(&tensors, &out)?;
             println!("wrote {} tensors to {}", tensors.len(), out.display());

@@ -202,9 +202,7 @@ pub fn pixel_cell_weights(
                 Tensor::from_vec(embed.clone(), shape, &Device::Cpu)
             } else if name.ends_with("patch_embedding.bias") {
                 Tensor::from_vec(bias.clone(), shape, &Device::Cpu)
-            } else if name
-                .replace("layernorm", "layer_norm")
-                .contains("layer_norm")
+            } else if (name.contains("layer_norm") || name.contains("post_layernorm"))
                 && name.ends_with(".weight")
             {
                 Tensor::ones(shape, DType::F32, &Device::Cpu)

@@ -32,6 +32,10 @@ pub fn vision_config() -> VisionConfig {
     cfg
 }
 
+/// Cells per patch side of the small tower's pixel-cell stand-in
+/// ([`crate::encoders::siglip::pixel_cell_weights`]): 4 px cells of its 16 px patches.
+pub const PIXEL_CELLS: usize = 4;
+
 /// Name of [`so400m_shape`] in `vision.config`.
 pub const SO400M_SHAPE: &str = "so400m-shape";
 
