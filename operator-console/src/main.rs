@@ -210,7 +210,7 @@ struct TrainArgs {
     #[arg(long, default_value_t = 7)]
     encoder_seed: u64,
     /// A frozen vision tower file instead of the seeded random one (`policy-service
-    /// pixel-cell-tower` writes one whose features keep colour and place); policy.toml serves it.
+    /// designed-tower` writes ones whose features keep colour and place); policy.toml serves it.
     #[arg(long, value_name = "FILE")]
     vision_weights: Option<PathBuf>,
     /// Fine-tune from these weights (a checkpoint or official RDT file) instead of a random start.

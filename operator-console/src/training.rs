@@ -34,7 +34,7 @@ pub struct TrainCommand {
     pub heads: Option<usize>,
     /// Seed of the frozen stand-in encoders (served with the same seed).
     pub encoder_seed: u64,
-    /// A frozen vision tower file (e.g. `policy-service pixel-cell-tower`) instead of the seeded
+    /// A frozen vision tower file (e.g. `policy-service designed-tower`) instead of the seeded
     /// random one; the language encoder keeps `encoder_seed`.
     pub vision_weights: Option<PathBuf>,
     pub init: Option<PathBuf>,

@@ -9,7 +9,7 @@ use std::time::Duration;
 use operator_console::collect::{self, CollectOptions};
 use operator_console::dataset::{Recorded, SampleBuilder, HORIZON};
 use operator_console::training::{self, encoder_config, TrainCommand};
-use policy_service::encoders::siglip;
+use policy_service::encoders::designed;
 use policy_service::serve::config::ServeConfig;
 use policy_service::serve::model::ModelStack;
 use policy_service::serve::small;
@@ -87,7 +87,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     // Train a tiny DiT on both sessions (one held out), on the features of the pixel-cell
     // tower the shipped policy uses, and serve the result.
     let tower = dir.path().join("tower.safetensors");
-    let cells = siglip::pixel_cell_weights(&small::vision_config(), small::PIXEL_CELLS).unwrap();
+    let cells = designed::pixel_cell_weights(&small::vision_config(), small::PIXEL_CELLS).unwrap();
     save_safetensors(&cells, &tower).unwrap();
     let out = dir.path().join("run");
     let mut opts = TrainOptions::new(&out, 30, 8);

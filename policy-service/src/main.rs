@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
 use policy_service::bench::{self, Baseline, BenchOptions};
 use policy_service::kernels::GemmPlan;
 use policy_service::rdt::{RdtRunner, RunnerConfig};
@@ -39,10 +39,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Write the frozen pixel-cell vision tower of the `small` model (safetensors, HF names):
-    /// each token is the mean colour of 4 x 4 cells of its patch. Trained policies use it where
-    /// no pretrained SigLIP can be downloaded (`[vision] weights`, `train --vision-weights`).
-    PixelCellTower {
+    /// Write a designed (not learned) vision tower of the `small` model (safetensors, HF
+    /// names). Trained policies use one where no pretrained SigLIP can be downloaded
+    /// (`[vision] weights`, `train --vision-weights`).
+    DesignedTower {
+        /// `pixel-cells`: each token is the mean colour of 4 x 4 cells of its patch.
+        /// `colour-centroids`: those tokens, and tokens 0-2 carry where the red, green and
+        /// blue cube is in the image.
+        #[arg(long, value_enum)]
+        design: TowerDesign,
         #[arg(long)]
         out: PathBuf,
     },
@@ -288,6 +293,13 @@ fn run_train(a: &TrainArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The designed towers `designed-tower` writes.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum TowerDesign {
+    PixelCells,
+    ColourCentroids,
+}
+
 fn main() -> anyhow::Result<ExitCode> {
     match Cli::parse().cmd {
         Command::Train(a) => run_train(&a),
@@ -317,11 +329,14 @@ fn main() -> anyhow::Result<ExitCode> {
             println!("wrote {n} tensors to {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::PixelCellTower { out } => {
-            let tensors = policy_service::encoders::siglip::pixel_cell_weights(
-                &policy_service::serve::small::vision_config(),
-                policy_service::serve::small::PIXEL_CELLS,
-            )?;
+        Command::DesignedTower { design, out } => {
+            use policy_service::encoders::designed;
+            use policy_service::serve::small;
+            let (cfg, cells) = (small::vision_config(), small::PIXEL_CELLS);
+            let tensors = match design {
+                TowerDesign::PixelCells => designed::pixel_cell_weights(&cfg, cells)?,
+                TowerDesign::ColourCentroids => designed::colour_centroid_weights(&cfg, cells)?,
+            };
             policy_service::weights::save_safetensors(&tensors, &out)?;
             println!("wrote {} tensors to {}", tensors.len(), out.display());
             Ok(ExitCode::SUCCESS)

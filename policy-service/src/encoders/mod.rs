@@ -52,6 +52,7 @@
 
 pub mod bench;
 pub mod cache;
+pub mod designed;
 pub mod error;
 pub mod image;
 pub mod image_encoder;

@@ -122,7 +122,7 @@ pub fn so400m_patch14_384() -> VisionConfig {
     }
 }
 
-fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
+pub(crate) fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
     let cfg_err = |reason: String| {
         Err(EncoderError::Config {
             what: "siglip",
@@ -155,63 +155,6 @@ fn validate(cfg: &VisionConfig) -> Result<(), EncoderError> {
 /// Every tensor of the vision tower, with its shape, named as in the HF checkpoint.
 pub fn expected_weights(cfg: &VisionConfig) -> Vec<(String, Vec<usize>)> {
     expected_tensors(|vb| SiglipVision::build(cfg, vb, &Device::Cpu, DType::F32))
-}
-
-/// A tower whose features are designed, not learned: each token is the mean colour of every
-/// cell of a `cells` x `cells` grid over its patch, plus a constant channel, passed unchanged
-/// through the encoder layers (their attention and MLP outputs are zero) to `post_layernorm`.
-/// It stands in for pretrained features where none can be downloaded: a cube's colour and place
-/// stay linearly readable, which a random tower's mixing buries. Named as in an HF checkpoint,
-/// so it is saved and loaded like any SigLIP tower.
-pub fn pixel_cell_weights(
-    cfg: &VisionConfig,
-    cells: usize,
-) -> Result<Vec<(String, Tensor)>, EncoderError> {
-    validate(cfg)?;
-    let (h, c, p) = (cfg.hidden_size, cfg.num_channels, cfg.patch_size);
-    let features = cells * cells * c;
-    if cells == 0 || !p.is_multiple_of(cells) || features + 1 > h {
-        return Err(EncoderError::Config {
-            what: "pixel-cell tower",
-            reason: format!(
-                "{cells} x {cells} cells of {c} channels need a patch side ({p}) divisible by {cells} and {} of the {h} token channels",
-                features + 1
-            ),
-        });
-    }
-    let side = p / cells;
-    let mut embed = vec![0f32; h * c * p * p];
-    for cy in 0..cells {
-        for cx in 0..cells {
-            for ch in 0..c {
-                let k = (cy * cells + cx) * c + ch;
-                for y in cy * side..(cy + 1) * side {
-                    for x in cx * side..(cx + 1) * side {
-                        embed[((k * c + ch) * p + y) * p + x] = 1.0 / (side * side) as f32;
-                    }
-                }
-            }
-        }
-    }
-    let mut bias = vec![0f32; h];
-    bias[h - 1] = 1.0;
-    expected_weights(cfg)
-        .into_iter()
-        .map(|(name, shape)| {
-            let t = if name.ends_with("patch_embedding.weight") {
-                Tensor::from_vec(embed.clone(), shape, &Device::Cpu)
-            } else if name.ends_with("patch_embedding.bias") {
-                Tensor::from_vec(bias.clone(), shape, &Device::Cpu)
-            } else if (name.contains("layer_norm") || name.contains("post_layernorm"))
-                && name.ends_with(".weight")
-            {
-                Tensor::ones(shape, DType::F32, &Device::Cpu)
-            } else {
-                Tensor::zeros(shape, DType::F32, &Device::Cpu)
-            };
-            t.map(|t| (name, t)).ctx("pixel-cell tower")
-        })
-        .collect()
 }
 
 /// Names the strict check answers for: the vision tower, minus the pooling head RDT does not use.
@@ -514,59 +457,4 @@ fn check_device(device: &Device, dtype: DType) -> Result<(), EncoderError> {
         });
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::weights::save_safetensors;
-
-    /// A red cell in one patch of a grey image: that patch's token is largest in the red channel
-    /// of that cell, every other patch gives the same token, and the file loads strictly.
-    #[test]
-    fn a_pixel_cell_tower_keeps_colour_and_place() {
-        let mut cfg = VisionConfig::paligemma_3b_224();
-        (cfg.image_size, cfg.patch_size, cfg.hidden_size) = (32, 8, 64);
-        (cfg.intermediate_size, cfg.num_hidden_layers) = (32, 2);
-        cfg.num_attention_heads = 4;
-        let path =
-            std::env::temp_dir().join(format!("pixel-cells-{}.safetensors", std::process::id()));
-        save_safetensors(&pixel_cell_weights(&cfg, 4).unwrap(), &path).unwrap();
-        let tower = SiglipVision::load(
-            &cfg,
-            WeightFiles::open(&[&path]).unwrap(),
-            "",
-            &Device::Cpu,
-            DType::F32,
-        )
-        .unwrap();
-        std::fs::remove_file(&path).unwrap();
-        // Pixels in [-1, 1]; patch (0, 1) (row 0, column 1), cell (1, 2) of its 2 px cells is red.
-        let mut px = vec![0f32; 3 * 32 * 32];
-        for y in 2..4 {
-            for x in 8 + 4..8 + 6 {
-                px[y * 32 + x] = 1.0;
-            }
-        }
-        let image = Tensor::from_vec(px, (1, 3, 32, 32), &Device::Cpu).unwrap();
-        let tokens = tower.forward(&image).unwrap().squeeze(0).unwrap();
-        let lit: Vec<f32> = tokens.get(1).unwrap().to_vec1().unwrap();
-        // The 48 cell channels (the last of the 64 is the constant one).
-        let argmax = (0..48).max_by(|&a, &b| lit[a].total_cmp(&lit[b])).unwrap();
-        assert_eq!(argmax, (4 + 2) * 3, "red channel of cell (1, 2): {lit:?}");
-        assert!(lit[argmax] > 10.0 * lit[(4 + 2) * 3 + 1].abs(), "{lit:?}");
-        let grey: Vec<f32> = tokens.get(0).unwrap().to_vec1().unwrap();
-        assert_ne!(lit, grey);
-        for i in 2..16 {
-            assert_eq!(
-                tokens.get(i).unwrap().to_vec1::<f32>().unwrap(),
-                grey,
-                "patch {i}"
-            );
-        }
-        assert!(
-            pixel_cell_weights(&cfg, 3).is_err(),
-            "8 px patches do not split in 3"
-        );
-    }
 }

@@ -32,8 +32,8 @@ pub fn vision_config() -> VisionConfig {
     cfg
 }
 
-/// Cells per patch side of the small tower's pixel-cell stand-in
-/// ([`crate::encoders::siglip::pixel_cell_weights`]): 4 px cells of its 16 px patches.
+/// Cells per patch side of the small tower's designed stand-ins ([`crate::encoders::designed`]):
+/// 4 px cells of its 16 px patches.
 pub const PIXEL_CELLS: usize = 4;
 
 /// Name of [`so400m_shape`] in `vision.config`.
