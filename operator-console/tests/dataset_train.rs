@@ -84,11 +84,12 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     );
     assert_eq!(r.embodiment, "agilex_aloha");
 
-    // Train a tiny DiT on both sessions (one held out), on the features of the pixel-cell
-    // tower the shipped policy uses, and serve the result.
+    // Train a tiny DiT on both sessions (one held out), on the features of a designed tower
+    // (the kind `designed-tower` writes), and serve the result.
     let tower = dir.path().join("tower.safetensors");
-    let cells = designed::pixel_cell_weights(&small::vision_config(), small::PIXEL_CELLS).unwrap();
-    save_safetensors(&cells, &tower).unwrap();
+    let weights =
+        designed::colour_centroid_weights(&small::vision_config(), small::PIXEL_CELLS).unwrap();
+    save_safetensors(&weights, &tower).unwrap();
     let out = dir.path().join("run");
     let mut opts = TrainOptions::new(&out, 30, 8);
     opts.val_every = 15;
