@@ -5,7 +5,8 @@ named arm at the tick its gripper starts to close (the arm is then at the cube).
 the first exterior frame, both at the policy's 96 px (padded to square with grey, bicubic):
 
   * linear: ridge regression on the pixel-cell features (the mean colour of each 4 x 4 px cell,
-    what `policy-service pixel-cell-tower` computes), gated by the instruction's colour;
+    what `policy-service designed-tower --design pixel-cells` computes), gated by the
+    instruction's colour;
   * centroid: the named colour's pixel centroid, then a cubic in (u, v). The colour is found by
     a threshold, so this is the best a policy could do from this view alone.
 
