@@ -502,9 +502,12 @@ fn a_dead_control_thread_takes_the_agent_off_the_network() {
     });
     let failure = agent.failure().unwrap();
     assert!(failure.contains("encoder driver bug"), "{failure}");
-    assert!(
-        !alive(&console, "zs_dead"),
-        "the token went with the control thread"
+    // The agent withdraws its token before it records the failure; the console's session
+    // learns of it over the network, so it may still answer from what it knew a moment ago.
+    wait_for(
+        "the token to go with the control thread",
+        Duration::from_secs(5),
+        || !alive(&console, "zs_dead"),
     );
     let n = robot.commands().len();
     std::thread::sleep(Duration::from_millis(300));
