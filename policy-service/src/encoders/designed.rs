@@ -46,14 +46,12 @@ impl Params {
     }
 
     /// Sets every layer norm (`layer_norm1`, `layer_norm2`, `post_layernorm`) weight to `w`.
-    fn layer_norm_weights(&mut self, w: impl Fn(usize) -> f32) {
+    fn layer_norm_weights(&mut self, w: f32) {
         for (name, _, data) in &mut self.0 {
             if (name.contains("layer_norm") || name.contains("layernorm"))
                 && name.ends_with(".weight")
             {
-                for (i, x) in data.iter_mut().enumerate() {
-                    *x = w(i);
-                }
+                data.fill(w);
             }
         }
     }
@@ -119,7 +117,7 @@ pub fn pixel_cell_weights(
     let mut p = Params::zeros(cfg);
     embed_cells(&mut p, cfg, cells, None);
     p.add("patch_embedding.bias", h - 1, 0, 1.0);
-    p.layer_norm_weights(|_| 1.0);
+    p.layer_norm_weights(1.0);
     p.into_tensors("pixel-cell tower")
 }
 
@@ -158,6 +156,13 @@ struct Channels {
 }
 
 impl Channels {
+    fn new(cfg: &VisionConfig, cells: usize) -> Self {
+        Self {
+            base: cells * cells * cfg.num_channels,
+            h: cfg.hidden_size,
+        }
+    }
+
     /// Patch centre, x and y in `[-1, 1]` of the image.
     fn px(&self) -> usize {
         self.base
@@ -227,11 +232,7 @@ pub fn colour_centroid_weights(
 ) -> Result<Vec<(String, Tensor)>, EncoderError> {
     validate(cfg)?;
     let (h, heads) = (cfg.hidden_size, cfg.num_attention_heads);
-    let colour_channels = cells * cells * cfg.num_channels;
-    let ch = Channels {
-        base: colour_channels,
-        h,
-    };
+    let ch = Channels::new(cfg, cells);
     check_cells(cfg, cells, ch.end() + 3)?;
     let side = cfg.image_size / cfg.patch_size;
     let units = (2 * CUBE_COLOURS.len() * cells * cells).max(6 * CUBE_COLOURS.len());
@@ -310,6 +311,7 @@ pub fn colour_centroid_weights(
     // 3. Layer 1 attention: per colour, the frame's moments and mass.
     let d = h / heads;
     let b = MASS_ATTENTION;
+    let v = "layers.1.self_attn.v_proj.weight";
     for c in 0..CUBE_COLOURS.len() {
         let head = c * d;
         p.add(
@@ -324,7 +326,6 @@ pub fn colour_centroid_weights(
             ch.patch(c, 0),
             b * (d as f32).sqrt(),
         );
-        let v = "layers.1.self_attn.v_proj.weight";
         p.add(v, head, ch.px(), 1.0);
         p.add(v, head, ch.patch(c, 1), b);
         p.add(v, head + 1, ch.py(), 1.0);
@@ -346,7 +347,6 @@ pub fn colour_centroid_weights(
             }
         }
     }
-    let v = "layers.1.self_attn.v_proj.weight";
     p.add(v, 3 * d, ch.px(), 1.0);
     p.add(v, 3 * d + 1, ch.py(), 1.0);
 
@@ -380,7 +380,7 @@ pub fn colour_centroid_weights(
     // the content channels, drops the bookkeeping ones, and scales the summary so that the
     // centroid comes out in image coordinates.
     let sigma = ANCHOR * (2.0 / h as f32).sqrt();
-    p.layer_norm_weights(|_| sigma);
+    p.layer_norm_weights(sigma);
     let post = "post_layernorm.weight";
     let (data, _) = p.get(post);
     let norm = (h as f32 / 2.0).sqrt();
@@ -397,10 +397,7 @@ pub fn colour_centroid_weights(
 
 /// The summary channels of token `c` of a [`colour_centroid_weights`] tower's output: x, y.
 pub fn centroid_channels(cfg: &VisionConfig, cells: usize) -> [usize; 2] {
-    let ch = Channels {
-        base: cells * cells * cfg.num_channels,
-        h: cfg.hidden_size,
-    };
+    let ch = Channels::new(cfg, cells);
     [ch.summary(0), ch.summary(1)]
 }
 
@@ -501,16 +498,12 @@ mod tests {
             "centroids",
         );
         let [cx, cy] = centroid_channels(&cfg, cells);
-        let read = |image: &Tensor, c: usize| -> (f32, f32) {
-            let t: Vec<f32> = tower
-                .forward(image)
-                .unwrap()
-                .squeeze(0)
-                .unwrap()
-                .get(c)
-                .unwrap()
-                .to_vec1()
-                .unwrap();
+        let token = |image: &Tensor, j: usize| -> Vec<f32> {
+            let tokens = tower.forward(image).unwrap().squeeze(0).unwrap();
+            tokens.get(j).unwrap().to_vec1().unwrap()
+        };
+        let read = |image: &Tensor, c: usize| {
+            let t = token(image, c);
             (t[cx], t[cy])
         };
         // Expected: the centre in [-1, 1], compressed as documented.
@@ -544,15 +537,7 @@ mod tests {
         }
         // A patch away from the summary tokens keeps its cell colours (2 rgb - 1).
         let image = scene(&[(0, 40.0, 40.0, 8.0)]);
-        let t: Vec<f32> = tower
-            .forward(&image)
-            .unwrap()
-            .squeeze(0)
-            .unwrap()
-            .get(2 * 6 + 2)
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let t = token(&image, 2 * 6 + 2);
         // Patch (2, 2) spans 32..48; cell (2, 2) of it is 40..44 x 40..44, all red.
         let light = 0.7 + 0.3 * 42.0 / 96.0;
         let red = 2.0 * 0.85 * light - 1.0;
