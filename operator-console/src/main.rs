@@ -213,6 +213,11 @@ struct TrainArgs {
     /// designed-tower` writes ones whose features keep colour and place); policy.toml serves it.
     #[arg(long, value_name = "FILE")]
     vision_weights: Option<PathBuf>,
+    /// A frozen T5 directory instead of the seeded built-in language encoder (`policy-service
+    /// designed-language` writes one whose tokens state the colour, arm and action words);
+    /// policy.toml serves it.
+    #[arg(long, value_name = "DIR")]
+    language_t5: Option<PathBuf>,
     /// Fine-tune from these weights (a checkpoint or official RDT file) instead of a random start.
     #[arg(long, value_name = "WEIGHTS")]
     init: Option<PathBuf>,
@@ -891,6 +896,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         heads: args.heads,
         encoder_seed: args.encoder_seed,
         vision_weights: args.vision_weights,
+        language_t5: args.language_t5,
         init: args.init,
         val_every_file: args.val_every_file,
         stride: args.stride,

@@ -35,8 +35,11 @@ pub struct TrainCommand {
     /// Seed of the frozen stand-in encoders (served with the same seed).
     pub encoder_seed: u64,
     /// A frozen vision tower file (e.g. `policy-service designed-tower`) instead of the seeded
-    /// random one; the language encoder keeps `encoder_seed`.
+    /// random one.
     pub vision_weights: Option<PathBuf>,
+    /// A frozen T5 directory (e.g. `policy-service designed-language`) instead of the seeded
+    /// built-in language encoder.
+    pub language_t5: Option<PathBuf>,
     pub init: Option<PathBuf>,
     /// Every `val_every_file`-th split unit (session file, dataset episode, HDF5 file) is held
     /// out (0 = none).
@@ -84,19 +87,56 @@ pub struct TrainSummary {
     pub loss_plot: PathBuf,
 }
 
-/// The service config whose encoders the samples are made with (and the policy is served with):
-/// the seeded random tower, or the tower in `vision_weights`.
-pub fn encoder_config(model: &str, seed: u64, vision_weights: Option<&Path>) -> ServeConfig {
+/// The frozen encoders samples are made with and the policy is served with: each is the seeded
+/// stand-in unless a file (tower) or directory (T5) is given.
+#[derive(Debug, Clone, Copy)]
+pub struct Encoders<'a> {
+    pub seed: u64,
+    pub vision_weights: Option<&'a Path>,
+    pub language_t5: Option<&'a Path>,
+}
+
+impl Encoders<'_> {
+    /// The seeded stand-ins only.
+    pub fn seeded(seed: u64) -> Self {
+        Encoders {
+            seed,
+            vision_weights: None,
+            language_t5: None,
+        }
+    }
+}
+
+/// The service config whose encoders the samples are made with (and the policy is served with).
+pub fn encoder_config(model: &str, enc: Encoders) -> ServeConfig {
     let mut cfg = ServeConfig::random("train", model);
     cfg.vision.config = Some(policy_service::serve::small::NAME.into());
-    match vision_weights {
+    match enc.vision_weights {
         Some(w) => cfg.vision.weights = Some(w.to_path_buf()),
-        None => cfg.vision.seed = Some(seed),
+        None => cfg.vision.seed = Some(enc.seed),
     }
-    cfg.language.kind = Some(LanguageKind::Builtin);
-    cfg.language.layers = Some(LANGUAGE_LAYERS);
-    cfg.language.seed = Some(seed);
+    match enc.language_t5 {
+        Some(dir) => {
+            cfg.language.kind = Some(LanguageKind::T5);
+            cfg.language.t5 = Some(dir.to_path_buf());
+        }
+        None => {
+            cfg.language.kind = Some(LanguageKind::Builtin);
+            cfg.language.layers = Some(LANGUAGE_LAYERS);
+            cfg.language.seed = Some(enc.seed);
+        }
+    }
     cfg
+}
+
+impl TrainCommand {
+    fn encoders(&self) -> Encoders<'_> {
+        Encoders {
+            seed: self.encoder_seed,
+            vision_weights: self.vision_weights.as_deref(),
+            language_t5: self.language_t5.as_deref(),
+        }
+    }
 }
 
 /// The DiT to train: `model`'s layout with the requested width, depth and heads.
@@ -124,7 +164,7 @@ pub fn model_config(cmd: &TrainCommand) -> Result<RunnerConfig, TrainingError> {
 /// Builds the dataset, trains, and writes the loss plot and the serving config.
 pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     let cfg = model_config(cmd)?;
-    let serve = encoder_config(&cmd.model, cmd.encoder_seed, cmd.vision_weights.as_deref());
+    let serve = encoder_config(&cmd.model, cmd.encoders());
     let started = Instant::now();
     let mut builder = SampleBuilder::new(&serve)?;
     builder.stride = cmd.stride.max(1);
@@ -196,12 +236,7 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
         .clone()
         .ok_or_else(|| TrainingError::Model("the run wrote no checkpoint".into()))?;
     let policy_config = cmd.out.join("policy.toml");
-    write_policy_config(
-        &policy_config,
-        &checkpoint,
-        cmd.encoder_seed,
-        cmd.vision_weights.as_deref(),
-    )?;
+    write_policy_config(&policy_config, &checkpoint, cmd.encoders())?;
     Ok(TrainSummary {
         sessions: reports,
         train_samples,
@@ -217,9 +252,17 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
 pub fn write_policy_config(
     path: &Path,
     checkpoint: &Path,
-    encoder_seed: u64,
-    vision_weights: Option<&Path>,
+    enc: Encoders,
 ) -> Result<(), TrainingError> {
+    let absolute = |p: &Path| {
+        format!(
+            "{:?}",
+            std::path::absolute(p)
+                .unwrap_or_else(|_| p.to_path_buf())
+                .display()
+                .to_string()
+        )
+    };
     let dir = path.parent().unwrap_or(Path::new("."));
     let rel = checkpoint.strip_prefix(dir).unwrap_or(checkpoint);
     let name = dir
@@ -238,21 +281,20 @@ pub fn write_policy_config(
          config = \"{vision}\"\n\
          {tower}\n\n\
          [language]\n\
-         kind = \"builtin\"\n\
-         layers = {LANGUAGE_LAYERS}\n\
-         seed = {encoder_seed}\n",
+         {language}\n",
         rel = rel.display(),
         id = name.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
         vision = policy_service::serve::small::NAME,
-        tower = match vision_weights {
-            Some(w) => format!(
-                "weights = {:?}",
-                std::path::absolute(w)
-                    .unwrap_or_else(|_| w.to_path_buf())
-                    .display()
-                    .to_string()
+        tower = match enc.vision_weights {
+            Some(w) => format!("weights = {}", absolute(w)),
+            None => format!("seed = {}", enc.seed),
+        },
+        language = match enc.language_t5 {
+            Some(dir) => format!("kind = \"t5\"\nt5 = {}", absolute(dir)),
+            None => format!(
+                "kind = \"builtin\"\nlayers = {LANGUAGE_LAYERS}\nseed = {}",
+                enc.seed
             ),
-            None => format!("seed = {encoder_seed}"),
         },
     );
     std::fs::write(path, text).map_err(|source| TrainingError::Write {

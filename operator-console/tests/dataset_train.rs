@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use operator_console::collect::{self, CollectOptions};
 use operator_console::dataset::{Recorded, SampleBuilder, HORIZON};
-use operator_console::training::{self, encoder_config, TrainCommand};
+use operator_console::training::{self, encoder_config, Encoders, TrainCommand};
 use policy_service::encoders::designed;
 use policy_service::serve::config::ServeConfig;
 use policy_service::serve::model::ModelStack;
@@ -37,7 +37,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     assert!(records.iter().all(|r| r.success), "{records:?}");
 
     // Samples: one per running tick, every other tick counted under a reason.
-    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", Encoders::seeded(7))).unwrap();
     let file = data.join(&records[0].file);
     let s = builder.session(&file).unwrap();
     let r = &s.report;
@@ -84,12 +84,15 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     );
     assert_eq!(r.embodiment, "agilex_aloha");
 
-    // Train a tiny DiT on both sessions (one held out), on the features of a designed tower
-    // (the kind `designed-tower` writes), and serve the result.
+    // Train a tiny DiT on both sessions (one held out), on the features of the designed tower
+    // and instruction encoder (what `designed-tower` and `designed-language` write), and serve
+    // the result.
     let tower = dir.path().join("tower.safetensors");
     let weights =
         designed::colour_centroid_weights(&small::vision_config(), small::PIXEL_CELLS).unwrap();
     save_safetensors(&weights, &tower).unwrap();
+    let language = dir.path().join("language");
+    small::write_instruction_word_encoder(&language).unwrap();
     let out = dir.path().join("run");
     let mut opts = TrainOptions::new(&out, 30, 8);
     opts.val_every = 15;
@@ -104,6 +107,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
         heads: Some(4),
         encoder_seed: 7,
         vision_weights: Some(tower.clone()),
+        language_t5: Some(language.clone()),
         init: None,
         val_every_file: 2,
         stride: 2,
@@ -125,6 +129,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     let serve = ServeConfig::load(&summary.policy_config).unwrap();
     assert_eq!(serve.vision.weights.as_deref(), Some(tower.as_path()));
     assert_eq!(serve.vision.seed, None);
+    assert_eq!(serve.language.t5.as_deref(), Some(language.as_path()));
     let stack = ModelStack::load(&serve).unwrap();
     assert!(stack.trained());
     assert_eq!(stack.runner_config().model.hidden_size, 64);
@@ -148,7 +153,7 @@ fn a_failed_episode_gives_no_samples_and_is_counted() {
     };
     let records = collect::run(&options, |_| {}).unwrap();
     assert!(!records[0].success, "{records:?}");
-    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", Encoders::seeded(7))).unwrap();
     let s = builder.session(&dir.path().join(&records[0].file)).unwrap();
     assert!(s.samples.is_empty());
     assert!(s.report.ticks > 10, "{:?}", s.report);

@@ -13,7 +13,7 @@ use operator_console::dataset::{
     session_episodes, sources, RecordedTick, SampleBuilder, SessionReport, Source,
 };
 use operator_console::formats::{self, lerobot, Format, FormatError};
-use operator_console::training::encoder_config;
+use operator_console::training::{encoder_config, Encoders};
 use policy_service::encoders::image::RgbImage;
 use policy_service::serve::request::Embodiments;
 
@@ -170,7 +170,7 @@ fn a_session_round_trips_through_lerobot_and_hdf5_and_python_reads_both() {
     );
 
     // The samples: exactly the session's for HDF5; state and actions exactly for LeRobot.
-    let builder = SampleBuilder::new(&encoder_config("small", 7, None)).unwrap();
+    let builder = SampleBuilder::new(&encoder_config("small", Encoders::seeded(7))).unwrap();
     let from_session = builder.session(&session).unwrap().samples;
     let from_h5 = builder.source(&hdf5_sources[0]).unwrap().remove(0).samples;
     let from_lr = builder

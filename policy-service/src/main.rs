@@ -51,6 +51,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write the designed (not learned) instruction encoder of the `small` model: a T5 directory
+    /// (config.json, tokenizer.json, model.safetensors) whose every token states which colour,
+    /// arm and action words the instruction holds. Trained policies use it where no pretrained
+    /// T5 can be downloaded (`[language] kind = "t5"`, `train --language-t5`).
+    DesignedLanguage {
+        /// The directory to write (created if missing).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
     /// Train RDT (the official loss, AdamW, EMA) into checkpoint-N/ directories that `serve`
     /// loads; resumes from the latest checkpoint in --out.
     Train(Box<TrainArgs>),
@@ -327,6 +336,14 @@ fn main() -> anyhow::Result<ExitCode> {
             let cfg = RunnerConfig::from_name_or_path(&model)?;
             let n = RdtRunner::init_weights(cfg, seed, &out)?;
             println!("wrote {n} tensors to {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::DesignedLanguage { out } => {
+            let n = policy_service::serve::small::write_instruction_word_encoder(&out)?;
+            println!(
+                "wrote config.json, tokenizer.json and {n} tensors to {}",
+                out.display()
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::DesignedTower { design, out } => {

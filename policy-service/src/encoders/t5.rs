@@ -13,7 +13,7 @@ use candle_nn::{Activation, Embedding, Linear, VarBuilder};
 use std::path::Path;
 
 /// The fields of an HF `T5Config` the encoder uses.
-#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
 pub struct T5Config {
     /// Vocabulary size (32128 for t5-v1_1).
     pub vocab_size: usize,

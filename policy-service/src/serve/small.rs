@@ -96,6 +96,11 @@ pub fn builtin_t5(width: usize, layers: usize) -> T5Config {
 /// A character-level tokenizer with T5's conventions: `<pad>` = 0, `</s>` = 1 appended to every
 /// sequence, `<unk>` = 2, then one token per printable ASCII character.
 pub fn tokenizer() -> Result<T5Tokenizer, EncoderError> {
+    T5Tokenizer::from_bytes(tokenizer_json().as_bytes(), crate::encoders::RDT_MAX_TOKENS)
+}
+
+/// [`tokenizer`] as a Hugging Face `tokenizer.json`.
+pub fn tokenizer_json() -> String {
     let special = |id: u32, content: &str| {
         serde_json::json!({"id": id, "content": content, "single_word": false, "lstrip": false,
                            "rstrip": false, "normalized": false, "special": true})
@@ -123,7 +128,33 @@ pub fn tokenizer() -> Result<T5Tokenizer, EncoderError> {
         "decoder": null,
         "model": {"type": "Unigram", "unk_id": 2, "vocab": vocab, "byte_fallback": false}
     });
-    T5Tokenizer::from_bytes(json.to_string().as_bytes(), crate::encoders::RDT_MAX_TOKENS)
+    json.to_string()
+}
+
+/// Writes the designed instruction encoder ([`crate::encoders::designed::language`]) of the
+/// small model's width as a T5 directory (`config.json`, `tokenizer.json`, `model.safetensors`)
+/// that `[language] kind = "t5"` loads; returns the number of tensors.
+pub fn write_instruction_word_encoder(dir: &std::path::Path) -> Result<usize, EncoderError> {
+    let cfg = t5_config();
+    let tensors =
+        crate::encoders::designed::language::instruction_word_weights(&cfg, &tokenizer()?)?;
+    let failed = |path: &std::path::Path, reason: String| EncoderError::File {
+        path: path.to_path_buf(),
+        reason,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| failed(dir, e.to_string()))?;
+    let config = serde_json::to_string_pretty(&cfg).map_err(|e| failed(dir, e.to_string()))?;
+    for (name, text) in [
+        ("config.json", config),
+        ("tokenizer.json", tokenizer_json()),
+    ] {
+        let path = dir.join(name);
+        std::fs::write(&path, text).map_err(|e| failed(&path, e.to_string()))?;
+    }
+    let weights = dir.join("model.safetensors");
+    crate::weights::save_safetensors(&tensors, &weights)
+        .map_err(|e| failed(&weights, e.to_string()))?;
+    Ok(tensors.len())
 }
 
 #[cfg(test)]

@@ -1,24 +1,29 @@
-//! Vision towers whose weights are designed, not learned: stand-ins for a pretrained SigLIP where
-//! none can be downloaded. Each is the SigLIP architecture with set weights, named as in an HF
-//! checkpoint, so it is saved and loaded (strictly) like any tower file and runs through the same
-//! forward as real weights.
+//! Encoders whose weights are designed, not learned: stand-ins for a pretrained SigLIP or T5
+//! where none can be downloaded. Each is the official architecture with set weights, named as in
+//! an HF checkpoint, so it is saved and loaded (strictly) like any encoder file and runs through
+//! the same forward as real weights.
 //!
 //! - [`pixel_cell_weights`]: every token is the mean colour of a grid of cells over its patch.
 //! - [`colour_centroid_weights`]: the same tokens, and three of them carry where the red, green
 //!   and blue cube is in the image, computed by the tower's own layers (below).
+//! - [`language::instruction_word_weights`]: a T5 encoder whose every token states which task
+//!   words (colour, arm, action) the instruction holds.
 
 use super::error::{EncoderError, TensorContext};
 use super::siglip::{expected_weights, validate, VisionConfig};
 use candle_core::{Device, Tensor};
 use candle_nn::Activation;
 
+pub mod language;
+
 /// The tensors of a tower under construction, all zero until set, in HF names and shapes.
 struct Params(Vec<(String, Vec<usize>, Vec<f32>)>);
 
 impl Params {
-    fn zeros(cfg: &VisionConfig) -> Self {
+    /// Zero tensors of the given names and shapes (an encoder's `expected_weights`).
+    fn zeros(expected: Vec<(String, Vec<usize>)>) -> Self {
         Self(
-            expected_weights(cfg)
+            expected
                 .into_iter()
                 .map(|(name, shape)| {
                     let n = shape.iter().product();
@@ -35,7 +40,7 @@ impl Params {
             .0
             .iter_mut()
             .find(|(name, _, _)| name.ends_with(suffix))
-            .unwrap_or_else(|| panic!("the SigLIP shape has a tensor ending {suffix}"));
+            .unwrap_or_else(|| panic!("the encoder shape has a tensor ending {suffix}"));
         (data, shape.get(1).copied().unwrap_or(1))
     }
 
@@ -114,7 +119,7 @@ pub fn pixel_cell_weights(
     validate(cfg)?;
     let h = cfg.hidden_size;
     check_cells(cfg, cells, cells * cells * cfg.num_channels + 1)?;
-    let mut p = Params::zeros(cfg);
+    let mut p = Params::zeros(expected_weights(cfg));
     embed_cells(&mut p, cfg, cells, None);
     p.add("patch_embedding.bias", h - 1, 0, 1.0);
     p.layer_norm_weights(1.0);
@@ -260,7 +265,7 @@ pub fn colour_centroid_weights(
             reason,
         });
     }
-    let mut p = Params::zeros(cfg);
+    let mut p = Params::zeros(expected_weights(cfg));
     let (neg, anchor) = (ch.neg(), ch.anchor());
     let per_cell = 1.0 / (cells * cells) as f32;
 
