@@ -80,6 +80,10 @@ pub struct OpenLoopOptions {
     pub out: Option<PathBuf>,
     /// Also replay every accepted chunk's own request ([`SelfCheck`]).
     pub self_check: bool,
+    /// Ask with this instruction instead of each tick's recorded one: a counterfactual that
+    /// shows whether the chunks depend on the words (a policy that listens scores worse when
+    /// told another cube or arm than the session's). Replays of the self-check keep theirs.
+    pub instruction: Option<String>,
 }
 
 /// A self-check passes when no value of a replayed chunk is further than this from the
@@ -143,6 +147,9 @@ pub struct OpenLoopReport {
     pub trained: bool,
     pub embodiment: String,
     pub sessions: Vec<PathBuf>,
+    /// [`OpenLoopOptions::instruction`]: the instruction every scored request carried instead
+    /// of the recorded one.
+    pub instruction: Option<String>,
     /// Requests answered with a chunk and scored.
     pub chunks: usize,
     /// Requests that got no chunk, by reason (never silently left out of the scores).
@@ -285,6 +292,9 @@ pub fn run(
     for mut tick in work {
         // A fixed seed per tick: the score of a checkpoint is reproducible.
         tick.request.noise_seed = tick.index as u64 + 1;
+        if let Some(text) = &options.instruction {
+            tick.request.instruction.clone_from(text);
+        }
         if let Some(c) = ask(&tick.request, &mut failed) {
             scores.add(&e, &c.values, &tick.executed);
             model_id = c.model_id;
@@ -336,6 +346,7 @@ pub fn run(
         trained,
         embodiment: e.name.clone(),
         sessions: files.to_vec(),
+        instruction: options.instruction.clone(),
         chunks,
         failed,
         joints,
@@ -477,6 +488,12 @@ impl std::fmt::Display for OpenLoopReport {
                 format!(", failed {:?}", self.failed)
             }
         )?;
+        if let Some(text) = &self.instruction {
+            writeln!(
+                f,
+                "every request told {text:?} instead of its recorded instruction"
+            )?;
+        }
         writeln!(f, "| joint | MSE | max abs error |")?;
         writeln!(f, "|---|---|---|")?;
         for j in &self.joints {

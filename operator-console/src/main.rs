@@ -147,6 +147,10 @@ struct EvalOpenArgs {
     /// the policy is the checkpoint that recorded the session. Fails (exit status 1) otherwise.
     #[arg(long)]
     self_check: bool,
+    /// Ask every scored tick with this instruction instead of the recorded one: whether the
+    /// policy listens (its error should rise when told another cube or arm than the session's).
+    #[arg(long, value_name = "TEXT")]
+    instruction: Option<String>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
@@ -785,6 +789,7 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
         timeout,
         out: Some(args.out.clone()),
         self_check: args.self_check,
+        instruction: args.instruction,
     };
     let progress = |done: usize, total: usize| {
         if done.is_multiple_of(10) || done == total {

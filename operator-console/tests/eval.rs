@@ -84,6 +84,7 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
             timeout: Duration::from_secs(20),
             out: None,
             self_check: true,
+            instruction: None,
         };
         let file = dir.path().join(&e.file);
         let report = eval_open::run_local(serve, &[file], &options, |_, _| {}).unwrap();
@@ -158,6 +159,7 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
         timeout: Duration::from_secs(20),
         out: Some(out.clone()),
         self_check: false,
+        instruction: None,
     };
     let serve = || ServeConfig::random("open-test", policy_service::serve::small::NAME);
     let files = [file.clone()];
@@ -181,6 +183,25 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
     // Each tick's noise seed is fixed, so a rerun scores exactly the same.
     let again = eval_open::run_local(serve(), &files, &options, |_, _| {}).unwrap();
     assert_eq!(again.mse, report.mse);
+    // Told its own instruction, the policy scores exactly the same; told another, the chunks
+    // change with the words (these random weights embed any text differently).
+    let told = |text: &str| {
+        let options = OpenLoopOptions {
+            out: None,
+            instruction: Some(text.into()),
+            ..options.clone()
+        };
+        eval_open::run_local(serve(), &files, &options, |_, _| {}).unwrap()
+    };
+    let recorded = ticks[0].request.instruction.clone();
+    let own = told(&recorded);
+    assert_eq!(own.mse, report.mse);
+    assert_eq!(own.instruction.as_deref(), Some(recorded.as_str()));
+    let other = told("lift the blue cube with the left arm");
+    assert_ne!(other.mse, report.mse);
+    assert!(other
+        .to_string()
+        .contains("instead of its recorded instruction"));
 
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("eval_open.json")).unwrap()).unwrap();
