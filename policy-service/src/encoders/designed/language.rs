@@ -221,10 +221,10 @@ pub fn instruction_word_weights(
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::through_a_file;
     use super::*;
-    use crate::encoders::{T5Encoder, WeightFiles};
+    use crate::encoders::T5Encoder;
     use crate::serve::small;
-    use crate::weights::save_safetensors;
     use candle_core::{DType, Device};
 
     /// Every instruction of the sim, typed in any case, gives every token the words it names
@@ -233,17 +233,9 @@ mod tests {
     fn every_token_states_the_named_words() {
         let (cfg, tok) = (small::t5_config(), small::tokenizer().unwrap());
         let tensors = instruction_word_weights(&cfg, &tok).unwrap();
-        let path = std::env::temp_dir().join(format!("words-{}.safetensors", std::process::id()));
-        save_safetensors(&tensors, &path).unwrap();
-        let t5 = T5Encoder::load(
-            &cfg,
-            WeightFiles::open(&[&path]).unwrap(),
-            "",
-            &Device::Cpu,
-            DType::F32,
-        )
-        .unwrap();
-        std::fs::remove_file(&path).unwrap();
+        let t5 = through_a_file(&tensors, "words", |w| {
+            T5Encoder::load(&cfg, w, "", &Device::Cpu, DType::F32).unwrap()
+        });
         let channels = word_channels();
         let cases: [(&str, &[(&str, f32)]); 5] = [
             (

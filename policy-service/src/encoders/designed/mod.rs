@@ -413,19 +413,24 @@ mod tests {
     use crate::weights::save_safetensors;
     use candle_core::DType;
 
-    fn load(cfg: &VisionConfig, tensors: &[(String, Tensor)], name: &str) -> SiglipVision {
+    /// `tensors` saved to a file named after `name` and loaded back by `load` (an encoder's
+    /// strict loader), as a user's file would be.
+    pub(super) fn through_a_file<T>(
+        tensors: &[(String, Tensor)],
+        name: &str,
+        load: impl FnOnce(WeightFiles) -> T,
+    ) -> T {
         let path = std::env::temp_dir().join(format!("{name}-{}.safetensors", std::process::id()));
         save_safetensors(tensors, &path).unwrap();
-        let tower = SiglipVision::load(
-            cfg,
-            WeightFiles::open(&[&path]).unwrap(),
-            "",
-            &Device::Cpu,
-            DType::F32,
-        )
-        .unwrap();
+        let loaded = load(WeightFiles::open(&[&path]).unwrap());
         std::fs::remove_file(&path).unwrap();
-        tower
+        loaded
+    }
+
+    fn load(cfg: &VisionConfig, tensors: &[(String, Tensor)], name: &str) -> SiglipVision {
+        through_a_file(tensors, name, |w| {
+            SiglipVision::load(cfg, w, "", &Device::Cpu, DType::F32).unwrap()
+        })
     }
 
     /// A red cell in one patch of a grey image: that patch's token is largest in the red channel
