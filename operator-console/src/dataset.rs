@@ -121,25 +121,57 @@ pub struct Episode {
     pub rows: Vec<Row>,
 }
 
+/// Which rows of an episode become samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickSampling {
+    /// Every `stride`-th row (1 = all), counted across a source's episodes.
+    pub stride: usize,
+    /// Besides, every row of each episode's first `dense_first_s` seconds: where a policy
+    /// decides which cube and which arm, a short stretch the stride would otherwise thin.
+    pub dense_first_s: f32,
+    /// Only rows of each episode's first `only_first_s` seconds (`None`: the whole episode).
+    pub only_first_s: Option<f32>,
+}
+
+impl TickSampling {
+    /// Every `stride`-th row and nothing more.
+    pub fn every(stride: usize) -> Self {
+        TickSampling {
+            stride,
+            dense_first_s: 0.0,
+            only_first_s: None,
+        }
+    }
+}
+
 impl Episode {
-    /// Every `stride`-th row (counting on from `kept`, the rows earlier episodes of the source
-    /// already passed) as the request the agent's requester would have sent and the next
-    /// [`HORIZON`] actions, the tail past the episode's end repeating its last action (as the
-    /// official pipeline pads). The t-1 frame is the previous row's frame, the first row's
-    /// own for the first row (the official loader's padding).
+    /// The rows `sampling` keeps (the stride counting on from `kept`, the rows earlier
+    /// episodes of the source already passed) as the request the agent's requester would have
+    /// sent and the next [`HORIZON`] actions, the tail past the episode's end repeating its
+    /// last action (as the official pipeline pads). The t-1 frame is the previous row's frame,
+    /// the first row's own for the first row (the official loader's padding).
     pub fn ticks(
         &self,
-        stride: usize,
+        sampling: TickSampling,
         kept: &mut usize,
         report: &mut SessionReport,
     ) -> Vec<RecordedTick> {
         let n = self.rows.len();
+        let rows_in =
+            |s: f32| (f64::from(s.max(0.0)) * f64::from(self.control_hz)).round() as usize;
+        let dense = rows_in(sampling.dense_first_s);
+        let window = sampling.only_first_s.map_or(usize::MAX, rows_in);
         let mut out = Vec::new();
         for (k, row) in self.rows.iter().enumerate() {
-            let take = kept.is_multiple_of(stride.max(1));
+            let take = k < dense || kept.is_multiple_of(sampling.stride.max(1));
             *kept += 1;
-            if !take {
-                *report.skipped.entry(SkipReason::Stride.name()).or_default() += 1;
+            let skip = if k >= window {
+                Some(SkipReason::AfterWindow)
+            } else {
+                (!take).then_some(SkipReason::Stride)
+            };
+            if let Some(reason) = skip {
+                *report.skipped.entry(reason.name()).or_default() += 1;
                 continue;
             }
             let executed: Vec<f32> = (0..HORIZON)
@@ -412,19 +444,19 @@ impl Recorded {
         out
     }
 
-    /// Every `stride`-th tick of [`Recorded::episodes`], as the agent asked the policy about it:
+    /// The ticks of [`Recorded::episodes`] `sampling` keeps, as the agent asked the policy about it:
     /// the request it would have sent and the commands it executed next.
     pub fn ticks(
         &self,
         embodiment: &Embodiment,
         control_hz: f32,
-        stride: usize,
+        sampling: TickSampling,
         report: &mut SessionReport,
     ) -> Vec<RecordedTick> {
         let mut kept = 0;
         self.episodes(embodiment, control_hz, report)
             .iter()
-            .flat_map(|e| e.ticks(stride, &mut kept, report))
+            .flat_map(|e| e.ticks(sampling, &mut kept, report))
             .collect()
     }
 
@@ -513,6 +545,8 @@ pub enum SkipReason {
     NoInstruction,
     /// `stride` left it out.
     Stride,
+    /// Past the window of each episode's first seconds that was asked for.
+    AfterWindow,
     /// The file's `episode` record says the episode failed: a failed demonstration does not
     /// teach the task.
     FailedEpisode,
@@ -526,6 +560,7 @@ impl SkipReason {
             SkipReason::NoState => "no_state",
             SkipReason::NoInstruction => "no_instruction",
             SkipReason::Stride => "stride",
+            SkipReason::AfterWindow => "after_window",
             SkipReason::FailedEpisode => "failed_episode",
         }
     }
@@ -563,8 +598,8 @@ struct Pending {
 pub struct SampleBuilder {
     preparer: Preparer,
     encoders: ConditionEncoders,
-    /// Keep every `stride`-th tick (1 = all).
-    pub stride: usize,
+    /// Which ticks become samples (default: all).
+    pub sampling: TickSampling,
     /// Encoder batch size.
     pub batch: usize,
 }
@@ -587,7 +622,7 @@ impl SampleBuilder {
         Ok(SampleBuilder {
             preparer,
             encoders,
-            stride: 1,
+            sampling: TickSampling::every(1),
             batch: 32,
         })
     }
@@ -674,7 +709,7 @@ impl SampleBuilder {
                 file: episode.source.clone(),
                 what,
             };
-            for tick in episode.ticks(self.stride, &mut kept, &mut report) {
+            for tick in episode.ticks(self.sampling, &mut kept, &mut report) {
                 let stamp = tick.request.state_stamp_ns;
                 let actions = embodiment
                     .native_to_unified_chunk(&tick.executed)
@@ -922,6 +957,55 @@ pub fn session_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, DatasetError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The dense head is per episode and on top of the stride, which keeps counting across
+    /// episodes as before.
+    #[test]
+    fn dense_first_seconds_keep_every_tick_of_each_episode_head() {
+        let episode = |rows: usize| Episode {
+            source: PathBuf::from("e.mcap"),
+            robot: "r".into(),
+            embodiment: "aloha".into(),
+            control_hz: 10.0,
+            instruction: "lift".into(),
+            cameras: Vec::new(),
+            rows: (0..rows)
+                .map(|index| Row {
+                    index,
+                    stamp_ns: index as u64,
+                    state: vec![0.0],
+                    action: vec![index as f32],
+                    frames: Vec::new(),
+                })
+                .collect(),
+        };
+        let sampling = TickSampling {
+            stride: 4,
+            dense_first_s: 0.3,
+            only_first_s: None,
+        };
+        let (mut kept, mut report) = (0, SessionReport::default());
+        let first: Vec<usize> = episode(10)
+            .ticks(sampling, &mut kept, &mut report)
+            .iter()
+            .map(|t| t.index)
+            .collect();
+        assert_eq!(first, [0, 1, 2, 4, 8]);
+        // The second episode starts at kept = 10: its stride rows are 2 and 6 (kept 12, 16).
+        let second: Vec<usize> = episode(8)
+            .ticks(sampling, &mut kept, &mut report)
+            .iter()
+            .map(|t| t.index)
+            .collect();
+        assert_eq!(second, [0, 1, 2, 6]);
+        assert_eq!(report.skipped.get("stride"), Some(&9));
+        let (mut kept, mut plain) = (0, SessionReport::default());
+        let strided = episode(10).ticks(TickSampling::every(4), &mut kept, &mut plain);
+        assert_eq!(
+            strided.iter().map(|t| t.index).collect::<Vec<_>>(),
+            [0, 4, 8]
+        );
+    }
 
     #[test]
     fn answered_requests_pair_each_request_with_its_own_chunk_across_agent_runs() {

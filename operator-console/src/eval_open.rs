@@ -27,7 +27,7 @@ use schemas::transport::{free_local_port, ZenohSettings};
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::dataset::{DatasetError, Recorded, SessionReport, HORIZON};
+use crate::dataset::{DatasetError, Recorded, SessionReport, TickSampling, HORIZON};
 use crate::plot::{self, Canvas, PlotError, Rect, Series};
 use crate::zenoh_config::{self, ZenohConfigError};
 
@@ -75,6 +75,9 @@ pub struct OpenLoopOptions {
     pub key: String,
     /// Score every N-th running tick.
     pub every: usize,
+    /// Score only ticks of each episode's first this many seconds, where a policy decides
+    /// which cube and which arm (`None`: the whole episode).
+    pub first_s: Option<f32>,
     pub timeout: Duration,
     /// Writes `eval_open.json`, `horizon.png` and `joints.png` here (when given).
     pub out: Option<PathBuf>,
@@ -150,6 +153,8 @@ pub struct OpenLoopReport {
     /// [`OpenLoopOptions::instruction`]: the instruction every scored request carried instead
     /// of the recorded one.
     pub instruction: Option<String>,
+    /// [`OpenLoopOptions::first_s`]: only ticks of each episode's first this many seconds.
+    pub first_s: Option<f32>,
     /// Requests answered with a chunk and scored.
     pub chunks: usize,
     /// Requests that got no chunk, by reason (never silently left out of the scores).
@@ -254,7 +259,11 @@ pub fn run(
         }
         let hz = rec.control_hz().unwrap_or(e.control_hz as f32);
         let mut report = SessionReport::default();
-        let ticks = rec.ticks(&e, hz, options.every.max(1), &mut report);
+        let sampling = TickSampling {
+            only_first_s: options.first_s,
+            ..TickSampling::every(options.every.max(1))
+        };
+        let ticks = rec.ticks(&e, hz, sampling, &mut report);
         if ticks.is_empty() {
             return Err(EvalOpenError::NothingToScore { file: file.clone() });
         }
@@ -347,6 +356,7 @@ pub fn run(
         embodiment: e.name.clone(),
         sessions: files.to_vec(),
         instruction: options.instruction.clone(),
+        first_s: options.first_s,
         chunks,
         failed,
         joints,
@@ -493,6 +503,9 @@ impl std::fmt::Display for OpenLoopReport {
                 f,
                 "every request told {text:?} instead of its recorded instruction"
             )?;
+        }
+        if let Some(s) = self.first_s {
+            writeln!(f, "only ticks of each episode's first {s} s")?;
         }
         writeln!(f, "| joint | MSE | max abs error |")?;
         writeln!(f, "|---|---|---|")?;

@@ -133,6 +133,10 @@ struct EvalOpenArgs {
     /// Score every N-th running tick.
     #[arg(long, value_name = "N", default_value_t = 8)]
     every: usize,
+    /// Score only ticks of each episode's first S seconds: where the policy decides which cube
+    /// and which arm (with --instruction, whether the words steer that decision).
+    #[arg(long, value_name = "S", value_parser = seconds_arg)]
+    first_s: Option<f32>,
     /// Per-request timeout, and how long to wait for a service to appear.
     #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
     timeout_s: f64,
@@ -251,6 +255,10 @@ struct TrainArgs {
     /// Keep every N-th recorded tick as a sample.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Besides, keep every tick of each episode's first S seconds, where the policy decides
+    /// which cube and which arm (the stride would thin that short stretch like the rest).
+    #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = seconds_arg)]
+    dense_first_s: f32,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Start over even if OUT has a checkpoint.
@@ -409,6 +417,14 @@ struct BenchRecordArgs {
     /// Keep the recordings.
     #[arg(long)]
     keep: bool,
+}
+
+/// A span of seconds on the command line: finite and not negative.
+fn seconds_arg(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a number of seconds (0 or more)")),
+    }
 }
 
 fn parse_key_value(s: &str) -> Result<(String, String), String> {
@@ -786,6 +802,7 @@ fn eval_open(args: EvalOpenArgs) -> anyhow::Result<()> {
             schemas::keys::policy_infer(&args.policy)?
         },
         every: args.every.max(1),
+        first_s: args.first_s,
         timeout,
         out: Some(args.out.clone()),
         self_check: args.self_check,
@@ -904,7 +921,11 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         language_t5: args.language_t5,
         init: args.init,
         val_every_file: args.val_every_file,
-        stride: args.stride,
+        sampling: operator_console::dataset::TickSampling {
+            stride: args.stride,
+            dense_first_s: args.dense_first_s,
+            only_first_s: None,
+        },
         options,
     };
     let s = operator_console::training::run(&cmd)?;

@@ -13,7 +13,9 @@ use policy_service::rdt::RunnerConfig;
 use policy_service::serve::config::{LanguageKind, ServeConfig};
 use policy_service::train::{self, ModelInit, TrainData, TrainError, TrainOptions, TrainReport};
 
-use crate::dataset::{sources, DatasetError, SampleBuilder, SessionReport, SkipReason};
+use crate::dataset::{
+    sources, DatasetError, SampleBuilder, SessionReport, SkipReason, TickSampling,
+};
 use crate::plot::{self, Canvas, PlotError, Rect, Series};
 
 /// Layers of the built-in language encoder the trained policies use (the `small` default).
@@ -44,7 +46,7 @@ pub struct TrainCommand {
     /// Every `val_every_file`-th split unit (session file, dataset episode, HDF5 file) is held
     /// out (0 = none).
     pub val_every_file: usize,
-    pub stride: usize,
+    pub sampling: TickSampling,
     pub options: TrainOptions,
 }
 
@@ -167,7 +169,7 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
     let serve = encoder_config(&cmd.model, cmd.encoders());
     let started = Instant::now();
     let mut builder = SampleBuilder::new(&serve)?;
-    builder.stride = cmd.stride.max(1);
+    builder.sampling = cmd.sampling;
     let (mut train_set, mut val_set, mut reports) = (Vec::new(), Vec::new(), Vec::new());
     let mut embodiment = None;
     let all = sources(&cmd.data)?;
@@ -255,12 +257,11 @@ pub fn write_policy_config(
     enc: Encoders,
 ) -> Result<(), TrainingError> {
     let absolute = |p: &Path| {
-        format!(
-            "{:?}",
-            std::path::absolute(p)
+        quoted(
+            &std::path::absolute(p)
                 .unwrap_or_else(|_| p.to_path_buf())
                 .display()
-                .to_string()
+                .to_string(),
         )
     };
     let dir = path.parent().unwrap_or(Path::new("."));
@@ -270,20 +271,23 @@ pub fn write_policy_config(
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "trained".into());
     let text = format!(
-        "# Written by `operator-console train`: the EMA weights of {rel}, served with the frozen\n\
+        "# Written by `operator-console train`: the EMA weights of {ckpt}, served with the frozen\n\
          # encoders the policy was trained on (a stand-in's seed or tower file is part of the model).\n\
          service_id = \"{id}\"\n\n\
          [model]\n\
-         config = \"{rel}/config.json\"\n\
-         weights = \"{rel}/ema/model.safetensors\"\n\
-         model_id = \"{name}\"\n\n\
+         config = {config}\n\
+         weights = {weights}\n\
+         model_id = {model_id}\n\n\
          [vision]\n\
          config = \"{vision}\"\n\
          {tower}\n\n\
          [language]\n\
          {language}\n",
-        rel = rel.display(),
+        ckpt = quoted(&rel.display().to_string()),
         id = name.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
+        config = quoted(&rel.join("config.json").display().to_string()),
+        weights = quoted(&rel.join("ema/model.safetensors").display().to_string()),
+        model_id = quoted(&name),
         vision = policy_service::serve::small::NAME,
         tower = match enc.vision_weights {
             Some(w) => format!("weights = {}", absolute(w)),
@@ -301,6 +305,12 @@ pub fn write_policy_config(
         path: path.to_path_buf(),
         source,
     })
+}
+
+/// `s` as a TOML basic string: quotes, backslashes and control characters escaped, so any
+/// path or folder name reads back as written.
+fn quoted(s: &str) -> String {
+    toml::Value::String(s.to_owned()).to_string()
 }
 
 /// Training loss per step and held-out loss, on one chart.
@@ -342,4 +352,41 @@ fn write_loss_plot(report: &TrainReport, path: &Path) -> Result<(), TrainingErro
     );
     c.save_png(path)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Folder names with quotes, backslashes and a tab used to make the written file invalid
+    /// TOML or point at other paths; every path must read back as the checkpoint's.
+    #[test]
+    fn the_written_policy_config_reads_back_paths_with_any_characters() {
+        let tmp = tempfile::tempdir().unwrap();
+        let run = tmp.path().join("run \"q\" \\ x\ty");
+        let checkpoint = run.join("checkpoint-10");
+        let tower = tmp.path().join("tower \"c\".safetensors");
+        let language = tmp.path().join("lang\\dir");
+        std::fs::create_dir_all(&checkpoint).unwrap();
+        let path = run.join("policy.toml");
+        let enc = Encoders {
+            seed: 7,
+            vision_weights: Some(&tower),
+            language_t5: Some(&language),
+        };
+        write_policy_config(&path, &checkpoint, enc).unwrap();
+        let cfg = ServeConfig::load(&path).unwrap();
+        assert_eq!(
+            PathBuf::from(&cfg.model.config),
+            checkpoint.join("config.json")
+        );
+        assert_eq!(
+            cfg.model.weights,
+            Some(checkpoint.join("ema/model.safetensors"))
+        );
+        assert_eq!(cfg.model.model_id.as_deref(), Some("run \"q\" \\ x\ty"));
+        assert_eq!(cfg.vision.weights, Some(tower));
+        assert_eq!(cfg.language.t5, Some(language));
+        assert_eq!(cfg.language.kind, Some(LanguageKind::T5));
+    }
 }

@@ -7,7 +7,7 @@
 use std::time::Duration;
 
 use operator_console::collect::{self, CollectOptions};
-use operator_console::dataset::{Recorded, SampleBuilder, HORIZON};
+use operator_console::dataset::{Recorded, SampleBuilder, TickSampling, HORIZON};
 use operator_console::training::{self, encoder_config, Encoders, TrainCommand};
 use policy_service::encoders::designed;
 use policy_service::serve::config::ServeConfig;
@@ -110,7 +110,11 @@ fn collected_sessions_train_a_policy_the_service_loads() {
         language_t5: Some(language.clone()),
         init: None,
         val_every_file: 2,
-        stride: 2,
+        sampling: TickSampling {
+            stride: 2,
+            dense_first_s: 0.2,
+            only_first_s: None,
+        },
         options: opts,
     };
     let summary = training::run(&cmd).unwrap();

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use operator_console::collect::{self, CollectOptions};
 use operator_console::dataset::{
-    session_episodes, sources, RecordedTick, SampleBuilder, SessionReport, Source,
+    session_episodes, sources, RecordedTick, SampleBuilder, SessionReport, Source, TickSampling,
 };
 use operator_console::formats::{self, lerobot, Format, FormatError};
 use operator_console::training::{encoder_config, Encoders};
@@ -39,7 +39,7 @@ fn ticks_of(episodes: &[operator_console::dataset::Episode]) -> Vec<RecordedTick
     let mut report = SessionReport::default();
     episodes
         .iter()
-        .flat_map(|e| e.ticks(1, &mut kept, &mut report))
+        .flat_map(|e| e.ticks(TickSampling::every(1), &mut kept, &mut report))
         .collect()
 }
 

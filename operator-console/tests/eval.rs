@@ -81,6 +81,7 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
         let options = OpenLoopOptions {
             key: String::new(),
             every: 1000,
+            first_s: None,
             timeout: Duration::from_secs(20),
             out: None,
             self_check: true,
@@ -130,7 +131,7 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
 
 #[test]
 fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
-    use operator_console::dataset::{Recorded, SessionReport};
+    use operator_console::dataset::{Recorded, SessionReport, TickSampling};
     use operator_console::eval_open::{self, OpenLoopOptions};
 
     let dir = tempfile::tempdir().unwrap();
@@ -156,6 +157,7 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
     let options = OpenLoopOptions {
         key: String::new(), // run_local asks the service it starts
         every: 16,
+        first_s: None,
         timeout: Duration::from_secs(20),
         out: Some(out.clone()),
         self_check: false,
@@ -168,7 +170,12 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
     // Every 16th running tick was asked about and scored; none failed.
     let rec = Recorded::read(&file).unwrap();
     let aloha = schemas::embodiment::Embodiment::builtin("agilex_aloha").unwrap();
-    let ticks = rec.ticks(&aloha, 25.0, 16, &mut SessionReport::default());
+    let ticks = rec.ticks(
+        &aloha,
+        25.0,
+        TickSampling::every(16),
+        &mut SessionReport::default(),
+    );
     assert!(ticks.len() >= 4, "{}", ticks.len());
     assert_eq!(report.chunks, ticks.len(), "{report:?}");
     assert!(report.failed.is_empty(), "{:?}", report.failed);
@@ -202,6 +209,28 @@ fn eval_open_scores_every_chosen_tick_against_the_executed_commands() {
     assert!(other
         .to_string()
         .contains("instead of its recorded instruction"));
+
+    // Only the first second: the ticks of that window at the same stride, and the report says so.
+    let head = eval_open::run_local(
+        serve(),
+        &files,
+        &OpenLoopOptions {
+            out: None,
+            first_s: Some(1.0),
+            ..options.clone()
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    let window = TickSampling {
+        only_first_s: Some(1.0),
+        ..TickSampling::every(16)
+    };
+    let in_window = rec.ticks(&aloha, 25.0, window, &mut SessionReport::default());
+    assert!(!in_window.is_empty() && in_window.len() < ticks.len());
+    assert!(in_window.iter().all(|t| t.index < ticks[0].index + 25));
+    assert_eq!(head.chunks, in_window.len());
+    assert!(head.to_string().contains("first 1 s"), "{head}");
 
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("eval_open.json")).unwrap()).unwrap();
