@@ -189,15 +189,18 @@ impl Channels {
     fn frame(&self, c: usize, f: usize) -> usize {
         self.base + 14 + 3 * c + f
     }
-    /// Summary channel `f` (x, y, mass) and its mirror: the last MLP, on summary tokens only.
-    fn summary(&self, f: usize) -> usize {
-        self.base + 23 + f
+    /// Colour `c`'s summary channel `f` (x, y, mass) and its mirror: the last MLP, on summary
+    /// token `c` only. Each colour has channels of its own: the DiT's image position embedding
+    /// does not tell the patches of a frame apart (`("image", (2, 3, -36))`), so shared channels
+    /// would make the three summary tokens indistinguishable to it.
+    fn summary(&self, c: usize, f: usize) -> usize {
+        self.base + 23 + 3 * c + f
     }
-    fn summary_mirror(&self, f: usize) -> usize {
-        self.base + 26 + f
+    fn summary_mirror(&self, c: usize, f: usize) -> usize {
+        self.base + 32 + 3 * c + f
     }
     fn end(&self) -> usize {
-        self.base + 29
+        self.base + 41
     }
     /// Minus the sum of every channel above, so a token's mean is exactly 0.
     fn neg(&self) -> usize {
@@ -217,8 +220,9 @@ impl Channels {
 /// `cells` x `cells` cells), except tokens 0, 1 and 2 (the top-left patches, which the square
 /// padding of a 4:3 frame fills with grey): they carry the centroid of the red, green and blue
 /// cube's pixels in image coordinates (x, y in `[-1, 1]`, compressed by
-/// `K / sqrt(K^2 + x^2 + y^2)`, K = 4), within 0.05 of 0 when that colour is not in view, and
-/// the rest of their token at a twentieth of its scale or less. Computed as:
+/// `K / sqrt(K^2 + x^2 + y^2)`, K = 4), each colour in channels of its own (x, y and a mass
+/// channel that marks the token's colour), within 0.05 of 0 when that colour is not in view,
+/// and the rest of their token at a twentieth of its scale or less. Computed as:
 ///
 /// 1. patch embedding: cell colours; position embedding: the patch centre and token flags;
 /// 2. layer 0 MLP: per cell and colour, how far the cell's colour score passes the threshold
@@ -226,8 +230,9 @@ impl Channels {
 /// 3. layer 1 attention, one head per colour: scores proportional to the patch's mass, so the
 ///    near-uniform weights `1 + b m_j` read out `sum m_j x_j` from the patch centres and the
 ///    moments from the values, over the whole frame;
-/// 4. layer 1 MLP: on token c only (a gate on its flag), the moments and mass of colour c at a
-///    gain that makes them dominate that token, so `post_layernorm` divides them by the mass.
+/// 4. layer 1 MLP: on token c only (a gate on its flag), the moments and mass of colour c, in
+///    colour c's channels, at a gain that makes them dominate that token, so `post_layernorm`
+///    divides them by the mass.
 ///
 /// Each layer norm sees two anchor channels of +-1e4 and a channel holding minus the sum of the
 /// rest, so it is a fixed scale; the tower needs f32.
@@ -375,8 +380,8 @@ pub fn colour_centroid_weights(
                 p.add(fc1, u, ch.token(c), depth);
             }
             for (u, sign) in [(u1, 1.0), (u2, -1.0)] {
-                p.add(fc2, ch.summary(f), u, sign * SUMMARY_GAIN / gain);
-                p.add(fc2, ch.summary_mirror(f), u, -sign * SUMMARY_GAIN / gain);
+                p.add(fc2, ch.summary(c, f), u, sign * SUMMARY_GAIN / gain);
+                p.add(fc2, ch.summary_mirror(c, f), u, -sign * SUMMARY_GAIN / gain);
             }
         }
     }
@@ -392,18 +397,21 @@ pub fn colour_centroid_weights(
     for i in [neg, anchor, ch.anchor_mirror()] {
         data[i] = 0.0;
     }
-    for f in 0..3 {
-        let w = if f == 2 { 1.0 } else { SUMMARY_MASS } / norm;
-        data[ch.summary(f)] = w;
-        data[ch.summary_mirror(f)] = w;
+    for c in 0..CUBE_COLOURS.len() {
+        for f in 0..3 {
+            let w = if f == 2 { 1.0 } else { SUMMARY_MASS } / norm;
+            data[ch.summary(c, f)] = w;
+            data[ch.summary_mirror(c, f)] = w;
+        }
     }
     p.into_tensors("colour-centroid tower")
 }
 
-/// The summary channels of token `c` of a [`colour_centroid_weights`] tower's output: x, y.
-pub fn centroid_channels(cfg: &VisionConfig, cells: usize) -> [usize; 2] {
+/// The summary channels of colour `c` (token `c`) of a [`colour_centroid_weights`] tower's
+/// output: x, y.
+pub fn centroid_channels(cfg: &VisionConfig, cells: usize, c: usize) -> [usize; 2] {
     let ch = Channels::new(cfg, cells);
-    [ch.summary(0), ch.summary(1)]
+    [ch.summary(c, 0), ch.summary(c, 1)]
 }
 
 #[cfg(test)]
@@ -507,13 +515,24 @@ mod tests {
             &colour_centroid_weights(&cfg, cells).unwrap(),
             "centroids",
         );
-        let [cx, cy] = centroid_channels(&cfg, cells);
         let token = |image: &Tensor, j: usize| -> Vec<f32> {
             let tokens = tower.forward(image).unwrap().squeeze(0).unwrap();
             tokens.get(j).unwrap().to_vec1().unwrap()
         };
+        // Token c's centroid, read from colour c's channels; the other colours' channels of
+        // that token stay empty, so the three tokens differ in which channels they fill.
         let read = |image: &Tensor, c: usize| {
             let t = token(image, c);
+            for other in (0..3).filter(|&o| o != c) {
+                for ch in centroid_channels(&cfg, cells, other) {
+                    assert!(
+                        t[ch].abs() < 1e-3,
+                        "token {c}, colour {other}'s channel: {}",
+                        t[ch]
+                    );
+                }
+            }
+            let [cx, cy] = centroid_channels(&cfg, cells, c);
             (t[cx], t[cy])
         };
         // Expected: the centre in [-1, 1], compressed as documented.
