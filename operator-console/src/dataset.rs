@@ -444,8 +444,8 @@ impl Recorded {
         out
     }
 
-    /// The ticks of [`Recorded::episodes`] `sampling` keeps, as the agent asked the policy about it:
-    /// the request it would have sent and the commands it executed next.
+    /// The ticks of [`Recorded::episodes`] that `sampling` keeps, as the agent asked the policy
+    /// about them: the request it would have sent and the commands it executed next.
     pub fn ticks(
         &self,
         embodiment: &Embodiment,

@@ -922,9 +922,8 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         init: args.init,
         val_every_file: args.val_every_file,
         sampling: operator_console::dataset::TickSampling {
-            stride: args.stride,
             dense_first_s: args.dense_first_s,
-            only_first_s: None,
+            ..operator_console::dataset::TickSampling::every(args.stride)
         },
         options,
     };

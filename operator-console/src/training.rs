@@ -256,14 +256,8 @@ pub fn write_policy_config(
     checkpoint: &Path,
     enc: Encoders,
 ) -> Result<(), TrainingError> {
-    let absolute = |p: &Path| {
-        quoted(
-            &std::path::absolute(p)
-                .unwrap_or_else(|_| p.to_path_buf())
-                .display()
-                .to_string(),
-        )
-    };
+    let absolute =
+        |p: &Path| quoted_path(&std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf()));
     let dir = path.parent().unwrap_or(Path::new("."));
     let rel = checkpoint.strip_prefix(dir).unwrap_or(checkpoint);
     let name = dir
@@ -283,10 +277,10 @@ pub fn write_policy_config(
          {tower}\n\n\
          [language]\n\
          {language}\n",
-        ckpt = quoted(&rel.display().to_string()),
+        ckpt = quoted_path(rel),
         id = name.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
-        config = quoted(&rel.join("config.json").display().to_string()),
-        weights = quoted(&rel.join("ema/model.safetensors").display().to_string()),
+        config = quoted_path(&rel.join("config.json")),
+        weights = quoted_path(&rel.join("ema/model.safetensors")),
         model_id = quoted(&name),
         vision = policy_service::serve::small::NAME,
         tower = match enc.vision_weights {
@@ -311,6 +305,10 @@ pub fn write_policy_config(
 /// path or folder name reads back as written.
 fn quoted(s: &str) -> String {
     toml::Value::String(s.to_owned()).to_string()
+}
+
+fn quoted_path(p: &Path) -> String {
+    quoted(&p.display().to_string())
 }
 
 /// Training loss per step and held-out loss, on one chart.
