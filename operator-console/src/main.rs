@@ -259,6 +259,10 @@ struct TrainArgs {
     /// which cube and which arm (the stride would thin that short stretch like the rest).
     #[arg(long, default_value_t = 0.0, value_name = "S", value_parser = seconds_arg)]
     dense_first_s: f32,
+    /// Keep only ticks of each episode's first S seconds: a fine-tuning pass on the decision
+    /// alone, where the instruction is the only cue (later ticks show the target in the motion).
+    #[arg(long, value_name = "S", value_parser = seconds_arg)]
+    only_first_s: Option<f32>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Start over even if OUT has a checkpoint.
@@ -923,6 +927,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         val_every_file: args.val_every_file,
         sampling: operator_console::dataset::TickSampling {
             dense_first_s: args.dense_first_s,
+            only_first_s: args.only_first_s,
             ..operator_console::dataset::TickSampling::every(args.stride)
         },
         options,

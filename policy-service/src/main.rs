@@ -45,7 +45,8 @@ enum Command {
     DesignedTower {
         /// `pixel-cells`: each token is the mean colour of 4 x 4 cells of its patch.
         /// `colour-centroids`: those tokens, and tokens 0-2 carry where the red, green and
-        /// blue cube is in the image.
+        /// blue cube is in the image. `centroids-only`: tokens 0-2 as in `colour-centroids`,
+        /// every other token zero (only where the cubes are reaches the policy).
         #[arg(long, value_enum)]
         design: TowerDesign,
         #[arg(long)]
@@ -307,6 +308,7 @@ fn run_train(a: &TrainArgs) -> anyhow::Result<ExitCode> {
 enum TowerDesign {
     PixelCells,
     ColourCentroids,
+    CentroidsOnly,
 }
 
 fn main() -> anyhow::Result<ExitCode> {
@@ -352,7 +354,14 @@ fn main() -> anyhow::Result<ExitCode> {
             let (cfg, cells) = (small::vision_config(), small::PIXEL_CELLS);
             let tensors = match design {
                 TowerDesign::PixelCells => designed::pixel_cell_weights(&cfg, cells)?,
-                TowerDesign::ColourCentroids => designed::colour_centroid_weights(&cfg, cells)?,
+                TowerDesign::ColourCentroids => designed::colour_centroid_weights(
+                    &cfg,
+                    cells,
+                    designed::CentroidTokens::WithCells,
+                )?,
+                TowerDesign::CentroidsOnly => {
+                    designed::colour_centroid_weights(&cfg, cells, designed::CentroidTokens::Only)?
+                }
             };
             policy_service::weights::save_safetensors(&tensors, &out)?;
             println!("wrote {} tensors to {}", tensors.len(), out.display());

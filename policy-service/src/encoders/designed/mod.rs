@@ -236,9 +236,13 @@ impl Channels {
 ///
 /// Each layer norm sees two anchor channels of +-1e4 and a channel holding minus the sum of the
 /// rest, so it is a fixed scale; the tower needs f32.
+///
+/// With [`CentroidTokens::Only`], `post_layernorm` keeps the summary channels alone: tokens 0-2
+/// carry their centroid and every other token is exactly zero.
 pub fn colour_centroid_weights(
     cfg: &VisionConfig,
     cells: usize,
+    tokens: CentroidTokens,
 ) -> Result<Vec<(String, Tensor)>, EncoderError> {
     validate(cfg)?;
     let (h, heads) = (cfg.hidden_size, cfg.num_attention_heads);
@@ -394,8 +398,13 @@ pub fn colour_centroid_weights(
     let post = "post_layernorm.weight";
     let (data, _) = p.get(post);
     let norm = (h as f32 / 2.0).sqrt();
-    for i in [neg, anchor, ch.anchor_mirror()] {
-        data[i] = 0.0;
+    match tokens {
+        CentroidTokens::WithCells => {
+            for i in [neg, anchor, ch.anchor_mirror()] {
+                data[i] = 0.0;
+            }
+        }
+        CentroidTokens::Only => data.fill(0.0),
     }
     for c in 0..CUBE_COLOURS.len() {
         for f in 0..3 {
@@ -405,6 +414,18 @@ pub fn colour_centroid_weights(
         }
     }
     p.into_tensors("colour-centroid tower")
+}
+
+/// What a [`colour_centroid_weights`] tower's tokens other than the three summary tokens hold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CentroidTokens {
+    /// The pixel cells of their patch.
+    WithCells,
+    /// Nothing (zero). The DiT's cross-attention then has 18 tokens that matter among 216
+    /// (2 frames x 3 cameras x 36 patches), each key of the zero ones being only its frame and
+    /// camera embedding: picking the named cube's token is easy, where among 216 distinct
+    /// patch keys (RMS-normed, so each logit is bounded) it is hard.
+    Only,
 }
 
 /// The summary channels of colour `c` (token `c`) of a [`colour_centroid_weights`] tower's
@@ -505,14 +526,21 @@ mod tests {
     }
 
     /// The small tower finds each cube where it is, whatever its size, and reads an absent one
-    /// as the image centre; the other tokens keep the pixel cells.
+    /// as the image centre; the other tokens keep the pixel cells, or are zero in the
+    /// centroids-only variant.
     #[test]
     fn a_colour_centroid_tower_finds_each_cube() {
+        for tokens in [CentroidTokens::WithCells, CentroidTokens::Only] {
+            centroid_tower_finds_each_cube(tokens);
+        }
+    }
+
+    fn centroid_tower_finds_each_cube(tokens: CentroidTokens) {
         let cfg = crate::serve::small::vision_config();
         let cells = crate::serve::small::PIXEL_CELLS;
         let tower = load(
             &cfg,
-            &colour_centroid_weights(&cfg, cells).unwrap(),
+            &colour_centroid_weights(&cfg, cells, tokens).unwrap(),
             "centroids",
         );
         let token = |image: &Tensor, j: usize| -> Vec<f32> {
@@ -564,12 +592,17 @@ mod tests {
                 assert!(x.abs() < 0.05 && y.abs() < 0.05, "no blue cube: ({x}, {y})");
             }
         }
-        // A patch away from the summary tokens keeps its cell colours (2 rgb - 1).
+        // A patch away from the summary tokens keeps its cell colours (2 rgb - 1), or is zero.
         let image = scene(&[(0, 40.0, 40.0, 8.0)]);
         let t = token(&image, 2 * 6 + 2);
-        // Patch (2, 2) spans 32..48; cell (2, 2) of it is 40..44 x 40..44, all red.
-        let light = 0.7 + 0.3 * 42.0 / 96.0;
-        let red = 2.0 * 0.85 * light - 1.0;
-        assert!((t[(2 * 4 + 2) * 3] - red).abs() < 0.01, "{t:?}");
+        match tokens {
+            CentroidTokens::WithCells => {
+                // Patch (2, 2) spans 32..48; cell (2, 2) of it is 40..44 x 40..44, all red.
+                let light = 0.7 + 0.3 * 42.0 / 96.0;
+                let red = 2.0 * 0.85 * light - 1.0;
+                assert!((t[(2 * 4 + 2) * 3] - red).abs() < 0.01, "{t:?}");
+            }
+            CentroidTokens::Only => assert!(t.iter().all(|&v| v == 0.0), "{t:?}"),
+        }
     }
 }
