@@ -422,9 +422,8 @@ pub enum CentroidTokens {
     /// The pixel cells of their patch.
     WithCells,
     /// Nothing (zero). The DiT's cross-attention then has 18 tokens that matter among 216
-    /// (2 frames x 3 cameras x 36 patches), each key of the zero ones being only its frame and
-    /// camera embedding: picking the named cube's token is easy, where among 216 distinct
-    /// patch keys (RMS-normed, so each logit is bounded) it is hard.
+    /// (2 frames x 3 cameras x 36 patches), and the key of a zero token is only its frame and
+    /// camera embedding: six distinct keys to look past, not 210 patches of colour.
     Only,
 }
 
