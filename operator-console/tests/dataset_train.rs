@@ -88,13 +88,12 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     // and instruction encoder (what `designed-tower` and `designed-language` write), and serve
     // the result.
     let tower = dir.path().join("tower.safetensors");
-    let weights =
-        designed::colour_centroid_weights(
-            &small::vision_config(),
-            small::PIXEL_CELLS,
-            designed::CentroidTokens::WithCells,
-        )
-        .unwrap();
+    let weights = designed::colour_centroid_weights(
+        &small::vision_config(),
+        small::PIXEL_CELLS,
+        designed::CentroidTokens::WithCells,
+    )
+    .unwrap();
     save_safetensors(&weights, &tower).unwrap();
     let language = dir.path().join("language");
     small::write_instruction_word_encoder(&language).unwrap();
