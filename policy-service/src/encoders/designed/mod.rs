@@ -4,8 +4,9 @@
 //! the same forward as real weights.
 //!
 //! - [`pixel_cell_weights`]: every token is the mean colour of a grid of cells over its patch.
-//! - [`colour_centroid_weights`]: the same tokens, and three of them carry where the red, green
-//!   and blue cube is in the image, computed by the tower's own layers (below).
+//! - [`colour_centroid_weights`]: the same tokens (or zeros, [`CentroidTokens::Only`]), and three
+//!   of them carry where the red, green and blue cube is in the image, computed by the tower's
+//!   own layers (below).
 //! - [`language::instruction_word_weights`]: a T5 encoder whose every token states which task
 //!   words (colour, arm, action) the instruction holds.
 
