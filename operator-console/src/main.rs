@@ -192,6 +192,13 @@ struct EvalArgs {
     added_latency_ms: f64,
 }
 
+/// `train --ground`: see `[vision] ground` in the service config.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum GroundArg {
+    None,
+    NamedColour,
+}
+
 #[derive(Args)]
 struct TrainArgs {
     /// Session files or folders of `.mcap` sessions, LeRobotDataset v3.0 folders (with
@@ -226,6 +233,11 @@ struct TrainArgs {
     /// policy.toml serves it.
     #[arg(long, value_name = "DIR")]
     language_t5: Option<PathBuf>,
+    /// Ground the tower's tokens in the instruction: `named-colour` moves the named cube's
+    /// colour channels of a `designed-tower --design centroids-only` tower first, so the DiT
+    /// need not bind the colour word itself; policy.toml serves the same.
+    #[arg(long, value_enum, default_value_t = GroundArg::None)]
+    ground: GroundArg,
     /// Fine-tune from these weights (a checkpoint or official RDT file) instead of a random start.
     #[arg(long, value_name = "WEIGHTS")]
     init: Option<PathBuf>,
@@ -923,6 +935,10 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         encoder_seed: args.encoder_seed,
         vision_weights: args.vision_weights,
         language_t5: args.language_t5,
+        ground: match args.ground {
+            GroundArg::None => policy_service::serve::config::Grounding::None,
+            GroundArg::NamedColour => policy_service::serve::config::Grounding::NamedColour,
+        },
         init: args.init,
         val_every_file: args.val_every_file,
         sampling: operator_console::dataset::TickSampling {

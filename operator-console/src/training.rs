@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use policy_service::rdt::RunnerConfig;
-use policy_service::serve::config::{LanguageKind, ServeConfig};
+use policy_service::serve::config::{Grounding, LanguageKind, ServeConfig};
 use policy_service::train::{self, ModelInit, TrainData, TrainError, TrainOptions, TrainReport};
 
 use crate::dataset::{
@@ -42,6 +42,8 @@ pub struct TrainCommand {
     /// A frozen T5 directory (e.g. `policy-service designed-language`) instead of the seeded
     /// built-in language encoder.
     pub language_t5: Option<PathBuf>,
+    /// `[vision] ground` for the samples and the written policy.toml.
+    pub ground: Grounding,
     pub init: Option<PathBuf>,
     /// Every `val_every_file`-th split unit (session file, dataset episode, HDF5 file) is held
     /// out (0 = none).
@@ -96,6 +98,7 @@ pub struct Encoders<'a> {
     pub seed: u64,
     pub vision_weights: Option<&'a Path>,
     pub language_t5: Option<&'a Path>,
+    pub ground: Grounding,
 }
 
 impl Encoders<'_> {
@@ -105,6 +108,7 @@ impl Encoders<'_> {
             seed,
             vision_weights: None,
             language_t5: None,
+            ground: Grounding::None,
         }
     }
 }
@@ -117,6 +121,7 @@ pub fn encoder_config(model: &str, enc: Encoders) -> ServeConfig {
         Some(w) => cfg.vision.weights = Some(w.to_path_buf()),
         None => cfg.vision.seed = Some(enc.seed),
     }
+    cfg.vision.ground = enc.ground;
     match enc.language_t5 {
         Some(dir) => {
             cfg.language.kind = Some(LanguageKind::T5);
@@ -137,6 +142,7 @@ impl TrainCommand {
             seed: self.encoder_seed,
             vision_weights: self.vision_weights.as_deref(),
             language_t5: self.language_t5.as_deref(),
+            ground: self.ground,
         }
     }
 }
@@ -286,6 +292,9 @@ pub fn write_policy_config(
         tower = match enc.vision_weights {
             Some(w) => format!("weights = {}", absolute(w)),
             None => format!("seed = {}", enc.seed),
+        } + match enc.ground {
+            Grounding::None => "",
+            Grounding::NamedColour => "\nground = \"named-colour\"",
         },
         language = match enc.language_t5 {
             Some(dir) => format!("kind = \"t5\"\nt5 = {}", absolute(dir)),
@@ -371,9 +380,11 @@ mod tests {
             seed: 7,
             vision_weights: Some(&tower),
             language_t5: Some(&language),
+            ground: Grounding::NamedColour,
         };
         write_policy_config(&path, &checkpoint, enc).unwrap();
         let cfg = ServeConfig::load(&path).unwrap();
+        assert_eq!(cfg.vision.ground, Grounding::NamedColour);
         assert_eq!(
             PathBuf::from(&cfg.model.config),
             checkpoint.join("config.json")

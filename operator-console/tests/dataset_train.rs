@@ -10,7 +10,7 @@ use operator_console::collect::{self, CollectOptions};
 use operator_console::dataset::{Recorded, SampleBuilder, TickSampling, HORIZON};
 use operator_console::training::{self, encoder_config, Encoders, TrainCommand};
 use policy_service::encoders::designed;
-use policy_service::serve::config::ServeConfig;
+use policy_service::serve::config::{Grounding, ServeConfig};
 use policy_service::serve::model::ModelStack;
 use policy_service::serve::small;
 use policy_service::train::TrainOptions;
@@ -112,6 +112,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
         encoder_seed: 7,
         vision_weights: Some(tower.clone()),
         language_t5: Some(language.clone()),
+        ground: Grounding::NamedColour,
         init: None,
         val_every_file: 2,
         sampling: TickSampling {
@@ -138,6 +139,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
     assert_eq!(serve.vision.weights.as_deref(), Some(tower.as_path()));
     assert_eq!(serve.vision.seed, None);
     assert_eq!(serve.language.t5.as_deref(), Some(language.as_path()));
+    assert_eq!(serve.vision.ground, Grounding::NamedColour);
     let stack = ModelStack::load(&serve).unwrap();
     assert!(stack.trained());
     assert_eq!(stack.runner_config().model.hidden_size, 64);

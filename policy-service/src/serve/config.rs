@@ -139,6 +139,23 @@ pub struct VisionSection {
     /// `model.seed` when `model.random_weights`.
     #[serde(default)]
     pub seed: Option<u64>,
+    /// How the instruction reorders the tower's tokens before the DiT sees them (default:
+    /// not at all).
+    #[serde(default)]
+    pub ground: Grounding,
+}
+
+/// `[vision] ground`: a designed step between the tower and the DiT that reads the instruction.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Grounding {
+    /// The tower's tokens as they are.
+    #[default]
+    None,
+    /// For a colour-centroid tower (`policy-service designed-tower --design centroids-only`):
+    /// the colour the instruction names moves into the first colour's channels
+    /// (`encoders::designed::NamedColourGrounding`).
+    NamedColour,
 }
 
 /// `[language]`: how instructions become RDT's language tokens.
@@ -365,7 +382,7 @@ impl ServeConfig {
                 config: stand_in.then(|| super::small::SO400M_SHAPE.to_string()),
                 weights: None,
                 layers: stand_in.then_some(1),
-                seed: None,
+                ..VisionSection::default()
             },
             language: LanguageSection::default(),
             zenoh: ZenohSettings::default(),

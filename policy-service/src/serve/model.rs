@@ -5,10 +5,11 @@
 //! runner draws a batch of one), its instruction is padded and masked, and its frames are cached
 //! by content, so a request gets the same chunk alone or in a batch (to float rounding).
 
-use super::config::{parse_device, DeviceName, LanguageKind, ServeConfig};
+use super::config::{parse_device, DeviceName, Grounding, LanguageKind, ServeConfig};
 use super::request::{FramePixels, PreparedRequest};
 use super::small;
 use super::status::CacheCounts;
+use crate::encoders::designed::NamedColourGrounding;
 use crate::encoders::siglip::VisionConfig;
 use crate::encoders::{
     self, CachedInstructionEncoder, EncoderError, Frame as ImageFrame, FrameSource, ImageEncoder,
@@ -115,6 +116,8 @@ pub struct ModelStack {
 pub struct ConditionEncoders {
     images: ImageEncoder,
     language: CachedInstructionEncoder,
+    /// `[vision] ground`, applied to each request's frame tokens after the tower (and its cache).
+    grounding: Option<NamedColourGrounding>,
 }
 
 /// The encoder outputs of one prepared request: what RDT's adaptors take.
@@ -137,7 +140,15 @@ impl ConditionEncoders {
     ) -> Result<Self, ModelError> {
         let vision = load_vision(cfg, runner, device, dtype)?;
         let language = load_language(cfg, runner, device, dtype)?;
+        let grounding = match cfg.vision.ground {
+            Grounding::None => None,
+            Grounding::NamedColour => Some(
+                NamedColourGrounding::new(vision.config(), small::PIXEL_CELLS)
+                    .map_err(encoder_err("vision.ground"))?,
+            ),
+        };
         Ok(ConditionEncoders {
+            grounding,
             images: ImageEncoder::new(vision, cfg.caches.frames),
             language: CachedInstructionEncoder::new(
                 language,
@@ -217,13 +228,23 @@ impl ConditionEncoders {
         for (i, r) in requests.iter().enumerate() {
             let mut row = Vec::with_capacity(per_request);
             for (j, f) in r.frames.iter().enumerate() {
-                let tokens = features
+                let mut tokens = features
                     .get(i * per_request + j)
                     .map_err(tensor_err("splitting frame features"))?;
                 // The missing-camera image is always the same grey frame: one id for all of them.
-                let id = f
+                let mut id = f
                     .as_ref()
                     .map_or(FrameId(0), |f| FrameId((f.key.0 as u64).max(1)));
+                if let Some(g) = &self.grounding {
+                    let (grounded, named) = g
+                        .ground(&tokens, &r.instruction)
+                        .map_err(encoder_err("vision.ground"))?;
+                    tokens = grounded;
+                    // Tokens reordered for a colour are other tokens: another id.
+                    if let Some(c) = named.filter(|&c| c > 0) {
+                        id = FrameId(id.0.rotate_left(2) ^ c as u64);
+                    }
+                }
                 row.push(rdt::Frame {
                     id: Some(id),
                     tokens,
@@ -842,5 +863,59 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert_eq!(diff, 0.0);
+    }
+
+    /// Grounded tokens differ per named colour, so a frame's cached K/V under one colour must
+    /// not serve another: green after red on a warm stack is green on a fresh one.
+    #[test]
+    fn grounded_frames_are_cached_per_named_colour() {
+        use super::super::bench_serve::SimulatedRobot;
+        use super::super::request::{Embodiments, Preparer};
+        let vcfg = small::vision_config();
+        let tower =
+            std::env::temp_dir().join(format!("grounded-{}.safetensors", std::process::id()));
+        let weights = encoders::designed::colour_centroid_weights(
+            &vcfg,
+            small::PIXEL_CELLS,
+            encoders::designed::CentroidTokens::Only,
+        )
+        .unwrap();
+        crate::weights::save_safetensors(&weights, &tower).unwrap();
+        let mut cfg = ServeConfig::random("t", small::NAME);
+        cfg.vision.weights = Some(tower.clone());
+        cfg.vision.ground = Grounding::NamedColour;
+        let fresh = ModelStack::load(&cfg).unwrap();
+        let warm = ModelStack::load(&cfg).unwrap();
+        std::fs::remove_file(&tower).unwrap();
+        let preparer = Preparer::new(
+            Embodiments::load(&[]).unwrap(),
+            cfg.limits.clone(),
+            fresh.image_preprocessor().clone(),
+            0,
+        );
+        let mut robot = SimulatedRobot::new("r", "agilex_aloha", 96, 72).unwrap();
+        robot.next_request("", 1).unwrap();
+        let red = preparer
+            .prepare(
+                robot
+                    .next_request("lift the red cube with the left arm", 1)
+                    .unwrap(),
+                1,
+                0,
+            )
+            .unwrap();
+        let mut green = red.clone();
+        green.instruction = "lift the green cube with the left arm".into();
+        let chunk = |stack: &ModelStack, r: &PreparedRequest| {
+            let out = stack.run_batch(&[r]).unwrap();
+            out.actions.into_iter().next().unwrap().unwrap()
+        };
+        let green_alone = chunk(&fresh, &green);
+        let red_chunk = chunk(&warm, &red);
+        assert_ne!(
+            red_chunk, green_alone,
+            "the named colour changes the tokens"
+        );
+        assert_eq!(chunk(&warm, &green), green_alone);
     }
 }

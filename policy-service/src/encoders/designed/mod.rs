@@ -435,6 +435,84 @@ pub fn centroid_channels(cfg: &VisionConfig, cells: usize, c: usize) -> [usize; 
     [ch.summary(c, 0), ch.summary(c, 1)]
 }
 
+/// The cube colour an instruction names: the index (as in the centroid tower's colours) of the
+/// first colour word of [`language::WORD_GROUPS`] among its words, if any.
+pub fn colour_named(instruction: &str) -> Option<usize> {
+    instruction
+        .split(|c: char| !c.is_ascii_alphabetic())
+        .find_map(|w| {
+            language::WORD_GROUPS[0]
+                .iter()
+                .position(|colour| w.eq_ignore_ascii_case(colour))
+        })
+}
+
+/// Grounding for a [`colour_centroid_weights`] tower (`[vision] ground = "named-colour"`): its
+/// colour channels reordered so that the colour the instruction names fills colour 0's channels
+/// and the other two follow in cyclic order (green: green, blue, red). The DiT then finds the
+/// named cube in the same channels whatever its colour, and the colour word is read here, by
+/// design, like an open-vocabulary detector told what to find; an instruction without a colour
+/// word leaves the tokens unchanged.
+#[derive(Debug, Clone)]
+pub struct NamedColourGrounding {
+    /// Per named colour 1 and 2, the input channel each output channel reads (`index_select`).
+    orders: [Tensor; 2],
+}
+
+impl NamedColourGrounding {
+    /// The reordering for towers of `cfg` built with `cells` (the centroid tower's layout).
+    pub fn new(cfg: &VisionConfig, cells: usize) -> Result<Self, EncoderError> {
+        let ch = Channels::new(cfg, cells);
+        check_cells(cfg, cells, ch.end() + 3)?;
+        let colours = CUBE_COLOURS.len();
+        let order = |named: usize| {
+            let mut from: Vec<u32> = (0..cfg.hidden_size as u32).collect();
+            for k in 0..colours {
+                let c = (named + k) % colours;
+                from[ch.token(k)] = ch.token(c) as u32;
+                for f in 0..3 {
+                    for group in [
+                        Channels::patch,
+                        Channels::frame,
+                        Channels::summary,
+                        Channels::summary_mirror,
+                    ] {
+                        from[group(&ch, k, f)] = group(&ch, c, f) as u32;
+                    }
+                }
+            }
+            Tensor::new(from, &Device::Cpu).ctx("named-colour grounding")
+        };
+        Ok(Self {
+            orders: [order(1)?, order(2)?],
+        })
+    }
+
+    /// `tokens` (`(..., hidden)`) as grounded for `instruction`, and the colour it names (0 and
+    /// `None` leave the tokens as they are).
+    pub fn ground(
+        &self,
+        tokens: &Tensor,
+        instruction: &str,
+    ) -> Result<(Tensor, Option<usize>), EncoderError> {
+        let named = colour_named(instruction);
+        let Some(order) = named
+            .and_then(|c| c.checked_sub(1))
+            .map(|i| &self.orders[i])
+        else {
+            return Ok((tokens.clone(), named));
+        };
+        let last = tokens.rank().saturating_sub(1);
+        let order = order
+            .to_device(tokens.device())
+            .ctx("named-colour grounding")?;
+        let grounded = tokens
+            .index_select(&order, last)
+            .ctx("named-colour grounding")?;
+        Ok((grounded, named))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -603,6 +681,65 @@ mod tests {
                 assert!((t[(2 * 4 + 2) * 3] - red).abs() < 0.01, "{t:?}");
             }
             CentroidTokens::Only => assert!(t.iter().all(|&v| v == 0.0), "{t:?}"),
+        }
+    }
+
+    #[test]
+    fn the_colour_an_instruction_names_is_its_first_colour_word() {
+        assert_eq!(colour_named("lift the red cube with the left arm"), Some(0));
+        assert_eq!(colour_named("Lift the GREEN cube, right arm"), Some(1));
+        assert_eq!(colour_named("blue. then red"), Some(2));
+        assert_eq!(colour_named("hand it to the left arm"), None);
+        // Whole words only: "redo" and "bluest" are not colours.
+        assert_eq!(colour_named("redo it bluest"), None);
+        assert_eq!(colour_named(""), None);
+    }
+
+    /// Grounded for a colour, the centroid tower's first colour channels hold that cube and the
+    /// other two follow in cyclic order; red and a colourless instruction change nothing.
+    #[test]
+    fn named_colour_grounding_puts_the_named_cube_first() {
+        let cfg = crate::serve::small::vision_config();
+        let cells = crate::serve::small::PIXEL_CELLS;
+        let tower = load(
+            &cfg,
+            &colour_centroid_weights(&cfg, cells, CentroidTokens::Only).unwrap(),
+            "grounded-centroids",
+        );
+        let cubes = [(30.3, 61.7), (70.0, 40.5), (50.0, 20.0)];
+        let image = scene(&[
+            (0, cubes[0].0, cubes[0].1, 6.0),
+            (1, cubes[1].0, cubes[1].1, 6.0),
+            (2, cubes[2].0, cubes[2].1, 6.0),
+        ]);
+        let tokens = tower.forward(&image).unwrap().squeeze(0).unwrap();
+        let grounding = NamedColourGrounding::new(&cfg, cells).unwrap();
+        // The centroid in colour k's channels, wherever the token: the summary tokens fill
+        // disjoint channels and every other token is zero.
+        let read = |t: &Tensor, k: usize| -> (f32, f32) {
+            let summed: Vec<f32> = t.sum(0).unwrap().to_vec1().unwrap();
+            let [cx, cy] = centroid_channels(&cfg, cells, k);
+            (summed[cx], summed[cy])
+        };
+        for (instruction, named) in [
+            ("lift the green cube with the left arm", 1),
+            ("lift the blue cube with the right arm", 2),
+        ] {
+            let (grounded, found) = grounding.ground(&tokens, instruction).unwrap();
+            assert_eq!(found, Some(named));
+            for k in 0..3 {
+                assert_eq!(
+                    read(&grounded, k),
+                    read(&tokens, (named + k) % 3),
+                    "{instruction}: channels of colour {k}"
+                );
+            }
+            assert_ne!(read(&grounded, 0), read(&tokens, 0));
+        }
+        for instruction in ["lift the red cube with the left arm", "hand it over"] {
+            let (same, _) = grounding.ground(&tokens, instruction).unwrap();
+            let diff = (same - &tokens).unwrap().abs().unwrap().max_all().unwrap();
+            assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{instruction}");
         }
     }
 }
