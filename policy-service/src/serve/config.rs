@@ -85,6 +85,15 @@ pub struct ModelSection {
     /// through a second, differentiable copy of the network per denoising step).
     #[serde(default)]
     pub rtc_guidance: crate::rdt::GuidanceForm,
+    /// Scale of the initial diffusion noise (1: the official sampler). Below 1 the chunk moves
+    /// from a sample toward the mean the model predicts (0: the mean's denoising path), trading
+    /// the spread of its samples for precision where one mode is expected.
+    #[serde(default = "default_noise_scale")]
+    pub noise_scale: f32,
+}
+
+fn default_noise_scale() -> f32 {
+    1.0
 }
 
 /// Weight dtypes a service can run in.
@@ -377,6 +386,7 @@ impl ServeConfig {
                 dtype: DTypeName::F32,
                 device: default_device(),
                 rtc_guidance: Default::default(),
+                noise_scale: default_noise_scale(),
             },
             vision: VisionSection {
                 config: stand_in.then(|| super::small::SO400M_SHAPE.to_string()),
@@ -412,6 +422,13 @@ impl ServeConfig {
             ));
         }
         parse_device(&self.model.device).map_err(|message| field("model.device", message))?;
+        let scale = self.model.noise_scale;
+        if !(scale.is_finite() && (0.0..=1.0).contains(&scale)) {
+            return Err(field(
+                "model.noise_scale",
+                format!("{scale} is not in [0, 1]"),
+            ));
+        }
         let b = &self.batching;
         if b.max_batch == 0 || b.max_batch > 256 {
             return Err(field(
@@ -674,6 +691,9 @@ mod tests {
                 format!("{base}[batching]\nmax_wait_ms = -1.0\n"),
                 "batching.max_wait_ms",
             ),
+            (format!("{base}noise_scale = 1.5\n"), "model.noise_scale"),
+            (format!("{base}noise_scale = -0.1\n"), "model.noise_scale"),
+            (format!("{base}[vision]\nground = \"colour\"\n"), "ground"),
         ];
         for (text, field) in cases {
             let err = ServeConfig::from_toml(&text, "p.toml")

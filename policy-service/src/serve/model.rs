@@ -108,6 +108,8 @@ pub struct ModelStack {
     device: Device,
     device_name: String,
     trained: bool,
+    /// `[model] noise_scale`.
+    noise_scale: f32,
 }
 
 /// The frozen encoders in front of RDT: the SigLIP tower (with its per-frame feature cache)
@@ -310,6 +312,7 @@ impl ModelStack {
             device_name: m.device.clone(),
             device,
             trained: !random,
+            noise_scale: m.noise_scale,
         })
     }
 
@@ -491,7 +494,11 @@ impl ModelStack {
         let freqs: Vec<f32> = requests.iter().map(|r| r.control_hz).collect();
         let mut noise = Vec::with_capacity(b * horizon * adim);
         for r in requests {
-            noise.extend(seeded_noise(r.noise_seed, horizon * adim));
+            noise.extend(
+                seeded_noise(r.noise_seed, horizon * adim)
+                    .into_iter()
+                    .map(|v| v * self.noise_scale),
+            );
         }
         Ok(Conditions {
             lang_tokens,
@@ -863,6 +870,37 @@ mod tests {
             .to_scalar::<f32>()
             .unwrap();
         assert_eq!(diff, 0.0);
+    }
+
+    /// At `noise_scale = 0` the chunk no longer depends on the noise seed; at 1 it does.
+    #[test]
+    fn a_zero_noise_scale_makes_the_chunk_independent_of_the_seed() {
+        use super::super::bench_serve::SimulatedRobot;
+        use super::super::request::{Embodiments, Preparer};
+        let chunks = |scale: f32| {
+            let mut cfg = ServeConfig::random("t", small::NAME);
+            cfg.model.noise_scale = scale;
+            let stack = ModelStack::load(&cfg).unwrap();
+            let preparer = Preparer::new(
+                Embodiments::load(&[]).unwrap(),
+                cfg.limits.clone(),
+                stack.image_preprocessor().clone(),
+                0,
+            );
+            let mut robot = SimulatedRobot::new("r", "agilex_aloha", 96, 72).unwrap();
+            let a = preparer
+                .prepare(robot.next_request("lift", 1).unwrap(), 1, 0)
+                .unwrap();
+            let mut b = a.clone();
+            b.noise_seed = 2;
+            let out = stack.run_batch(&[&a, &b]).unwrap();
+            let mut chunks = out.actions.into_iter().map(|c| c.unwrap());
+            (chunks.next().unwrap(), chunks.next().unwrap())
+        };
+        let (a, b) = chunks(1.0);
+        assert_ne!(a, b);
+        let (a, b) = chunks(0.0);
+        assert_eq!(a, b);
     }
 
     /// Grounded tokens differ per named colour, so a frame's cached K/V under one colour must
