@@ -61,7 +61,21 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
     assert!(report.trained);
     assert_eq!(report.model_id, SHIPPED_MODEL_ID);
     // MODEL.md: the policy moves the arm the instruction names (an instruction-blind policy
-    // scores 50%, random weights about that) but rarely lifts the cube, so the bar is the arm.
+    // scores 50%, random weights about that) and lifts the named cube in about one episode of
+    // eight, too few for a bar on six episodes. So the bars are the arm, and that nothing but
+    // the named cube is ever lifted (0 wrong arm or cube in MODEL.md's 120 lifts).
+    for e in &report.episodes {
+        assert!(
+            !matches!(
+                e.outcome,
+                EpisodeOutcome::WrongArm | EpisodeOutcome::WrongCube
+            ),
+            "{} seed {}: {}\n{report}",
+            e.task,
+            e.seed,
+            e.outcome.name()
+        );
+    }
     for row in &report.rows {
         let share = row.named_arm_motion_pct.unwrap();
         assert!(
