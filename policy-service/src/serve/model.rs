@@ -145,7 +145,7 @@ impl ConditionEncoders {
         let grounding = match cfg.vision.ground {
             Grounding::None => None,
             Grounding::NamedColour => Some(
-                NamedColourGrounding::new(vision.config(), small::PIXEL_CELLS)
+                NamedColourGrounding::new(vision.config(), small::PIXEL_CELLS, device)
                     .map_err(encoder_err("vision.ground"))?,
             ),
         };
@@ -229,6 +229,10 @@ impl ConditionEncoders {
         let mut out = Vec::with_capacity(requests.len());
         for (i, r) in requests.iter().enumerate() {
             let mut row = Vec::with_capacity(per_request);
+            let named = self
+                .grounding
+                .as_ref()
+                .and_then(|_| encoders::designed::colour_named(&r.instruction));
             for (j, f) in r.frames.iter().enumerate() {
                 let mut tokens = features
                     .get(i * per_request + j)
@@ -238,10 +242,9 @@ impl ConditionEncoders {
                     .as_ref()
                     .map_or(FrameId(0), |f| FrameId((f.key.0 as u64).max(1)));
                 if let Some(g) = &self.grounding {
-                    let (grounded, named) = g
-                        .ground(&tokens, &r.instruction)
+                    tokens = g
+                        .ground(&tokens, named)
                         .map_err(encoder_err("vision.ground"))?;
-                    tokens = grounded;
                     // Tokens reordered for a colour are other tokens: another id.
                     if let Some(c) = named.filter(|&c| c > 0) {
                         id = FrameId(id.0.rotate_left(2) ^ c as u64);
@@ -872,25 +875,36 @@ mod tests {
         assert_eq!(diff, 0.0);
     }
 
+    /// A simulated robot's second request (real JPEG frames at t-1 and t), prepared as the
+    /// service prepares it for `stack`.
+    fn simulated_request(
+        stack: &ModelStack,
+        cfg: &ServeConfig,
+        instruction: &str,
+    ) -> PreparedRequest {
+        use super::super::bench_serve::SimulatedRobot;
+        use super::super::request::{Embodiments, Preparer};
+        let preparer = Preparer::new(
+            Embodiments::load(&[]).unwrap(),
+            cfg.limits.clone(),
+            stack.image_preprocessor().clone(),
+            0,
+        );
+        let mut robot = SimulatedRobot::new("r", "agilex_aloha", 96, 72).unwrap();
+        robot.next_request(instruction, 1).unwrap();
+        preparer
+            .prepare(robot.next_request(instruction, 1).unwrap(), 1, 0)
+            .unwrap()
+    }
+
     /// At `noise_scale = 0` the chunk no longer depends on the noise seed; at 1 it does.
     #[test]
     fn a_zero_noise_scale_makes_the_chunk_independent_of_the_seed() {
-        use super::super::bench_serve::SimulatedRobot;
-        use super::super::request::{Embodiments, Preparer};
         let chunks = |scale: f32| {
             let mut cfg = ServeConfig::random("t", small::NAME);
             cfg.model.noise_scale = scale;
             let stack = ModelStack::load(&cfg).unwrap();
-            let preparer = Preparer::new(
-                Embodiments::load(&[]).unwrap(),
-                cfg.limits.clone(),
-                stack.image_preprocessor().clone(),
-                0,
-            );
-            let mut robot = SimulatedRobot::new("r", "agilex_aloha", 96, 72).unwrap();
-            let a = preparer
-                .prepare(robot.next_request("lift", 1).unwrap(), 1, 0)
-                .unwrap();
+            let a = simulated_request(&stack, &cfg, "lift");
             let mut b = a.clone();
             b.noise_seed = 2;
             let out = stack.run_batch(&[&a, &b]).unwrap();
@@ -907,8 +921,6 @@ mod tests {
     /// not serve another: green after red on a warm stack is green on a fresh one.
     #[test]
     fn grounded_frames_are_cached_per_named_colour() {
-        use super::super::bench_serve::SimulatedRobot;
-        use super::super::request::{Embodiments, Preparer};
         let vcfg = small::vision_config();
         let tower =
             std::env::temp_dir().join(format!("grounded-{}.safetensors", std::process::id()));
@@ -925,23 +937,7 @@ mod tests {
         let fresh = ModelStack::load(&cfg).unwrap();
         let warm = ModelStack::load(&cfg).unwrap();
         std::fs::remove_file(&tower).unwrap();
-        let preparer = Preparer::new(
-            Embodiments::load(&[]).unwrap(),
-            cfg.limits.clone(),
-            fresh.image_preprocessor().clone(),
-            0,
-        );
-        let mut robot = SimulatedRobot::new("r", "agilex_aloha", 96, 72).unwrap();
-        robot.next_request("", 1).unwrap();
-        let red = preparer
-            .prepare(
-                robot
-                    .next_request("lift the red cube with the left arm", 1)
-                    .unwrap(),
-                1,
-                0,
-            )
-            .unwrap();
+        let red = simulated_request(&fresh, &cfg, "lift the red cube with the left arm");
         let mut green = red.clone();
         green.instruction = "lift the green cube with the left arm".into();
         let chunk = |stack: &ModelStack, r: &PreparedRequest| {

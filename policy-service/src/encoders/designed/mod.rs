@@ -455,13 +455,15 @@ pub fn colour_named(instruction: &str) -> Option<usize> {
 /// word leaves the tokens unchanged.
 #[derive(Debug, Clone)]
 pub struct NamedColourGrounding {
-    /// Per named colour 1 and 2, the input channel each output channel reads (`index_select`).
+    /// Per named colour 1 and 2, the input channel each output channel reads (`index_select`),
+    /// on the device the tokens are on.
     orders: [Tensor; 2],
 }
 
 impl NamedColourGrounding {
-    /// The reordering for towers of `cfg` built with `cells` (the centroid tower's layout).
-    pub fn new(cfg: &VisionConfig, cells: usize) -> Result<Self, EncoderError> {
+    /// The reordering for towers of `cfg` built with `cells` (the centroid tower's layout),
+    /// whose tokens are on `device`.
+    pub fn new(cfg: &VisionConfig, cells: usize, device: &Device) -> Result<Self, EncoderError> {
         let ch = Channels::new(cfg, cells);
         check_cells(cfg, cells, ch.end() + 3)?;
         let colours = CUBE_COLOURS.len();
@@ -481,35 +483,26 @@ impl NamedColourGrounding {
                     }
                 }
             }
-            Tensor::new(from, &Device::Cpu).ctx("named-colour grounding")
+            Tensor::new(from, device).ctx("named-colour grounding")
         };
         Ok(Self {
             orders: [order(1)?, order(2)?],
         })
     }
 
-    /// `tokens` (`(..., hidden)`) as grounded for `instruction`, and the colour it names (0 and
-    /// `None` leave the tokens as they are).
-    pub fn ground(
-        &self,
-        tokens: &Tensor,
-        instruction: &str,
-    ) -> Result<(Tensor, Option<usize>), EncoderError> {
-        let named = colour_named(instruction);
+    /// `tokens` (`(..., hidden)`) as grounded for the colour an instruction names
+    /// ([`colour_named`]; 0 and `None` leave the tokens as they are).
+    pub fn ground(&self, tokens: &Tensor, named: Option<usize>) -> Result<Tensor, EncoderError> {
         let Some(order) = named
             .and_then(|c| c.checked_sub(1))
             .map(|i| &self.orders[i])
         else {
-            return Ok((tokens.clone(), named));
+            return Ok(tokens.clone());
         };
         let last = tokens.rank().saturating_sub(1);
-        let order = order
-            .to_device(tokens.device())
-            .ctx("named-colour grounding")?;
-        let grounded = tokens
-            .index_select(&order, last)
-            .ctx("named-colour grounding")?;
-        Ok((grounded, named))
+        tokens
+            .index_select(order, last)
+            .ctx("named-colour grounding")
     }
 }
 
@@ -713,7 +706,7 @@ mod tests {
             (2, cubes[2].0, cubes[2].1, 6.0),
         ]);
         let tokens = tower.forward(&image).unwrap().squeeze(0).unwrap();
-        let grounding = NamedColourGrounding::new(&cfg, cells).unwrap();
+        let grounding = NamedColourGrounding::new(&cfg, cells, &Device::Cpu).unwrap();
         // The centroid in colour k's channels, wherever the token: the summary tokens fill
         // disjoint channels and every other token is zero.
         let read = |t: &Tensor, k: usize| -> (f32, f32) {
@@ -725,8 +718,9 @@ mod tests {
             ("lift the green cube with the left arm", 1),
             ("lift the blue cube with the right arm", 2),
         ] {
-            let (grounded, found) = grounding.ground(&tokens, instruction).unwrap();
+            let found = colour_named(instruction);
             assert_eq!(found, Some(named));
+            let grounded = grounding.ground(&tokens, found).unwrap();
             for k in 0..3 {
                 assert_eq!(
                     read(&grounded, k),
@@ -737,7 +731,9 @@ mod tests {
             assert_ne!(read(&grounded, 0), read(&tokens, 0));
         }
         for instruction in ["lift the red cube with the left arm", "hand it over"] {
-            let (same, _) = grounding.ground(&tokens, instruction).unwrap();
+            let same = grounding
+                .ground(&tokens, colour_named(instruction))
+                .unwrap();
             let diff = (same - &tokens).unwrap().abs().unwrap().max_all().unwrap();
             assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{instruction}");
         }
