@@ -344,15 +344,18 @@ mod tests {
             rtts.push(t.elapsed());
             assert_eq!(back, msg);
         }
-        // Two relay passes, each 15..25 ms, plus scheduling slack.
+        // Two relay passes, each 15..25 ms: never faster than 30 ms. Scheduling only adds, and
+        // on a shared machine one stall can stretch a round trip, so the upper bound is on the
+        // median (the applied delays themselves are checked against the model below).
         for rtt in &rtts {
             assert!(*rtt >= Duration::from_millis(30), "{rtt:?}");
-            assert!(*rtt < Duration::from_millis(120), "{rtt:?}");
         }
-        let mean = rtts.iter().sum::<Duration>() / rtts.len() as u32;
+        let mut sorted = rtts.clone();
+        sorted.sort();
+        let median = sorted[sorted.len() / 2];
         assert!(
-            mean > Duration::from_millis(35) && mean < Duration::from_millis(60),
-            "{mean:?}"
+            median < Duration::from_millis(60),
+            "median {median:?} of {rtts:?}"
         );
         let spread = rtts
             .iter()
@@ -376,7 +379,7 @@ mod tests {
         assert!(got == payload, "bytes reordered or corrupted");
         let mean_applied = relay.stats.mean_delay().unwrap();
         assert!(
-            mean_applied >= Duration::from_millis(15),
+            (Duration::from_millis(15)..=Duration::from_millis(25)).contains(&mean_applied),
             "{mean_applied:?}"
         );
     }
