@@ -50,13 +50,22 @@ pub enum Driver {
     /// The simulator's scripted expert, in the agent's expert mode (demonstrations).
     Expert,
     /// A policy service listening on this loopback port, through the normal requester and
-    /// chunk executor (closed-loop evaluation); `name` is what the records say played; `blend`
-    /// replaces the sim config's merge mode.
+    /// chunk executor (closed-loop evaluation); `name` is what the records say played.
     Policy {
         port: u16,
         name: String,
-        blend: Option<BlendKind>,
+        execution: Execution,
     },
+}
+
+/// What an evaluation changes in the sim config's chunk execution; `None` keeps its value.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Execution {
+    /// `[executor] blend`: how a new chunk merges into the queue.
+    pub blend: Option<BlendKind>,
+    /// `[requester] margin_ms`: how early the next chunk is asked for (a larger margin asks
+    /// sooner, so each chunk plays for a shorter time before the next one replaces it).
+    pub request_margin_ms: Option<u64>,
 }
 
 impl Driver {
@@ -267,12 +276,15 @@ fn agent_config(
         }
         Driver::Policy {
             port: policy,
-            blend,
+            execution,
             ..
         } => {
             config.zenoh = ZenohSettings::loopback(Some(port), &[*policy]);
-            if let Some(blend) = blend {
-                config.executor.blend = *blend;
+            if let Some(blend) = execution.blend {
+                config.executor.blend = blend;
+            }
+            if let Some(margin) = execution.request_margin_ms {
+                config.requester.margin_ms = margin;
             }
         }
     }
@@ -388,4 +400,46 @@ fn record_episode(
     );
     let summary = recorder.stop_with_metadata(vec![(EPISODE_METADATA.to_string(), meta)])?;
     Ok((outcome, time_to_outcome_s, duration_s, summary.stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn options(execution: Execution) -> CollectOptions {
+        CollectOptions {
+            driver: Driver::Policy {
+                port: 7000,
+                name: "p".into(),
+                execution,
+            },
+            pregrasp_jitter_m: 0.0,
+            tasks: vec![Task::LiftRedLeft],
+            episodes_per_task: 1,
+            seed_base: 0,
+            out: PathBuf::new(),
+            width: 160,
+            height: 120,
+            time_limit: Duration::from_secs(1),
+            hold: Duration::ZERO,
+        }
+    }
+
+    /// An evaluation's execution changes only what it names; the rest stays the sim config's.
+    #[test]
+    fn an_evaluation_execution_overrides_the_sim_config() {
+        let sim = AgentConfig::from_toml(SIM_CONFIG, Path::new("sim")).unwrap();
+        let config = |execution| agent_config(&options(execution), Task::LiftRedLeft, 1, 7001);
+        let kept = config(Execution::default()).unwrap();
+        assert_eq!(kept.executor.blend, sim.executor.blend);
+        assert_eq!(kept.requester.margin_ms, sim.requester.margin_ms);
+        let changed = config(Execution {
+            blend: Some(BlendKind::Ensemble),
+            request_margin_ms: Some(2400),
+        })
+        .unwrap();
+        assert_eq!(changed.executor.blend, BlendKind::Ensemble);
+        assert_eq!(changed.requester.margin_ms, 2400);
+        assert_ne!(sim.requester.margin_ms, 2400);
+    }
 }

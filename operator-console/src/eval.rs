@@ -17,7 +17,9 @@ use robot_agent::sim::scene::Side;
 use robot_agent::sim::tasks::Task;
 use schemas::embodiment::{Embodiment, JointKind};
 
-use crate::collect::{self, CollectError, CollectOptions, Driver, EpisodeOutcome, EpisodeRecord};
+use crate::collect::{
+    self, CollectError, CollectOptions, Driver, EpisodeOutcome, EpisodeRecord, Execution,
+};
 use crate::dataset::{DatasetError, Recorded};
 use crate::review::seams::{self, SeamReport, SeamSummary};
 use crate::review::{self, ReviewError};
@@ -79,18 +81,21 @@ pub struct EvalReport {
     /// The merge mode the agents ran (`sim` config's when not given) and the latency the
     /// service added to every reply.
     pub blend: String,
+    /// The agents' `[requester] margin_ms` when the eval set it (`None`: the sim config's).
+    pub request_margin_ms: Option<u64>,
     pub added_latency_ms: f64,
     pub rows: Vec<EvalRow>,
     /// Every episode of every row, as listed in `index.json`.
     pub episodes: Vec<EpisodeRecord>,
 }
 
-/// Runs `episodes` (with [`CollectOptions::driver`] replaced by the started service) and writes
-/// `eval.json` beside the episodes' MCAP files.
+/// Runs `episodes` (with [`CollectOptions::driver`] replaced by the started service, its agents'
+/// chunk execution changed by `execution`) and writes `eval.json` beside the episodes' MCAP
+/// files.
 pub fn run(
     mut serve: ServeConfig,
     mut episodes: CollectOptions,
-    blend: Option<BlendKind>,
+    execution: Execution,
     progress: impl FnMut(&EpisodeRecord),
 ) -> Result<EvalReport, EvalError> {
     let port = free_local_port().map_err(EvalError::Ports)?;
@@ -102,7 +107,7 @@ pub fn run(
     episodes.driver = Driver::Policy {
         port,
         name: model_id.clone(),
-        blend,
+        execution,
     };
     let result = collect::run(&episodes, progress);
     service.stop();
@@ -119,10 +124,12 @@ pub fn run(
     let report = EvalReport {
         model_id,
         trained,
-        blend: blend
+        blend: execution
+            .blend
             .and_then(|b| BLENDS.iter().find(|(_, k)| *k == b))
             .map_or("sim config", |(name, _)| name)
             .to_string(),
+        request_margin_ms: execution.request_margin_ms,
         added_latency_ms,
         rows: rows(&records, &shares, &seams),
         episodes: records,
@@ -252,9 +259,12 @@ fn write_json(path: &Path, report: &EvalReport) -> Result<(), EvalError> {
 impl std::fmt::Display for EvalReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let weights = if self.trained { "TRAINED" } else { "RANDOM" };
+        let margin = self
+            .request_margin_ms
+            .map_or_else(|| "sim config".to_string(), |m| format!("{m} ms"));
         writeln!(
             f,
-            "eval of {} ({weights} weights), blend {}, added latency {} ms",
+            "eval of {} ({weights} weights), blend {}, request margin {margin}, added latency {} ms",
             self.model_id, self.blend, self.added_latency_ms
         )?;
         writeln!(

@@ -187,6 +187,10 @@ struct EvalArgs {
     /// prefix that the policy continues.
     #[arg(long, value_parser = ["replace", "crossfade", "ensemble", "rtc"])]
     blend: Option<String>,
+    /// The agents' request margin (ms; default: the sim config's 1800): a new chunk is asked
+    /// for once the queue holds less than RTT p95 + margin, so a larger margin replans sooner.
+    #[arg(long, value_name = "MS")]
+    request_margin_ms: Option<u64>,
     /// Latency the policy service adds to every reply (ms), as a slower model or link would.
     #[arg(long, value_name = "MS", default_value_t = 0.0)]
     added_latency_ms: f64,
@@ -871,6 +875,10 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .find(|(name, _)| *name == b)
             .map(|(_, k)| *k)
     });
+    let execution = collect::Execution {
+        blend,
+        request_margin_ms: args.request_margin_ms,
+    };
     let time_limit = Duration::try_from_secs_f64(args.time_limit_s)
         .with_context(|| format!("--time-limit-s {}", args.time_limit_s))?;
     let episodes = collect::CollectOptions {
@@ -888,7 +896,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let total = episodes.tasks.len() as u64 * episodes.episodes_per_task;
     let mut done = 0;
     let report =
-        operator_console::eval::run(serve, episodes, blend, |r| {
+        operator_console::eval::run(serve, episodes, execution, |r| {
             done += 1;
             println!(
             "[{done}/{total}] {} seed {}: {} ({:.1} s, {} safety interventions, {} starved ticks)",

@@ -25,11 +25,18 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     let mut serve = ServeConfig::random("eval-test", policy_service::serve::small::NAME);
     // Real-time chunking under added latency: the agent sends its queue as a committed prefix.
     serve.batching.added_latency_ms = 150.0;
-    let rtc = Some(robot_agent::executor::BlendKind::Rtc);
-    let report = operator_console::eval::run(serve, episodes, rtc, |_| {}).unwrap();
+    let execution = collect::Execution {
+        blend: Some(robot_agent::executor::BlendKind::Rtc),
+        request_margin_ms: Some(2000),
+    };
+    let report = operator_console::eval::run(serve, episodes, execution, |_| {}).unwrap();
     assert_eq!(
-        (report.blend.as_str(), report.added_latency_ms),
-        ("rtc", 150.0)
+        (
+            report.blend.as_str(),
+            report.request_margin_ms,
+            report.added_latency_ms
+        ),
+        ("rtc", Some(2000), 150.0)
     );
     assert!(!report.trained);
     assert_eq!(report.model_id, "small-random");

@@ -57,7 +57,7 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
         time_limit: Duration::from_secs(10),
         hold: Duration::from_millis(300),
     };
-    let report = operator_console::eval::run(serve, episodes, None, |_| {}).unwrap();
+    let report = operator_console::eval::run(serve, episodes, Default::default(), |_| {}).unwrap();
     assert!(report.trained);
     assert_eq!(report.model_id, SHIPPED_MODEL_ID);
     // MODEL.md: the policy moves the arm the instruction names (an instruction-blind policy

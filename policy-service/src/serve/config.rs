@@ -90,11 +90,23 @@ pub struct ModelSection {
     /// the spread of its samples for precision where one mode is expected.
     #[serde(default = "default_noise_scale")]
     pub noise_scale: f32,
+    /// How many samples each chunk is the mean of (1: the official sampler). Each sample draws
+    /// its own initial noise, so where the model expects one mode their mean keeps it with a
+    /// K-th of one sample's variance, for K times the DiT's work per request.
+    #[serde(default = "default_samples")]
+    pub samples: usize,
 }
 
 fn default_noise_scale() -> f32 {
     1.0
 }
+
+fn default_samples() -> usize {
+    1
+}
+
+/// The most samples `[model] samples` may average.
+pub const MAX_SAMPLES: usize = 64;
 
 /// Weight dtypes a service can run in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -387,6 +399,7 @@ impl ServeConfig {
                 device: default_device(),
                 rtc_guidance: Default::default(),
                 noise_scale: default_noise_scale(),
+                samples: default_samples(),
             },
             vision: VisionSection {
                 config: stand_in.then(|| super::small::SO400M_SHAPE.to_string()),
@@ -427,6 +440,12 @@ impl ServeConfig {
             return Err(field(
                 "model.noise_scale",
                 format!("{scale} is not in [0, 1]"),
+            ));
+        }
+        if !(1..=MAX_SAMPLES).contains(&self.model.samples) {
+            return Err(field(
+                "model.samples",
+                format!("{} is not in 1..={MAX_SAMPLES}", self.model.samples),
             ));
         }
         let b = &self.batching;
@@ -693,6 +712,8 @@ mod tests {
             ),
             (format!("{base}noise_scale = 1.5\n"), "model.noise_scale"),
             (format!("{base}noise_scale = -0.1\n"), "model.noise_scale"),
+            (format!("{base}samples = 0\n"), "model.samples"),
+            (format!("{base}samples = 65\n"), "model.samples"),
             (format!("{base}[vision]\nground = \"colour\"\n"), "ground"),
         ];
         for (text, field) in cases {

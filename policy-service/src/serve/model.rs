@@ -110,6 +110,8 @@ pub struct ModelStack {
     trained: bool,
     /// `[model] noise_scale`.
     noise_scale: f32,
+    /// `[model] samples`: each chunk is the mean of this many samples.
+    samples: usize,
 }
 
 /// The frozen encoders in front of RDT: the SigLIP tower (with its per-frame feature cache)
@@ -316,6 +318,7 @@ impl ModelStack {
             device,
             trained: !random,
             noise_scale: m.noise_scale,
+            samples: m.samples,
         })
     }
 
@@ -400,6 +403,21 @@ impl ModelStack {
             let frames = self.encoders.encode_frames(&live)?;
             image_encode_ns = t1.elapsed().as_nanos() as u64;
             let t2 = Instant::now();
+            // Each request's samples are consecutive rows of one batch; they share its encoded
+            // frames (and their cached K/V) and differ in their noise.
+            let k = self.samples;
+            let live: Vec<&PreparedRequest> = live
+                .iter()
+                .flat_map(|r| std::iter::repeat_n(*r, k))
+                .collect();
+            let lang: Vec<Tensor> = lang
+                .iter()
+                .flat_map(|t| std::iter::repeat_n(t.clone(), k))
+                .collect();
+            let frames = frames
+                .into_iter()
+                .flat_map(|f| std::iter::repeat_n(f, k))
+                .collect();
             let conditions = self.conditions(&live, &lang, frames)?;
             let out = match (self.guidance(&live)?, &self.vjp) {
                 (Some(g), Some(net)) => {
@@ -414,10 +432,9 @@ impl ModelStack {
                 .and_then(|t| t.to_vec3::<f32>())
                 .map_err(tensor_err("reading actions"))?;
             sample_ns = t2.elapsed().as_nanos() as u64;
-            let mut out = out.into_iter();
+            let mut out = out.chunks(k).map(mean_of_samples);
             for a in actions.iter_mut().filter(|a| a.is_none()) {
-                let chunk = out.next().map(|rows| rows.concat()).unwrap_or_default();
-                *a = Some(Ok(chunk));
+                *a = Some(Ok(out.next().unwrap_or_default()));
             }
         }
         Ok(BatchOutput {
@@ -457,7 +474,7 @@ impl ModelStack {
         Ok(Some(g))
     }
 
-    /// The runner's batched inputs.
+    /// The runner's batched inputs: one row per sample, a request's `samples` rows consecutive.
     fn conditions(
         &self,
         requests: &[&PreparedRequest],
@@ -496,9 +513,9 @@ impl ModelStack {
         let s = cfg.state_token_dim;
         let freqs: Vec<f32> = requests.iter().map(|r| r.control_hz).collect();
         let mut noise = Vec::with_capacity(b * horizon * adim);
-        for r in requests {
+        for (i, r) in requests.iter().enumerate() {
             noise.extend(
-                seeded_noise(r.noise_seed, horizon * adim)
+                seeded_noise(sample_seed(r.noise_seed, i % self.samples), horizon * adim)
                     .into_iter()
                     .map(|v| v * self.noise_scale),
             );
@@ -582,6 +599,25 @@ impl VjpGuide for BatchVjp<'_> {
             .map_err(|e| RdtError::from(candle_core::Error::Msg(e.to_string())))?;
         Ok((x0 + jt_v)?)
     }
+}
+
+/// The noise seed of sample `j` of a request seeded `seed`. Sample 0 keeps the request's seed,
+/// so a one-sample chunk is exactly the official sampler's.
+fn sample_seed(seed: u64, j: usize) -> u64 {
+    seed.wrapping_add((j as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+}
+
+/// One chunk (its rows concatenated) from a request's samples: their element-wise mean.
+fn mean_of_samples(samples: &[Vec<Vec<f32>>]) -> Vec<f32> {
+    let mut mean = samples[0].concat();
+    for s in &samples[1..] {
+        for (m, v) in mean.iter_mut().zip(s.iter().flatten()) {
+            *m += v;
+        }
+    }
+    let k = samples.len() as f32;
+    mean.iter_mut().for_each(|m| *m /= k);
+    mean
 }
 
 /// A request's initial noise: what the runner draws for a batch of one from
@@ -915,6 +951,39 @@ mod tests {
         assert_ne!(a, b);
         let (a, b) = chunks(0.0);
         assert_eq!(a, b);
+    }
+
+    /// With `samples = 3` a chunk is the mean of the three one-sample chunks its sample seeds
+    /// give, and the first of them is the request's own seed.
+    #[test]
+    fn a_chunk_of_several_samples_is_their_mean() {
+        let stack = |samples: usize| {
+            let mut cfg = ServeConfig::random("t", small::NAME);
+            cfg.model.samples = samples;
+            cfg.validate("test").unwrap();
+            (ModelStack::load(&cfg).unwrap(), cfg)
+        };
+        let (one, cfg) = stack(1);
+        let request = simulated_request(&one, &cfg, "lift");
+        let single: Vec<Vec<f32>> = (0..3)
+            .map(|j| {
+                let mut r = request.clone();
+                r.noise_seed = sample_seed(request.noise_seed, j);
+                one.run_batch(&[&r]).unwrap().actions.remove(0).unwrap()
+            })
+            .collect();
+        assert_eq!(sample_seed(request.noise_seed, 0), request.noise_seed);
+        assert_ne!(single[0], single[1]);
+        let (three, _) = stack(3);
+        let mean = three.run_batch(&[&request, &request]).unwrap();
+        for chunk in mean.actions {
+            let chunk = chunk.unwrap();
+            assert_eq!(chunk.len(), single[0].len());
+            for (i, m) in chunk.iter().enumerate() {
+                let want = single.iter().map(|c| c[i]).sum::<f32>() / 3.0;
+                assert!((m - want).abs() < 1e-4, "element {i}: {m} against {want}");
+            }
+        }
     }
 
     /// Grounded tokens differ per named colour, so a frame's cached K/V under one colour must
