@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use robot_agent::config::{AgentConfig, BackendConfig, ConfigError as AgentConfigError};
 use robot_agent::executor::BlendKind;
 use robot_agent::robot::TaskOutcome;
+use robot_agent::safety::InterventionKind;
 use robot_agent::sim::tasks::Task;
 use robot_agent::{Agent, AgentHandle};
 use schemas::transport::{free_local_port, ZenohSettings};
@@ -179,6 +180,9 @@ pub struct EpisodeRecord {
     pub expert: String,
     /// Safety-filter interventions and starved ticks over the episode (from the agent status).
     pub safety_interventions: u64,
+    /// The interventions by kind (`InterventionKind::reason`: gripper_range, velocity_limit,
+    /// ...), from the agent's `safety.*` counters; they sum to `safety_interventions`.
+    pub safety_by_kind: BTreeMap<String, u64>,
     pub starved_ticks: u64,
     pub width: u32,
     pub height: u32,
@@ -306,6 +310,10 @@ fn episode(options: &CollectOptions, task: Task, seed: u64) -> Result<EpisodeRec
     let session = zenoh_config::open(&ZenohSettings::loopback(None, &[port]))?;
     let result = record_episode(options, task, seed, &robot, &path, &session, &agent);
     let status = agent.status();
+    let safety_by_kind: BTreeMap<String, u64> = InterventionKind::ALL
+        .iter()
+        .map(|k| (k.reason().to_string(), agent.counter(k.counter())))
+        .collect();
     let _ = session.close().wait();
     agent.stop();
     let (outcome, time_to_outcome_s, duration_s, stats) = result?;
@@ -323,7 +331,8 @@ fn episode(options: &CollectOptions, task: Task, seed: u64) -> Result<EpisodeRec
         file,
         messages: stats.messages,
         dropped: stats.dropped,
-        safety_interventions: status.safety_interventions,
+        safety_interventions: safety_by_kind.values().sum(),
+        safety_by_kind,
         starved_ticks: status.starved_ticks,
     })
 }

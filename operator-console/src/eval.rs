@@ -24,6 +24,7 @@ use crate::dataset::{DatasetError, Recorded};
 use crate::review::seams::{self, SeamReport, SeamSummary};
 use crate::review::{self, ReviewError};
 use robot_agent::executor::BlendKind;
+use robot_agent::safety::InterventionKind;
 
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
@@ -65,6 +66,10 @@ pub struct EvalRow {
     /// Median seconds from Start to success, over the successful episodes.
     pub median_time_to_success_s: Option<f64>,
     pub safety_interventions_per_min: f64,
+    /// The same by kind (`InterventionKind::reason`), summing to the total: a gripper command
+    /// just past its range is clamped as surely as a joint step past its velocity limit, and
+    /// the two say different things about a policy.
+    pub safety_interventions_per_min_by_kind: BTreeMap<String, f64>,
     pub starved_ticks: u64,
     /// Of the two arms' commanded joint motion, the share of the arm the instruction names
     /// (mean over the episodes, %; lift tasks only): 50 is an instruction-blind policy.
@@ -227,6 +232,23 @@ fn row(instruction: String, scored: &[Scored<'_>]) -> EvalRow {
         .collect();
     times.sort_by(f64::total_cmp);
     let minutes: f64 = rs.iter().map(|r| r.duration_s).sum::<f64>() / 60.0;
+    let per_min = |n: u64| {
+        if minutes > 0.0 {
+            n as f64 / minutes
+        } else {
+            0.0
+        }
+    };
+    let by_kind = InterventionKind::ALL
+        .iter()
+        .map(|k| {
+            let n = rs
+                .iter()
+                .map(|r| r.safety_by_kind.get(k.reason()).copied().unwrap_or(0))
+                .sum();
+            (k.reason().to_string(), per_min(n))
+        })
+        .collect();
     EvalRow {
         instruction,
         episodes: rs.len(),
@@ -235,11 +257,8 @@ fn row(instruction: String, scored: &[Scored<'_>]) -> EvalRow {
         wrong_cube_pct: pct(EpisodeOutcome::WrongCube),
         timed_out_pct: pct(EpisodeOutcome::TimedOut),
         median_time_to_success_s: schemas::stats::nearest_rank(&times, 0.5),
-        safety_interventions_per_min: if minutes > 0.0 {
-            rs.iter().map(|r| r.safety_interventions).sum::<u64>() as f64 / minutes
-        } else {
-            0.0
-        },
+        safety_interventions_per_min: per_min(rs.iter().map(|r| r.safety_interventions).sum()),
+        safety_interventions_per_min_by_kind: by_kind,
         starved_ticks: rs.iter().map(|r| r.starved_ticks).sum(),
         named_arm_motion_pct: (!shares.is_empty())
             .then(|| 100.0 * shares.iter().sum::<f64>() / shares.len() as f64),
@@ -269,9 +288,12 @@ impl std::fmt::Display for EvalReport {
         )?;
         writeln!(
             f,
-            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | starved ticks | named arm % of motion | seam jerk p50 / p99 rad/s^3 | inside-chunk jerk p99 rad/s^3 | seam p99 / inside p99 |"
+            "| instruction | episodes | success % | wrong arm % | wrong cube % | timed out % | median time to success s | safety interventions / min | of which gripper range / velocity / position / non-finite | starved ticks | named arm % of motion | seam jerk p50 / p99 rad/s^3 | inside-chunk jerk p99 rad/s^3 | seam p99 / inside p99 |"
         )?;
-        writeln!(f, "|---|---|---|---|---|---|---|---|---|---|---|---|---|")?;
+        writeln!(
+            f,
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        )?;
         for r in &self.rows {
             let t = r
                 .median_time_to_success_s
@@ -290,9 +312,20 @@ impl std::fmt::Display for EvalReport {
             let ratio = s
                 .jerk_p99_ratio
                 .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
+            let kinds = [
+                InterventionKind::GripperRange,
+                InterventionKind::VelocityLimit,
+                InterventionKind::PositionLimit,
+                InterventionKind::NonFinite,
+            ]
+            .map(|k| {
+                let n = r.safety_interventions_per_min_by_kind.get(k.reason());
+                format!("{:.0}", n.copied().unwrap_or(0.0))
+            })
+            .join(" / ");
             writeln!(
                 f,
-                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {} | {arm} | {seam} | {inside} | {ratio} |",
+                "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {kinds} | {} | {arm} | {seam} | {inside} | {ratio} |",
                 r.instruction,
                 r.episodes,
                 r.success_pct,

@@ -74,6 +74,36 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     assert_eq!(chunks[0].first_tick, 0);
     let continued: Vec<_> = chunks[1..].iter().filter(|c| c.guided_steps > 0).collect();
     assert!(!continued.is_empty(), "{chunks:?}");
+
+    // Random weights get clamped. The interventions by kind are the agent's own counters: each
+    // is at least what the last status in the recording said, and they add up to the total.
+    let last_status: schemas::messages::AgentStatus = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic.ends_with("/status"))
+        .last()
+        .map(|m| schemas::codec::decode_bytes(&m.data).unwrap())
+        .unwrap();
+    assert!(last_status.safety_interventions > 0, "{last_status:?}");
+    for c in last_status
+        .counters
+        .iter()
+        .filter(|c| c.name.starts_with("safety."))
+    {
+        let kind = c.name.trim_start_matches("safety.");
+        assert!(e.safety_by_kind[kind] >= c.value, "{kind}: {e:?}");
+    }
+    assert_eq!(
+        e.safety_by_kind.values().sum::<u64>(),
+        e.safety_interventions
+    );
+    assert!(e.safety_interventions >= last_status.safety_interventions);
+    let row = &report.rows[0];
+    let per_min: f64 = row.safety_interventions_per_min_by_kind.values().sum();
+    assert!(
+        (per_min - row.safety_interventions_per_min).abs() < 1e-9 * per_min.max(1.0),
+        "{row:?}"
+    );
     assert!(continued
         .iter()
         .all(|c| c.first_tick >= 4 && c.steps == 64 - c.first_tick));

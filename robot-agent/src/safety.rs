@@ -81,6 +81,14 @@ pub enum InterventionKind {
 }
 
 impl InterventionKind {
+    /// Every kind, in the order reports list them.
+    pub const ALL: [InterventionKind; 4] = [
+        InterventionKind::NonFinite,
+        InterventionKind::PositionLimit,
+        InterventionKind::GripperRange,
+        InterventionKind::VelocityLimit,
+    ];
+
     /// Stable code for counters and `Event::reason`.
     pub fn reason(self) -> &'static str {
         match self {
