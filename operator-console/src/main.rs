@@ -287,6 +287,9 @@ struct TrainArgs {
     /// Stop after this many steps of this invocation (resume continues the schedule).
     #[arg(long)]
     stop_after: Option<u64>,
+    /// Where the DiT trains: cpu, cuda or cuda:<n> (CUDA needs `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 #[derive(Args)]
@@ -955,6 +958,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
             ..operator_console::dataset::TickSampling::every(args.stride)
         },
         options,
+        device: args.device,
     };
     let s = operator_console::training::run(&cmd)?;
     let r = &s.report;

@@ -50,6 +50,9 @@ pub struct TrainCommand {
     pub val_every_file: usize,
     pub sampling: TickSampling,
     pub options: TrainOptions,
+    /// Where the DiT trains: `cpu`, `cuda` or `cuda:<n>` (the frozen encoders run on the CPU
+    /// while the dataset is built).
+    pub device: String,
 }
 
 /// Why training stopped.
@@ -71,6 +74,8 @@ pub enum TrainingError {
     },
     #[error("no training samples: every session was held out or yielded nothing")]
     NoSamples,
+    #[error("--device: {0}")]
+    Device(#[from] policy_service::serve::model::ModelError),
 }
 
 impl From<TrainError> for TrainingError {
@@ -171,6 +176,8 @@ pub fn model_config(cmd: &TrainCommand) -> Result<RunnerConfig, TrainingError> {
 
 /// Builds the dataset, trains, and writes the loss plot and the serving config.
 pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
+    // Before the dataset: a device that cannot open should not cost its minutes.
+    let device = policy_service::serve::model::open_device(&cmd.device)?;
     let cfg = model_config(cmd)?;
     let serve = encoder_config(&cmd.model, cmd.encoders());
     let started = Instant::now();
@@ -236,7 +243,7 @@ pub fn run(cmd: &TrainCommand) -> Result<TrainSummary, TrainingError> {
         Some(w) => ModelInit::Weights(w.clone()),
         None => ModelInit::Random(cmd.options.seed),
     };
-    let report = train::train(&cfg, &init, &data, &cmd.options, &candle_core::Device::Cpu)?;
+    let report = train::train(&cfg, &init, &data, &cmd.options, &device)?;
     let loss_plot = cmd.out.join("loss.png");
     write_loss_plot(&report, &loss_plot)?;
     let checkpoint = report
@@ -364,6 +371,42 @@ fn write_loss_plot(report: &TrainReport, path: &Path) -> Result<(), TrainingErro
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A device that cannot open fails the run at once, before any session is read (the
+    /// data path here does not exist, so reading it first would be a dataset error).
+    #[test]
+    fn an_unusable_device_fails_before_the_dataset_is_built() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cmd = |device: &str| TrainCommand {
+            data: vec![tmp.path().join("no-such-sessions")],
+            out: tmp.path().join("run"),
+            model: "small".into(),
+            hidden: None,
+            depth: None,
+            heads: None,
+            encoder_seed: 0,
+            vision_weights: None,
+            language_t5: None,
+            ground: Grounding::None,
+            init: None,
+            val_every_file: 0,
+            sampling: TickSampling::every(1),
+            options: TrainOptions::new(tmp.path().join("run"), 1, 1),
+            device: device.into(),
+        };
+        let err = run(&cmd("tpu")).unwrap_err();
+        assert!(matches!(err, TrainingError::Device(_)), "{err}");
+        assert!(err.to_string().contains("tpu"), "{err}");
+        if !cfg!(feature = "cuda") {
+            let err = run(&cmd("cuda:0")).unwrap_err();
+            assert!(err.to_string().contains("`cuda` feature"), "{err}");
+        }
+        assert!(!tmp.path().join("run").exists());
+        assert!(matches!(
+            run(&cmd("cpu")).unwrap_err(),
+            TrainingError::Dataset(_)
+        ));
+    }
 
     /// Folder names with quotes, backslashes and a tab used to make the written file invalid
     /// TOML or point at other paths; every path must read back as the checkpoint's.

@@ -121,6 +121,7 @@ fn collected_sessions_train_a_policy_the_service_loads() {
             only_first_s: None,
         },
         options: opts,
+        device: "cpu".into(),
     };
     let summary = training::run(&cmd).unwrap();
     assert!(

@@ -46,7 +46,7 @@ pub enum ModelError {
         field: &'static str,
         message: String,
     },
-    #[error("device {0:?} needs CUDA, but this binary was built without the `cuda` feature (cargo build --release -p policy-service --features cuda)")]
+    #[error("device {0:?} needs CUDA, but this binary was built without the `cuda` feature (cargo build --release --features cuda)")]
     CudaNotBuilt(String),
     #[error("device {device:?}: {message}")]
     Device { device: String, message: String },
@@ -627,7 +627,9 @@ pub fn seeded_noise(seed: u64, n: usize) -> Vec<f32> {
     (0..n).map(|_| StandardNormal.sample(&mut rng)).collect()
 }
 
-fn open_device(name: &str) -> Result<Device, ModelError> {
+/// The device `cpu`, `cuda` or `cuda:<n>` names (`[model] device`, `train --device`); CUDA
+/// needs the crate's `cuda` feature.
+pub fn open_device(name: &str) -> Result<Device, ModelError> {
     match parse_device(name).map_err(|message| ModelError::Config {
         field: "model.device",
         message,
