@@ -226,6 +226,9 @@ struct TrainArgs {
     /// Stop after this many steps of this invocation (a later run resumes).
     #[arg(long)]
     stop_after: Option<u64>,
+    /// Where to train: cpu, cuda or cuda:<n> (CUDA needs the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Compute threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -251,6 +254,7 @@ fn run_train(a: &TrainArgs) -> anyhow::Result<ExitCode> {
             .build_global()
             .context("setting the thread count")?;
     }
+    let device = policy_service::serve::model::open_device(&a.device).context("--device")?;
     let cfg = train::runner_config(&a.model)?;
     let data = match &a.data {
         Some(path) => train::load_data(path)?,
@@ -281,7 +285,7 @@ fn run_train(a: &TrainArgs) -> anyhow::Result<ExitCode> {
     opts.resume = !a.no_resume;
     opts.stop_after = a.stop_after;
     opts.progress = true;
-    let r = train::train(&cfg, &init, &data, &opts, &candle_core::Device::Cpu)?;
+    let r = train::train(&cfg, &init, &data, &opts, &device)?;
     if let Some(from) = &r.resumed_from {
         println!("resumed from {}", from.display());
     }
