@@ -312,17 +312,13 @@ impl std::fmt::Display for EvalReport {
             let ratio = s
                 .jerk_p99_ratio
                 .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
-            let kinds = [
-                InterventionKind::GripperRange,
-                InterventionKind::VelocityLimit,
-                InterventionKind::PositionLimit,
-                InterventionKind::NonFinite,
-            ]
-            .map(|k| {
-                let n = r.safety_interventions_per_min_by_kind.get(k.reason());
-                format!("{:.0}", n.copied().unwrap_or(0.0))
-            })
-            .join(" / ");
+            // In `InterventionKind::ALL`'s order, as the header names them.
+            let kinds = InterventionKind::ALL
+                .map(|k| {
+                    let n = r.safety_interventions_per_min_by_kind.get(k.reason());
+                    format!("{:.0}", n.copied().unwrap_or(0.0))
+                })
+                .join(" / ");
             writeln!(
                 f,
                 "| {} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {t} | {:.0} | {kinds} | {} | {arm} | {seam} | {inside} | {ratio} |",

@@ -83,10 +83,10 @@ pub enum InterventionKind {
 impl InterventionKind {
     /// Every kind, in the order reports list them.
     pub const ALL: [InterventionKind; 4] = [
-        InterventionKind::NonFinite,
-        InterventionKind::PositionLimit,
         InterventionKind::GripperRange,
         InterventionKind::VelocityLimit,
+        InterventionKind::PositionLimit,
+        InterventionKind::NonFinite,
     ];
 
     /// Stable code for counters and `Event::reason`.

@@ -350,6 +350,11 @@ mod tests {
         for rtt in &rtts {
             assert!(*rtt >= Duration::from_millis(30), "{rtt:?}");
         }
+        let mean = rtts.iter().sum::<Duration>() / rtts.len() as u32;
+        assert!(
+            mean > Duration::from_millis(35),
+            "mean {mean:?} of {rtts:?}"
+        );
         let mut sorted = rtts.clone();
         sorted.sort();
         let median = sorted[sorted.len() / 2];
