@@ -9,6 +9,7 @@ use robot_agent::robot::{Robot, TaskOutcome};
 use robot_agent::sim::scene::{CubeColor, Side};
 use robot_agent::sim::tasks::{Task, LIFT_HEIGHT};
 use robot_agent::sim::Expert;
+use schemas::embodiment::JointKind;
 
 const SEEDS: [u64; 8] = [0, 1, 2, 3, 7, 42, 1000, 123_456];
 
@@ -163,6 +164,19 @@ fn expert_commands_are_within_limits_and_speed() {
             embodiment
                 .validate_command(&command)
                 .unwrap_or_else(|e| panic!("{task}: {e}"));
+            // Gripper commands stay a margin inside their range, so that a policy's samples
+            // scattered around them are not clamped.
+            for (j, &c) in embodiment.joints.iter().zip(&command) {
+                if j.kind == JointKind::Gripper {
+                    let (lo, hi) = j.command_limits();
+                    let margin = 0.05 * (hi - lo);
+                    assert!(
+                        c >= lo + margin && c <= hi - margin,
+                        "{task}: {} commanded {c}, within 5% of its range [{lo}, {hi}]",
+                        j.name
+                    );
+                }
+            }
             if let Some(prev) = &previous {
                 for ((j, a), b) in embodiment.joints.iter().zip(prev).zip(&command) {
                     let step = (b - a).abs();

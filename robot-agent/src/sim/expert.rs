@@ -36,6 +36,11 @@ const HANDOVER_POINT: [f64; 3] = [0.32, -0.02, 0.22];
 const SIDE_APPROACH: f64 = 0.10;
 /// The left fingers open only this wide for the handover, to stay clear of the right palm.
 const HANDOVER_GAP: f64 = 0.055;
+/// Fraction of the gripper's range the expert keeps its commands inside either end. A policy
+/// trained on commands exactly at the ends scatters its samples about 4% of the range to both
+/// sides of them, so the safety filter clamps about half its gripper commands; 6% keeps nearly
+/// all inside. Closed still squeezes any cube (4.8 mm against 40), open still clears one.
+const GRIPPER_MARGIN: f64 = 0.06;
 
 /// Random stream of the pre-grasp error (the scene uses 0 and 1).
 const PREGRASP_STREAM: u64 = 2;
@@ -300,11 +305,14 @@ impl Expert {
             return;
         };
         let cube = target.pose.translation.vector;
-        let open = |s: Side| world.arm(s).gripper_max();
+        let open = |s: Side| (1.0 - GRIPPER_MARGIN) * world.arm(s).gripper_max();
+        let closed = |s: Side| GRIPPER_MARGIN * world.arm(s).gripper_max();
+        // An arm the phase does not move keeps its gripper, brought inside the margin (the arms
+        // start fully open).
         let hold = |s: Side| Goal {
             pose: plans[s.index()].setpoint,
             joints: None,
-            gripper: plans[s.index()].gripper,
+            gripper: plans[s.index()].gripper.clamp(closed(s), open(s)),
         };
         let picker = self.picker();
         let previous = self.goals;
@@ -332,19 +340,25 @@ impl Expert {
                 goals[p] = joint_goal(world, picker, &plans[p], &candidates, open(picker));
             }
             Phase::Descend => goals[p] = linear(&previous[p], cube, open(picker)),
-            Phase::Close => goals[p].gripper = 0.0,
+            Phase::Close => goals[p].gripper = closed(picker),
             Phase::Lift => {
                 let at = previous[p].pose.translation.vector + Vector3::new(0.0, 0.0, LIFT_HEIGHT);
-                goals[p] = linear(&previous[p], at, 0.0);
+                goals[p] = linear(&previous[p], at, closed(picker));
             }
             Phase::Present => {
                 let at = Vector3::from(HANDOVER_POINT);
                 let candidates: Vec<Candidate> =
                     presentations().into_iter().map(|r| (at, at, r)).collect();
-                goals[r] = joint_goal(world, Side::Right, &plans[r], &candidates, 0.0);
+                goals[r] = joint_goal(
+                    world,
+                    Side::Right,
+                    &plans[r],
+                    &candidates,
+                    closed(Side::Right),
+                );
             }
             Phase::LeftApproach => {
-                let gap = HANDOVER_GAP / GRIPPER_MAX_GAP * open(Side::Left);
+                let gap = HANDOVER_GAP / GRIPPER_MAX_GAP * world.arm(Side::Left).gripper_max();
                 let right_tool = world.tool_pose(Side::Right).rotation;
                 let candidates: Vec<Candidate> = handover_grasps(&target.pose, &right_tool)
                     .into_iter()
@@ -353,7 +367,7 @@ impl Expert {
                 goals[l] = joint_goal(world, Side::Left, &plans[l], &candidates, gap);
             }
             Phase::LeftInsert => goals[l] = linear(&previous[l], cube, previous[l].gripper),
-            Phase::LeftClose => goals[l].gripper = 0.0,
+            Phase::LeftClose => goals[l].gripper = closed(Side::Left),
             Phase::RightOpen => goals[r].gripper = open(Side::Right),
             Phase::RightRetreat => {
                 let at = plans[r].setpoint.translation.vector + Vector3::new(0.0, -0.05, 0.10);
