@@ -20,7 +20,7 @@ use robot_agent::safety::InterventionKind;
 use robot_agent::sim::tasks::Task;
 use robot_agent::{Agent, AgentHandle};
 use schemas::transport::{free_local_port, ZenohSettings};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
 use crate::commands::{CommandError, Commander, ControlVerb};
@@ -133,7 +133,7 @@ pub enum CollectError {
 }
 
 /// How one episode ended: the simulator's verdict, or the caller's time limit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodeOutcome {
     Success,
@@ -166,7 +166,7 @@ impl EpisodeOutcome {
 }
 
 /// One recorded episode, as `index.json` lists it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub task: String,
     pub instruction: String,

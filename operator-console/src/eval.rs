@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use policy_service::serve::{ServeConfig, Service};
 use schemas::transport::{free_local_port, ZenohSettings};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use robot_agent::sim::scene::Side;
 use robot_agent::sim::tasks::Task;
@@ -41,6 +41,21 @@ pub enum EvalError {
     Episode(#[from] DatasetError),
     #[error("reviewing an episode: {0}")]
     Review(#[from] ReviewError),
+    #[error("reading {path}: {message}")]
+    Read { path: PathBuf, message: String },
+    #[error("{path} was run with other settings than {first}: {this:?} against {theirs:?}; pool evaluations of one policy under one execution")]
+    Settings {
+        path: PathBuf,
+        first: PathBuf,
+        this: Settings,
+        theirs: Settings,
+    },
+    #[error("{task} seed {seed} is in {path} and in an earlier folder: an episode counts once")]
+    Duplicate {
+        path: PathBuf,
+        task: String,
+        seed: u64,
+    },
 }
 
 /// The merge modes `--blend` takes, by their config names.
@@ -78,9 +93,9 @@ pub struct EvalRow {
     pub seams: SeamSummary,
 }
 
-/// The whole evaluation.
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalReport {
+/// What was evaluated, and how the episodes were played.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
     pub model_id: String,
     pub trained: bool,
     /// The merge mode the agents ran (`sim` config's when not given) and the latency the
@@ -89,6 +104,13 @@ pub struct EvalReport {
     /// The agents' `[requester] margin_ms` when the eval set it (`None`: the sim config's).
     pub request_margin_ms: Option<u64>,
     pub added_latency_ms: f64,
+}
+
+/// The whole evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    #[serde(flatten)]
+    pub settings: Settings,
     pub rows: Vec<EvalRow>,
     /// Every episode of every row, as listed in `index.json`.
     pub episodes: Vec<EpisodeRecord>,
@@ -117,16 +139,7 @@ pub fn run(
     let result = collect::run(&episodes, progress);
     service.stop();
     let records = result?;
-    let shares = records
-        .iter()
-        .map(|r| named_arm_share(r, &episodes.out))
-        .collect::<Result<Vec<_>, _>>()?;
-    let seams = records
-        .iter()
-        .enumerate()
-        .map(|(i, r)| episode_seams(r, &episodes.out, i == 0))
-        .collect::<Result<Vec<_>, _>>()?;
-    let report = EvalReport {
+    let settings = Settings {
         model_id,
         trained,
         blend: execution
@@ -136,10 +149,93 @@ pub fn run(
             .to_string(),
         request_margin_ms: execution.request_margin_ms,
         added_latency_ms,
+    };
+    let report = score(settings, records, &episodes.out, true)?;
+    write_json(&episodes.out.join("eval.json"), &report)?;
+    Ok(report)
+}
+
+/// Scores `records` (their files relative to `dir`) into the report's rows; `plot` writes the
+/// first episode's plots.
+fn score(
+    settings: Settings,
+    records: Vec<EpisodeRecord>,
+    dir: &Path,
+    plot: bool,
+) -> Result<EvalReport, EvalError> {
+    let shares = records
+        .iter()
+        .map(|r| named_arm_share(r, dir))
+        .collect::<Result<Vec<_>, _>>()?;
+    let seams = records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| episode_seams(r, dir, plot && i == 0))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(EvalReport {
+        settings,
         rows: rows(&records, &shares, &seams),
         episodes: records,
+    })
+}
+
+/// An `eval.json` read back: the settings and the episodes (the rows are scored again).
+#[derive(Deserialize)]
+struct Saved {
+    #[serde(flatten)]
+    settings: Settings,
+    episodes: Vec<EpisodeRecord>,
+}
+
+/// Pools finished evaluations of one policy under one execution (`eval` folders run side by
+/// side, or one per seed range) into one report, as if one `eval` had run them all. Every
+/// episode is scored again from its MCAP as `run` scores it, and its `file` becomes its path
+/// from the working directory. Writes `out` (the pooled `eval.json`) when given.
+pub fn pool(dirs: &[PathBuf], out: Option<&Path>) -> Result<EvalReport, EvalError> {
+    let mut first: Option<(PathBuf, Settings)> = None;
+    let mut records: Vec<EpisodeRecord> = Vec::new();
+    for dir in dirs {
+        let path = dir.join("eval.json");
+        let read = |message: String| EvalError::Read {
+            path: path.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| read(e.to_string()))?;
+        let saved: Saved = serde_json::from_str(&text).map_err(|e| read(e.to_string()))?;
+        match &first {
+            Some((first, theirs)) if *theirs != saved.settings => {
+                return Err(EvalError::Settings {
+                    path,
+                    first: first.clone(),
+                    this: saved.settings,
+                    theirs: theirs.clone(),
+                })
+            }
+            Some(_) => {}
+            None => first = Some((path.clone(), saved.settings)),
+        }
+        for mut r in saved.episodes {
+            if records.iter().any(|e| e.task == r.task && e.seed == r.seed) {
+                return Err(EvalError::Duplicate {
+                    path,
+                    task: r.task,
+                    seed: r.seed,
+                });
+            }
+            r.file = dir.join(&r.file).to_string_lossy().into_owned();
+            records.push(r);
+        }
+    }
+    let Some((_, settings)) = first else {
+        return Err(EvalError::Read {
+            path: PathBuf::new(),
+            message: "no evaluation folders given".into(),
+        });
     };
-    write_json(&episodes.out.join("eval.json"), &report)?;
+    let report = score(settings, records, Path::new(""), false)?;
+    if let Some(out) = out {
+        write_json(out, &report)?;
+    }
     Ok(report)
 }
 
@@ -277,14 +373,15 @@ fn write_json(path: &Path, report: &EvalReport) -> Result<(), EvalError> {
 
 impl std::fmt::Display for EvalReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let weights = if self.trained { "TRAINED" } else { "RANDOM" };
-        let margin = self
+        let run = &self.settings;
+        let weights = if run.trained { "TRAINED" } else { "RANDOM" };
+        let margin = run
             .request_margin_ms
             .map_or_else(|| "sim config".to_string(), |m| format!("{m} ms"));
         writeln!(
             f,
             "eval of {} ({weights} weights), blend {}, request margin {margin}, added latency {} ms",
-            self.model_id, self.blend, self.added_latency_ms
+            run.model_id, run.blend, run.added_latency_ms
         )?;
         writeln!(
             f,

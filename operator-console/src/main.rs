@@ -62,6 +62,11 @@ enum Command {
     /// --policy-config it evaluates the small model with random weights (the baseline row).
     /// Needs the `demo` cargo feature.
     Eval(EvalArgs),
+    /// Pool finished `eval` folders of one policy under one execution (seed ranges or task
+    /// groups run side by side) into one table, as if one `eval` had run them all: every
+    /// episode is scored again from its MCAP. --out writes the pooled eval.json. Needs the
+    /// `demo` cargo feature.
+    EvalReport(EvalReportArgs),
     /// Score a policy open loop on recorded sessions: each chosen tick's observation (frames,
     /// state, instruction) is sent to a policy service over Zenoh as the agent would send it,
     /// and the chunk is compared with the commands the session executed next (MSE and max
@@ -194,6 +199,17 @@ struct EvalArgs {
     /// Latency the policy service adds to every reply (ms), as a slower model or link would.
     #[arg(long, value_name = "MS", default_value_t = 0.0)]
     added_latency_ms: f64,
+}
+
+#[derive(Args)]
+#[cfg_attr(not(feature = "demo"), allow(dead_code))]
+struct EvalReportArgs {
+    /// `eval --out` folders (each with its eval.json and episode files).
+    #[arg(value_name = "DIR", num_args = 1.., required = true)]
+    dirs: Vec<PathBuf>,
+    /// Write the pooled report (settings, rows, every episode with its path) here.
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
 }
 
 /// `train --ground`: see `[vision] ground` in the service config.
@@ -543,6 +559,7 @@ fn main() -> anyhow::Result<()> {
         Some(Command::Demo(args)) => demo(args),
         Some(Command::Train(args)) => train(args),
         Some(Command::Eval(args)) => eval(args),
+        Some(Command::EvalReport(args)) => eval_report(args),
         Some(Command::EvalOpen(args)) => eval_open(args),
         Some(Command::Export(args)) => export(args),
         Some(Command::BenchExport(args)) => bench_export(args),
@@ -766,6 +783,21 @@ fn eval(_: EvalArgs) -> anyhow::Result<()> {
         "this operator-console was built without the `demo` feature (the simulated robot and \
          the policy service); build it with default features"
     )
+}
+
+#[cfg(not(feature = "demo"))]
+fn eval_report(_: EvalReportArgs) -> anyhow::Result<()> {
+    anyhow::bail!("this operator-console was built without the `demo` feature")
+}
+
+#[cfg(feature = "demo")]
+fn eval_report(args: EvalReportArgs) -> anyhow::Result<()> {
+    let report = operator_console::eval::pool(&args.dirs, args.out.as_deref())?;
+    println!("{report}");
+    if let Some(out) = &args.out {
+        println!("pooled report: {}", out.display());
+    }
+    Ok(())
 }
 
 #[cfg(not(feature = "demo"))]

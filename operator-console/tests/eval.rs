@@ -32,14 +32,14 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     let report = operator_console::eval::run(serve, episodes, execution, |_| {}).unwrap();
     assert_eq!(
         (
-            report.blend.as_str(),
-            report.request_margin_ms,
-            report.added_latency_ms
+            report.settings.blend.as_str(),
+            report.settings.request_margin_ms,
+            report.settings.added_latency_ms
         ),
         ("rtc", Some(2000), 150.0)
     );
-    assert!(!report.trained);
-    assert_eq!(report.model_id, "small-random");
+    assert!(!report.settings.trained);
+    assert_eq!(report.settings.model_id, "small-random");
     assert_eq!(report.episodes.len(), 1);
     let e = &report.episodes[0];
     assert_eq!(
@@ -164,6 +164,63 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     assert!(report
         .to_string()
         .contains("| lift the green cube with the left arm | 1 | 0 |"));
+
+    // `eval-report` pools folders. The run's own folder alone gives its rows back.
+    use operator_console::eval::{self, EvalError};
+    let rows = |r: &eval::EvalReport| serde_json::to_value(&r.rows).unwrap();
+    let alone = eval::pool(&[dir.path().to_path_buf()], None).unwrap();
+    assert_eq!(rows(&alone), rows(&report));
+    // A second folder with another episode (the same recording under another seed): the row
+    // counts both, and the rates of two identical episodes are the one's.
+    let folder = |name: &str, edit: &dyn Fn(&mut serde_json::Value)| {
+        let d = dir.path().join(name);
+        std::fs::create_dir(&d).unwrap();
+        std::fs::copy(dir.path().join(&e.file), d.join("other.mcap")).unwrap();
+        let mut j = json.clone();
+        j["episodes"][0]["seed"] = 1_000_001.into();
+        j["episodes"][0]["file"] = "other.mcap".into();
+        edit(&mut j);
+        std::fs::write(d.join("eval.json"), j.to_string()).unwrap();
+        d
+    };
+    let second = folder("second", &|_| {});
+    let out = dir.path().join("pooled.json");
+    let both = eval::pool(&[dir.path().to_path_buf(), second.clone()], Some(&out)).unwrap();
+    let (one, two) = (&report.rows[0], &both.rows[0]);
+    assert_eq!(two.episodes, 2);
+    assert_eq!(two.success_pct, one.success_pct);
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(1.0);
+    assert!(close(
+        two.safety_interventions_per_min,
+        one.safety_interventions_per_min
+    ));
+    assert!(close(
+        two.named_arm_motion_pct.unwrap(),
+        one.named_arm_motion_pct.unwrap()
+    ));
+    assert_eq!(two.seams.switches, 2 * one.seams.switches);
+    assert_eq!(
+        both.episodes[1].file,
+        second.join("other.mcap").to_string_lossy()
+    );
+    let written: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(written["episodes"].as_array().unwrap().len(), 2);
+    assert_eq!(written["model_id"], "small-random");
+    // Another policy's folder, or an episode twice, is refused.
+    let other = folder("other", &|j| j["model_id"] = "another-model".into());
+    let err = eval::pool(&[dir.path().to_path_buf(), other], None).unwrap_err();
+    assert!(matches!(err, EvalError::Settings { .. }), "{err}");
+    let err = eval::pool(&[second.clone(), second], None).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EvalError::Duplicate {
+                seed: 1_000_001,
+                ..
+            }
+        ),
+        "{err}"
+    );
 }
 
 #[test]

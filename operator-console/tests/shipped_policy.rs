@@ -58,24 +58,34 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
         hold: Duration::from_millis(300),
     };
     let report = operator_console::eval::run(serve, episodes, Default::default(), |_| {}).unwrap();
-    assert!(report.trained);
-    assert_eq!(report.model_id, SHIPPED_MODEL_ID);
+    assert!(report.settings.trained);
+    assert_eq!(report.settings.model_id, SHIPPED_MODEL_ID);
     // MODEL.md: the policy moves the arm the instruction names (an instruction-blind policy
     // scores 50%, random weights about that) and lifts the named cube in about one episode of
-    // eight, too few for a bar on six episodes. So the bars are the arm, and that nothing but
-    // the named cube is ever lifted (0 wrong arm or cube in MODEL.md's 120 lifts).
-    for e in &report.episodes {
-        assert!(
-            !matches!(
+    // eight, too few for a bar on six episodes. So the bars are the arm, that another cube or
+    // the other arm is rare (2 of 140 in MODEL.md's table: one of six has a 10% chance, two
+    // under 1%), and the safety filter's interventions.
+    let wrong = report
+        .episodes
+        .iter()
+        .filter(|e| {
+            matches!(
                 e.outcome,
                 EpisodeOutcome::WrongArm | EpisodeOutcome::WrongCube
-            ),
-            "{} seed {}: {}\n{report}",
-            e.task,
-            e.seed,
-            e.outcome.name()
-        );
-    }
+            )
+        })
+        .count();
+    assert!(
+        wrong <= 1,
+        "{wrong} of 6 lifted the wrong cube or used the wrong arm\n{report}"
+    );
+    let all = report.rows.last().unwrap();
+    assert_eq!(all.instruction, "all");
+    assert!(
+        all.safety_interventions_per_min < MAX_INTERVENTIONS_PER_MIN,
+        "{:.0} interventions / min\n{report}",
+        all.safety_interventions_per_min
+    );
     for row in &report.rows {
         let share = row.named_arm_motion_pct.unwrap();
         assert!(
@@ -91,6 +101,10 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
         .count();
     eprintln!("{successes} of 6 succeeded\n{report}");
 }
+
+/// The most safety interventions per minute the shipped policy may cause over the six episodes
+/// (MODEL.md: about 370; random weights about 5100, the checkpoint shipped before this one 2100).
+const MAX_INTERVENTIONS_PER_MIN: f64 = 1000.0;
 
 /// Of both arms' commanded motion, the least share the named arm must have in every episode
 /// (MODEL.md's table: about 80% on average).
