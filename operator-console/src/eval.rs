@@ -47,8 +47,8 @@ pub enum EvalError {
     Settings {
         path: PathBuf,
         first: PathBuf,
-        this: Settings,
-        theirs: Settings,
+        this: Box<Settings>,
+        theirs: Box<Settings>,
     },
     #[error("{task} seed {seed} is in {path} and in an earlier folder: an episode counts once")]
     Duplicate {
@@ -207,8 +207,8 @@ pub fn pool(dirs: &[PathBuf], out: Option<&Path>) -> Result<EvalReport, EvalErro
                 return Err(EvalError::Settings {
                     path,
                     first: first.clone(),
-                    this: saved.settings,
-                    theirs: theirs.clone(),
+                    this: Box::new(saved.settings),
+                    theirs: Box::new(theirs.clone()),
                 })
             }
             Some(_) => {}
