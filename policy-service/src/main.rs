@@ -367,7 +367,12 @@ fn main() -> anyhow::Result<ExitCode> {
                     designed::colour_centroid_weights(&cfg, cells, designed::CentroidTokens::Only)?
                 }
             };
-            policy_service::weights::save_safetensors(&tensors, &out)?;
+            // Its layer norms rely on +-1e4 anchors: the file says it needs f32.
+            policy_service::weights::save_safetensors_requiring(
+                &tensors,
+                &out,
+                candle_core::DType::F32,
+            )?;
             println!("wrote {} tensors to {}", tensors.len(), out.display());
             Ok(ExitCode::SUCCESS)
         }

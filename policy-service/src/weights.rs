@@ -655,9 +655,80 @@ pub fn save_safetensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()>
     })
 }
 
+/// The `__metadata__` key of a weights file that only runs correctly in one dtype (its value):
+/// the designed encoders, whose layer norms rely on anchor channels of +-1e4 that a 16-bit
+/// float rounds away.
+pub const REQUIRED_DTYPE_KEY: &str = "rdt.required_dtype";
+
+/// [`save_safetensors`] with a [`REQUIRED_DTYPE_KEY`] entry in the file's header.
+pub fn save_safetensors_requiring(
+    tensors: &[(String, Tensor)],
+    path: &Path,
+    dtype: DType,
+) -> Result<()> {
+    let metadata = HashMap::from([(REQUIRED_DTYPE_KEY.to_string(), dtype.as_str().to_string())]);
+    safetensors::serialize_to_file(tensors.iter().map(|(n, t)| (n, t)), Some(metadata), path)
+        .map_err(|e| WeightsError::Write {
+            path: path.display().to_string(),
+            source: e.into(),
+        })
+}
+
+/// The dtype a safetensors file says it must run in ([`REQUIRED_DTYPE_KEY`]), read from its
+/// header alone; `None` for files that name none (every official one).
+pub fn required_dtype(path: &Path) -> Result<Option<String>> {
+    use std::io::Read;
+    let unknown = || WeightsError::UnknownFormat {
+        path: path.display().to_string(),
+    };
+    let io = |source| WeightsError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io)?;
+    let len = u64::from_le_bytes(len);
+    // safetensors caps its header at 100 MB.
+    if len > 100_000_000 {
+        return Err(unknown());
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    let header: serde_json::Value = serde_json::from_slice(&header).map_err(|_| unknown())?;
+    Ok(header["__metadata__"][REQUIRED_DTYPE_KEY]
+        .as_str()
+        .map(str::to_string))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A file that names its dtype says so in its header, and loads like any other.
+    #[test]
+    fn a_required_dtype_is_read_back_from_the_header() {
+        let dir = std::env::temp_dir().join(format!("required-dtype-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let tensors = vec![(
+            "w".to_string(),
+            Tensor::new(&[1e4f32, 1.0], &Device::Cpu).unwrap(),
+        )];
+        let (marked, plain) = (dir.join("marked.st"), dir.join("plain.st"));
+        save_safetensors_requiring(&tensors, &marked, DType::F32).unwrap();
+        save_safetensors(&tensors, &plain).unwrap();
+        assert_eq!(required_dtype(&marked).unwrap().as_deref(), Some("f32"));
+        assert_eq!(required_dtype(&plain).unwrap(), None);
+        let loaded = StateDict::open_safetensors(&[&marked]).unwrap();
+        let w = loaded.tensor("w").unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(w, vec![1e4, 1.0]);
+        std::fs::write(&plain, b"not a safetensors file").unwrap();
+        assert!(matches!(
+            required_dtype(&plain),
+            Err(WeightsError::UnknownFormat { .. })
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     fn dict(entries: &[(&str, &[usize])]) -> StateDict {
         let m = entries

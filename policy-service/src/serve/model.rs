@@ -720,6 +720,32 @@ fn safetensors_in(path: &Path, field: &'static str) -> Result<Vec<PathBuf>, Mode
     Ok(files)
 }
 
+/// Refuses encoder files that say they must run in another dtype than `dtype` (the designed
+/// encoders need f32), instead of serving features a 16-bit float has rounded into noise.
+fn check_required_dtype(
+    files: &[PathBuf],
+    dtype: DType,
+    part: &'static str,
+) -> Result<(), ModelError> {
+    for file in files {
+        let required = crate::weights::required_dtype(file).map_err(|e| ModelError::Config {
+            field: part,
+            message: e.to_string(),
+        })?;
+        if let Some(required) = required.filter(|r| r != dtype.as_str()) {
+            return Err(ModelError::Config {
+                field: "model.dtype",
+                message: format!(
+                    "{part} {} runs correctly only in {required}, not {}: set dtype = \"{required}\"",
+                    file.display(),
+                    dtype.as_str()
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 fn load_vision(
     cfg: &ServeConfig,
     runner: &RunnerConfig,
@@ -769,6 +795,7 @@ fn load_vision(
         message: "not set".into(),
     })?;
     let files = safetensors_in(weights, "vision.weights")?;
+    check_required_dtype(&files, dtype, "vision.weights")?;
     let w = encoders::WeightFiles::open(&files).map_err(encoder_err("vision.weights"))?;
     SiglipVision::load(&vcfg, w, "", device, dtype).map_err(encoder_err("vision.weights"))
 }
@@ -809,6 +836,7 @@ fn load_language(
                 message: "not set".into(),
             })?;
             let files = safetensors_in(dir, "language.t5")?;
+            check_required_dtype(&files, dtype, "language.t5")?;
             let model = T5Encoder::from_files(&dir.join("config.json"), &files, device, dtype)
                 .map_err(encoder_err("language.t5"))?;
             if model.hidden_size() != width {
@@ -986,6 +1014,47 @@ mod tests {
                 assert!((m - want).abs() < 1e-4, "element {i}: {m} against {want}");
             }
         }
+    }
+
+    /// The designed tower and T5 say in their files that they need f32: a 16-bit dtype is a
+    /// named config error, not features rounded into noise.
+    #[test]
+    fn designed_encoders_refuse_a_16_bit_dtype() {
+        use crate::serve::config::DTypeName;
+        let dir = std::env::temp_dir().join(format!("designed-dtype-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let tower = dir.join("tower.safetensors");
+        let weights = encoders::designed::colour_centroid_weights(
+            &small::vision_config(),
+            small::PIXEL_CELLS,
+            encoders::designed::CentroidTokens::Only,
+        )
+        .unwrap();
+        crate::weights::save_safetensors_requiring(&weights, &tower, DType::F32).unwrap();
+        let t5 = dir.join("language");
+        small::write_instruction_word_encoder(&t5).unwrap();
+        let mut cfg = ServeConfig::random("t", small::NAME);
+        cfg.vision.weights = Some(tower.clone());
+        cfg.language.kind = Some(LanguageKind::T5);
+        cfg.language.t5 = Some(t5.clone());
+        assert!(ModelStack::load(&cfg).is_ok());
+        let refused = |result: Result<(), ModelError>, part: &str| match result {
+            Err(ModelError::Config { field, message }) => {
+                assert_eq!(field, "model.dtype");
+                assert!(message.starts_with(part), "{message}");
+            }
+            Err(e) => panic!("{part}: {e}"),
+            Ok(()) => panic!("{part} loaded in 16 bits"),
+        };
+        let runner = runner_config(small::NAME).unwrap();
+        for dtype in [DTypeName::Bf16, DTypeName::F16] {
+            cfg.model.dtype = dtype;
+            // The whole stack stops at the tower; the T5 alone (a 16-bit tower needs a GPU).
+            refused(ModelStack::load(&cfg).map(|_| ()), "vision.weights");
+            let t5 = load_language(&cfg, &runner, &Device::Cpu, dtype.dtype());
+            refused(t5.map(|_| ()), "language.t5");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// Grounded tokens differ per named colour, so a frame's cached K/V under one colour must

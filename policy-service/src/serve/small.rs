@@ -152,7 +152,7 @@ pub fn write_instruction_word_encoder(dir: &std::path::Path) -> Result<usize, En
         std::fs::write(&path, text).map_err(|e| failed(&path, e.to_string()))?;
     }
     let weights = dir.join("model.safetensors");
-    crate::weights::save_safetensors(&tensors, &weights)
+    crate::weights::save_safetensors_requiring(&tensors, &weights, candle_core::DType::F32)
         .map_err(|e| failed(&weights, e.to_string()))?;
     Ok(tensors.len())
 }
