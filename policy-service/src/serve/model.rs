@@ -1054,6 +1054,12 @@ mod tests {
             let t5 = load_language(&cfg, &runner, &Device::Cpu, dtype.dtype());
             refused(t5.map(|_| ()), "language.t5");
         }
+        // The shipped policy's designed encoders were written by these commands and say so.
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sim-lift");
+        for file in ["centroids-only.safetensors", "language/model.safetensors"] {
+            let required = crate::weights::required_dtype(&shipped.join(file)).unwrap();
+            assert_eq!(required.as_deref(), Some("f32"), "{file}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

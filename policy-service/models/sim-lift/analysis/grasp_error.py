@@ -3,8 +3,8 @@
 For each closed-loop lift episode (an `operator-console eval` folder) that has a scripted-expert
 episode of the same task and seed (an `operator-console collect` folder), the named arm's
 commanded base yaw and shoulder at the tick its gripper starts to close, the policy's minus
-the expert's, and where the policy's gripper ended (about 2.4 when it holds a cube, 0 when it
-closed on nothing). Then the mean and RMS yaw error, the slope of the policy's yaw against the
+the expert's, and where the policy's gripper ended (about 2.4 when it holds a cube, the closed
+command when it closed on nothing: 0 for stage 10, 0.29 since stage 11's gripper margin). Then the mean and RMS yaw error, the slope of the policy's yaw against the
 expert's (1 when the grasp follows the named cube), and the shoulder's RMS error. Needs python3
 with numpy, mcap, mcap-protobuf-support.
 
