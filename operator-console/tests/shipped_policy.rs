@@ -103,7 +103,7 @@ fn the_shipped_policy_does_the_instruction_on_held_out_seeds() {
 }
 
 /// The most safety interventions per minute the shipped policy may cause over the six episodes
-/// (MODEL.md: about 370; random weights about 5100, the checkpoint shipped before this one 2100).
+/// (MODEL.md: about 370; random weights about 5200, the checkpoint shipped before this one 2100).
 const MAX_INTERVENTIONS_PER_MIN: f64 = 1000.0;
 
 /// Of both arms' commanded motion, the least share the named arm must have in every episode
