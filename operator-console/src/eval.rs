@@ -50,6 +50,8 @@ pub enum EvalError {
         this: Box<Settings>,
         theirs: Box<Settings>,
     },
+    #[error("no evaluation folders to pool")]
+    NoFolders,
     #[error("{task} seed {seed} is in {path} and in an earlier folder: an episode counts once")]
     Duplicate {
         path: PathBuf,
@@ -227,10 +229,7 @@ pub fn pool(dirs: &[PathBuf], out: Option<&Path>) -> Result<EvalReport, EvalErro
         }
     }
     let Some((_, settings)) = first else {
-        return Err(EvalError::Read {
-            path: PathBuf::new(),
-            message: "no evaluation folders given".into(),
-        });
+        return Err(EvalError::NoFolders);
     };
     let report = score(settings, records, Path::new(""), false)?;
     if let Some(out) = out {

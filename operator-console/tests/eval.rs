@@ -206,7 +206,8 @@ fn eval_runs_a_policy_closed_loop_and_tabulates_the_episodes() {
     let written: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
     assert_eq!(written["episodes"].as_array().unwrap().len(), 2);
     assert_eq!(written["model_id"], "small-random");
-    // Another policy's folder, or an episode twice, is refused.
+    // No folder, another policy's folder, or an episode twice, is refused.
+    assert!(matches!(eval::pool(&[], None), Err(EvalError::NoFolders)));
     let other = folder("other", &|j| j["model_id"] = "another-model".into());
     let err = eval::pool(&[dir.path().to_path_buf(), other], None).unwrap_err();
     assert!(matches!(err, EvalError::Settings { .. }), "{err}");
